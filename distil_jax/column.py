@@ -1,0 +1,349 @@
+"""The distillation column (paper §4.1, Table 1; SPEC §1) as an Equinox Module.
+
+Physical parameters are array fields, so a column can be differentiated with respect to them or
+batched over them; only the structure (``n_stages``, ``feed_stage``) is static. The balances come
+from :mod:`distil_jax._equations`, the single source shared with the CasADi NMPC.
+"""
+
+from __future__ import annotations
+
+import numbers
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Float
+
+from . import _equations
+from ._numerics import as_f64, is_concrete
+
+__all__ = ["Column"]
+
+
+def _check_scalar(name: str, value, *, low=None, low_open=False, high=None) -> None:
+    """Raise ValueError if a concrete scalar parameter lies outside its valid range."""
+    if not is_concrete(value):
+        return
+    arr = np.asarray(value, dtype=float)
+    bad = ~np.isfinite(arr)
+    if low is not None:
+        bad |= (arr <= low) if low_open else (arr < low)
+    if high is not None:
+        bad |= arr > high
+    if np.any(bad):
+        lo = "" if low is None else (f"> {low}" if low_open else f">= {low}")
+        hi = "" if high is None else f"<= {high}"
+        rng = " and ".join(s for s in (lo, hi) if s)
+        raise ValueError(f"Column parameter {name!r} must be finite and {rng}; got {value!r}.")
+
+
+class Column(eqx.Module):
+    """Binary distillation column in LV configuration with level control (SPEC §1).
+
+    State ``z = [x_1..x_n, M_1..M_n]`` (light-component liquid mole fractions and holdups, kmol),
+    inputs ``u = [L_T, V_B]`` (kmol/min), disturbances ``d = [F, z_F, q_F]``. Time in minutes.
+
+    Every number is a keyword argument with the SPEC default, e.g. Skogestad's column A is
+    ``Column(n_stages=41, feed_stage=21, alpha=1.5, LT_nominal=2.70629, VB_nominal=3.20629)``.
+    ``L0`` (nominal liquid flows of trays 2..n-1) defaults to ``LT_nominal + q_F⁰ F⁰`` on trays
+    at or below the feed and ``LT_nominal`` above it; ``V0`` (nominal vapour flow, used by the
+    K2 term only) defaults to ``VB_nominal``.
+    """
+
+    n_stages: int = eqx.field(static=True)
+    feed_stage: int = eqx.field(static=True)
+    alpha: Float[Array, ""]
+    tau_L: Float[Array, ""]
+    lam: Float[Array, ""]
+    M0: Float[Array, " n"]
+    L0: Float[Array, " n-2"]
+    V0: Float[Array, ""]
+    D_s: Float[Array, ""]
+    B_s: Float[Array, ""]
+    K_D: Float[Array, ""]
+    K_B: Float[Array, ""]
+    T_bL: Float[Array, ""]
+    T_bH: Float[Array, ""]
+    u_nominal: Float[Array, " 2"]
+    u_min: Float[Array, " 2"]
+    u_max: Float[Array, " 2"]
+    d_nominal: Float[Array, " 3"]
+    d_min: Float[Array, " 3"]
+    d_max: Float[Array, " 3"]
+    x_bottom_ref: Float[Array, ""]
+    x_top_ref: Float[Array, ""]
+    input_weight: Float[Array, ""]
+
+    def __init__(
+        self,
+        n_stages: int = 25,
+        feed_stage: int = 13,
+        *,
+        alpha=1.75,
+        tau_L=0.063,
+        lam=0.0,
+        M0=0.5,
+        L0=None,
+        V0=None,
+        D_s=0.5,
+        B_s=0.5,
+        K_D=10.0,
+        K_B=10.0,
+        T_bL=341.9,
+        T_bH=357.4,
+        LT_nominal=2.564,
+        VB_nominal=3.065,
+        u_min=(0.0, 0.0),
+        u_max=(2.75, 3.25),
+        d_nominal=(1.0, 0.5, 1.0),
+        d_min=(0.8, 0.4, 0.8),
+        d_max=(1.2, 0.6, 1.0),
+        x_bottom_ref=0.01,
+        x_top_ref=0.99,
+        input_weight=1e-3,
+    ):
+        if not isinstance(n_stages, numbers.Integral) or isinstance(n_stages, bool):
+            raise ValueError(f"n_stages must be an integer >= 3; got {n_stages!r}.")
+        if n_stages < 3:
+            raise ValueError(f"n_stages must be >= 3 (reboiler, one tray, condenser); got {n_stages}.")
+        if not isinstance(feed_stage, numbers.Integral) or not 2 <= feed_stage <= n_stages - 1:
+            raise ValueError(
+                f"feed_stage must be an integer tray index in 2..{n_stages - 1} "
+                f"(1 = reboiler, {n_stages} = condenser); got {feed_stage!r}."
+            )
+        n = int(n_stages)
+        self.n_stages = n
+        self.feed_stage = int(feed_stage)
+
+        _check_scalar("alpha", alpha, low=1.0, low_open=True)
+        _check_scalar("tau_L", tau_L, low=0.0, low_open=True)
+        _check_scalar("lam", lam)
+        for name, v in (("D_s", D_s), ("B_s", B_s), ("K_D", K_D), ("K_B", K_B)):
+            _check_scalar(name, v, low=0.0)
+        _check_scalar("LT_nominal", LT_nominal, low=0.0)
+        _check_scalar("VB_nominal", VB_nominal, low=0.0)
+        _check_scalar("T_bL", T_bL, low=0.0, low_open=True)
+        _check_scalar("T_bH", T_bH, low=0.0, low_open=True)
+        if is_concrete(T_bL) and is_concrete(T_bH) and not float(T_bH) > float(T_bL):
+            raise ValueError(
+                f"T_bH (heavy boiling point) must exceed T_bL; got T_bL={T_bL}, T_bH={T_bH}."
+            )
+
+        self.alpha = as_f64(alpha, (), "alpha")
+        self.tau_L = as_f64(tau_L, (), "tau_L")
+        self.lam = as_f64(lam, (), "lam")
+        self.M0 = as_f64(M0, (n,), "M0", broadcast=True)
+        _check_scalar("M0", self.M0, low=0.0, low_open=True)
+        self.u_nominal = as_f64((LT_nominal, VB_nominal), (2,), "u_nominal")
+        d_nominal = as_f64(d_nominal, (3,), "d_nominal")
+        if L0 is None:
+            tray = np.arange(2, n)
+            if is_concrete(LT_nominal) and is_concrete(d_nominal):
+                F0, qF0 = float(d_nominal[0]), float(d_nominal[2])
+                L0 = np.where(tray <= feed_stage, float(LT_nominal) + qF0 * F0, float(LT_nominal))
+            else:
+                L0 = jnp.where(
+                    tray <= feed_stage, LT_nominal + d_nominal[2] * d_nominal[0], LT_nominal
+                )
+        self.L0 = as_f64(L0, (n - 2,), "L0", broadcast=True)
+        _check_scalar("L0", self.L0, low=0.0)
+        self.V0 = as_f64(VB_nominal if V0 is None else V0, (), "V0")
+        _check_scalar("V0", self.V0, low=0.0)
+        self.D_s = as_f64(D_s, (), "D_s")
+        self.B_s = as_f64(B_s, (), "B_s")
+        self.K_D = as_f64(K_D, (), "K_D")
+        self.K_B = as_f64(K_B, (), "K_B")
+        self.T_bL = as_f64(T_bL, (), "T_bL")
+        self.T_bH = as_f64(T_bH, (), "T_bH")
+        self.u_min = as_f64(u_min, (2,), "u_min")
+        self.u_max = as_f64(u_max, (2,), "u_max")
+        self.d_nominal = d_nominal
+        self.d_min = as_f64(d_min, (3,), "d_min")
+        self.d_max = as_f64(d_max, (3,), "d_max")
+        self.x_bottom_ref = as_f64(x_bottom_ref, (), "x_bottom_ref")
+        self.x_top_ref = as_f64(x_top_ref, (), "x_top_ref")
+        self.input_weight = as_f64(input_weight, (), "input_weight")
+        _check_scalar("input_weight", self.input_weight, low=0.0)
+
+        for lo_name, hi_name, lo, hi in (
+            ("u_min", "u_max", self.u_min, self.u_max),
+            ("d_min", "d_max", self.d_min, self.d_max),
+        ):
+            if is_concrete(lo) and is_concrete(hi) and np.any(np.asarray(lo) > np.asarray(hi)):
+                raise ValueError(f"{lo_name} must be <= {hi_name} entrywise; got {lo} and {hi}.")
+        if is_concrete(self.u_min) and np.any(np.asarray(self.u_min) < 0):
+            raise ValueError(f"u_min must be >= 0 (flows are non-negative); got {self.u_min}.")
+        if is_concrete(self.d_min) and is_concrete(self.d_max):
+            lo, hi = np.asarray(self.d_min), np.asarray(self.d_max)
+            if lo[0] < 0 or lo[1] < 0 or hi[1] > 1 or lo[2] < 0 or hi[2] > 1:
+                raise ValueError(
+                    "disturbance ranges must satisfy F >= 0, 0 <= z_F <= 1, 0 <= q_F <= 1; "
+                    f"got d_min={lo}, d_max={hi}."
+                )
+
+    # ------------------------------------------------------------------ sizes and names
+    @property
+    def n_states(self) -> int:
+        """Number of states, 2·n_stages."""
+        return 2 * self.n_stages
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        """``x1..xn, M1..Mn``."""
+        n = self.n_stages
+        return tuple(f"x{i}" for i in range(1, n + 1)) + tuple(f"M{i}" for i in range(1, n + 1))
+
+    @property
+    def measurement_names(self) -> tuple[str, ...]:
+        """The candidate measurements in SPEC §3 order: ``T1..Tn, F, TF, qF, M1, Mn``."""
+        n = self.n_stages
+        return tuple(f"T{i}" for i in range(1, n + 1)) + ("F", "TF", "qF", "M1", f"M{n}")
+
+    @property
+    def n_measurements(self) -> int:
+        return self.n_stages + 5
+
+    def params(self) -> _equations.ColumnParams:
+        """The model numbers as the record the shared balances take."""
+        return _equations.ColumnParams(
+            n_stages=self.n_stages,
+            feed_stage=self.feed_stage,
+            alpha=self.alpha,
+            tau_L=self.tau_L,
+            lam=self.lam,
+            M0=self.M0,
+            L0=self.L0,
+            V0=self.V0,
+            D_s=self.D_s,
+            B_s=self.B_s,
+            K_D=self.K_D,
+            K_B=self.K_B,
+        )
+
+    # ------------------------------------------------------------------ model
+    def _check_shapes(self, z, u=None, d=None) -> None:
+        for name, v, size in (("z", z, self.n_states), ("u", u, 2), ("d", d, 3)):
+            if v is not None and jnp.shape(v) != (size,):
+                what = {"z": "[x_1..x_n, M_1..M_n]", "u": "[L_T, V_B]", "d": "[F, z_F, q_F]"}
+                raise ValueError(
+                    f"{name} must have shape ({size},) = {what[name]}; got shape {jnp.shape(v)}."
+                    " Use jax.vmap for batches."
+                )
+
+    def rhs(
+        self, z: Float[Array, " 2n"], u: Float[Array, " 2"], d: Float[Array, " 3"]
+    ) -> Float[Array, " 2n"]:
+        """dz/dt (per minute) at state z, inputs u = [L_T, V_B], disturbances d = [F, z_F, q_F].
+
+        Paper §4.1 eqs. (total-mb)–(VLE); SPEC §1. Non-finite values are *not* checked here (this
+        is the solver's hot path): they propagate as NaN and are caught by the closed-loop
+        simulator, which reads the solver's result and checks the final state.
+        """
+        self._check_shapes(z, u, d)
+        z, u, d = (jnp.asarray(a, dtype=jnp.float64) for a in (z, u, d))
+        return _equations.column_rhs(self.params(), z, u, d, _equations.JAX_OPS)
+
+    def stage_cost(self, z: Float[Array, " 2n"], u: Float[Array, " 2"]) -> Float[Array, ""]:
+        """Stage cost l (SPEC §2): (x_1 − 0.01)² + (x_n − 0.99)² + 0.001‖u − u⁰‖², per minute."""
+        return _equations.stage_cost(
+            z[0],
+            z[self.n_stages - 1],
+            u,
+            self.u_nominal,
+            self.x_bottom_ref,
+            self.x_top_ref,
+            self.input_weight,
+        )
+
+    def temperatures(self, z: Float[Array, " 2n"]) -> Float[Array, " n"]:
+        """Tray temperatures in K, T_i = x_i T_bL + (1 − x_i) T_bH."""
+        x = jnp.asarray(z)[..., : self.n_stages]
+        return x * self.T_bL + (1 - x) * self.T_bH
+
+    def compositions_from_temperatures(self, T: Float[Array, "... n"]) -> Float[Array, "... n"]:
+        """Inverse of :meth:`temperatures`: x_i = (T_bH − T_i) / (T_bH − T_bL)."""
+        return (self.T_bH - jnp.asarray(T)) / (self.T_bH - self.T_bL)
+
+    def measurements(
+        self, z: Float[Array, " 2n"], d: Float[Array, " 3"]
+    ) -> Float[Array, " n+5"]:
+        """The noise-free candidate measurements as the policy sees them (SPEC §3).
+
+        ``[T̄_1..T̄_n, F, T̄_F, q_F, M_1, M_n]`` with T̄ = (T − T_bL)/(T_bH − T_bL) = 1 − x and
+        T̄_F = 1 − z_F.
+        """
+        self._check_shapes(z, None, d)
+        n = self.n_stages
+        Tbar = 1.0 - z[:n]
+        return jnp.concatenate(
+            [Tbar, jnp.stack([d[0], 1.0 - d[1], d[2], z[n], z[2 * n - 1]])]
+        )
+
+    def equimolar_state(self, x0: float = 0.5) -> Float[Array, " 2n"]:
+        """The start-up state of SPEC §7: x_i = x0 (0.5) and M_i = M⁰_i."""
+        return jnp.concatenate([jnp.full((self.n_stages,), x0), self.M0])
+
+    # ------------------------------------------------------------------ steady state
+    def steady_state(
+        self,
+        u: Float[Array, " 2"] | None = None,
+        d: Float[Array, " 3"] | None = None,
+        *,
+        z_guess: Float[Array, " 2n"] | None = None,
+        rtol: float = 1e-10,
+        atol: float = 1e-12,
+    ) -> Float[Array, " 2n"]:
+        """Steady state z with rhs(z, u, d) = 0 (nominal u and d unless given).
+
+        Solver: the column is first integrated towards steady state with diffrax's implicit
+        ``Kvaerno5`` (from the equimolar state, or ``z_guess``) over 5000 min, then polished with
+        optimistix's Newton method. Works under ``jax.jit``/``jax.vmap``. Fails loudly: an
+        ``equinox`` runtime error is raised if the integration or Newton's method fails or the
+        final residual ‖rhs‖∞ exceeds 1e-8.
+        """
+        u = self.u_nominal if u is None else jnp.asarray(u, dtype=jnp.float64)
+        d = self.d_nominal if d is None else jnp.asarray(d, dtype=jnp.float64)
+        z0 = self.equimolar_state() if z_guess is None else jnp.asarray(z_guess, jnp.float64)
+        self._check_shapes(z0, u, d)
+        return _steady_state(self, z0, u, d, rtol, atol)
+
+
+@eqx.filter_jit
+def _steady_state(col: Column, z0, u, d, rtol, atol):
+    import diffrax
+
+    term = diffrax.ODETerm(lambda t, z, args: col.rhs(z, u, d))
+    sol = diffrax.diffeqsolve(
+        term,
+        diffrax.Kvaerno5(),
+        t0=0.0,
+        t1=5000.0,
+        dt0=0.01,
+        y0=z0,
+        stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-10),
+        max_steps=20_000,
+        throw=False,
+    )
+    z_int = sol.ys[-1]
+    z_int = eqx.error_if(
+        z_int,
+        sol.result != diffrax.RESULTS.successful,
+        "steady_state: integration towards the steady state failed (diffrax did not reach "
+        "t=5000 min); check the inputs/disturbances or pass z_guess.",
+    )
+    newton = optx.Newton(rtol=rtol, atol=atol)
+    root = optx.root_find(
+        lambda z, _: col.rhs(z, u, d), newton, z_int, max_steps=100, throw=False
+    )
+    z = root.value
+    residual = jnp.max(jnp.abs(col.rhs(z, u, d)))
+    bad = (root.result != optx.RESULTS.successful) | ~(residual <= 1e-8) | ~jnp.all(
+        jnp.isfinite(z)
+    )
+    return eqx.error_if(
+        z,
+        bad,
+        "steady_state: Newton's method did not converge to a steady state (residual > 1e-8). "
+        "The inputs/disturbances may admit no steady state with positive holdups.",
+    )
