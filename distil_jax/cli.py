@@ -1,0 +1,65 @@
+"""The ``distil-jax`` command line.
+
+Each subcommand lives in ``distil_jax/commands/<name>.py`` and provides
+``register(subparsers)`` (adds its parser, sets ``func``) — imported lazily so that ``--help`` and
+light commands stay fast. Errors a user can fix (bad arguments, malformed files) end with one
+line on stderr and exit code 2, never a traceback; set ``DISTIL_JAX_DEBUG=1`` to see tracebacks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+from ._version import __version__
+from .errors import UserInputError
+
+__all__ = ["main"]
+
+COMMANDS = ("simulate", "train", "region", "reproduce", "bench", "steady-state")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="distil-jax",
+        description=(
+            "Closed-loop training of output-feedback NN controllers for a 25-stage distillation "
+            "column (Turan & Jäschke), with a CasADi NMPC baseline."
+        ),
+    )
+    parser.add_argument("--version", action="version", version=f"distil-jax {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        module = name.replace("-", "_")
+        try:
+            mod = importlib.import_module(f"distil_jax.commands.{module}")
+        except ModuleNotFoundError as err:
+            if err.name != f"distil_jax.commands.{module}":
+                raise
+            continue
+        mod.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    try:
+        return int(args.func(args) or 0)
+    except (UserInputError, ValueError, FileNotFoundError, FileExistsError) as err:
+        if os.environ.get("DISTIL_JAX_DEBUG"):
+            raise
+        print(f"distil-jax {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"distil-jax {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
