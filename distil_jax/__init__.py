@@ -1,4 +1,4 @@
-"""distil_jax: closed-loop training of output-feedback NN control policies for a distillation column.
+"""distil_jax: closed-loop training of output-feedback NN control policies for distillation.
 
 ``import distil_jax as dj`` turns on float64 in JAX (see :mod:`distil_jax._numerics`).
 """

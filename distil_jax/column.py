@@ -106,7 +106,9 @@ class Column(eqx.Module):
         if not isinstance(n_stages, numbers.Integral) or isinstance(n_stages, bool):
             raise ValueError(f"n_stages must be an integer >= 3; got {n_stages!r}.")
         if n_stages < 3:
-            raise ValueError(f"n_stages must be >= 3 (reboiler, one tray, condenser); got {n_stages}.")
+            raise ValueError(
+                f"n_stages must be >= 3 (reboiler, one tray, condenser); got {n_stages}."
+            )
         if not isinstance(feed_stage, numbers.Integral) or not 2 <= feed_stage <= n_stages - 1:
             raise ValueError(
                 f"feed_stage must be an integer tray index in 2..{n_stages - 1} "
@@ -265,9 +267,7 @@ class Column(eqx.Module):
         """Inverse of :meth:`temperatures`: x_i = (T_bH − T_i) / (T_bH − T_bL)."""
         return (self.T_bH - jnp.asarray(T)) / (self.T_bH - self.T_bL)
 
-    def measurements(
-        self, z: Float[Array, " 2n"], d: Float[Array, " 3"]
-    ) -> Float[Array, " n+5"]:
+    def measurements(self, z: Float[Array, " 2n"], d: Float[Array, " 3"]) -> Float[Array, " n+5"]:
         """The noise-free candidate measurements as the policy sees them (SPEC §3).
 
         ``[T̄_1..T̄_n, F, T̄_F, q_F, M_1, M_n]`` with T̄ = (T − T_bL)/(T_bH − T_bL) = 1 − x and
@@ -276,9 +276,7 @@ class Column(eqx.Module):
         self._check_shapes(z, None, d)
         n = self.n_stages
         Tbar = 1.0 - z[:n]
-        return jnp.concatenate(
-            [Tbar, jnp.stack([d[0], 1.0 - d[1], d[2], z[n], z[2 * n - 1]])]
-        )
+        return jnp.concatenate([Tbar, jnp.stack([d[0], 1.0 - d[1], d[2], z[n], z[2 * n - 1]])])
 
     def equimolar_state(self, x0: float = 0.5) -> Float[Array, " 2n"]:
         """The start-up state of SPEC §7: x_i = x0 (0.5) and M_i = M⁰_i."""
@@ -300,7 +298,8 @@ class Column(eqx.Module):
         ``Kvaerno5`` (from the equimolar state, or ``z_guess``) over 5000 min, then polished with
         optimistix's Newton method. Works under ``jax.jit``/``jax.vmap``. Fails loudly: an
         ``equinox`` runtime error is raised if the integration or Newton's method fails or the
-        final residual ‖rhs‖∞ exceeds 1e-8.
+        final residual ‖rhs‖∞ exceeds 1e-8, or the result is not physical (x outside [0, 1],
+        M ≤ 0).
         """
         u = self.u_nominal if u is None else jnp.asarray(u, dtype=jnp.float64)
         d = self.d_nominal if d is None else jnp.asarray(d, dtype=jnp.float64)
@@ -333,17 +332,16 @@ def _steady_state(col: Column, z0, u, d, rtol, atol):
         "t=5000 min); check the inputs/disturbances or pass z_guess.",
     )
     newton = optx.Newton(rtol=rtol, atol=atol)
-    root = optx.root_find(
-        lambda z, _: col.rhs(z, u, d), newton, z_int, max_steps=100, throw=False
-    )
+    root = optx.root_find(lambda z, _: col.rhs(z, u, d), newton, z_int, max_steps=100, throw=False)
     z = root.value
     residual = jnp.max(jnp.abs(col.rhs(z, u, d)))
-    bad = (root.result != optx.RESULTS.successful) | ~(residual <= 1e-8) | ~jnp.all(
-        jnp.isfinite(z)
-    )
+    n = col.n_stages
+    physical = jnp.all(z[:n] >= 0.0) & jnp.all(z[:n] <= 1.0) & jnp.all(z[n:] > 0.0)
+    bad = (root.result != optx.RESULTS.successful) | ~(residual <= 1e-8) | ~physical
     return eqx.error_if(
         z,
         bad,
-        "steady_state: Newton's method did not converge to a steady state (residual > 1e-8). "
-        "The inputs/disturbances may admit no steady state with positive holdups.",
+        "steady_state: no physical steady state found (Newton's method did not converge to "
+        "residual <= 1e-8 with 0 <= x <= 1 and M > 0). The inputs/disturbances may admit no "
+        "steady state with positive holdups.",
     )

@@ -1,10 +1,10 @@
 """Candidate measurements, their selection by name, and the measurement noise (SPEC §3, Table 3).
 
 The policy sees ``col.measurements(z, d) + η`` (then the entries it selects). ``η`` is additive,
-independent per entry, truncated normal: temperatures (in T̄ units) σ = 0.015, |η| ≤ 0.05 (i.e.
-σ = 0.015·(T_bH − T_bL) K truncated at ±0.775 K); the flow F, the liquid fraction q_F and the holdups
-σ = 0.03, |η| ≤ 0.1. T̄_F is a temperature and gets the temperature noise. In training the noise
-of a trajectory is drawn once and held (a constant bias).
+independent per entry, truncated normal: temperatures (in T̄ units) σ = 0.015, |η| ≤ 0.05
+(i.e. σ = 0.015·(T_bH − T_bL) K truncated at ±0.775 K); the flow F, the liquid fraction q_F and
+the holdups σ = 0.03, |η| ≤ 0.1. T̄_F is a temperature and gets the temperature noise. In
+training the noise of a trajectory is drawn once and held (a constant bias).
 """
 
 from __future__ import annotations

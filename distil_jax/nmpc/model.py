@@ -42,7 +42,9 @@ def _num(a) -> Any:
 def casadi_params(column: Column) -> _equations.ColumnParams:
     """The column's numbers as CasADi constants (floats and ``DM`` column vectors)."""
     p = column.params()
-    return p._replace(**{k: _num(v) for k, v in p._asdict().items() if k not in ("n_stages", "feed_stage")})
+    return p._replace(
+        **{k: _num(v) for k, v in p._asdict().items() if k not in ("n_stages", "feed_stage")}
+    )
 
 
 def casadi_rhs(column: Column, *, sx: bool = True) -> ca.Function:
@@ -59,7 +61,7 @@ def casadi_stage_cost(column: Column) -> ca.Function:
     """``ca.Function('stage_cost', [z, u], [l])`` of SPEC §2 (shared definition)."""
     z = ca.SX.sym("z", column.n_states)
     u = ca.SX.sym("u", 2)
-    l = _equations.stage_cost(
+    cost = _equations.stage_cost(
         z[0],
         z[column.n_stages - 1],
         u,
@@ -68,4 +70,4 @@ def casadi_stage_cost(column: Column) -> ca.Function:
         _num(column.x_top_ref),
         _num(column.input_weight),
     )
-    return ca.Function("stage_cost", [z, u], [l], ["z", "u"], ["l"])
+    return ca.Function("stage_cost", [z, u], [cost], ["z", "u"], ["l"])
