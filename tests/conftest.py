@@ -1,11 +1,12 @@
 """Shared test set-up: float64 on (importing distil_jax does it), seeded keys, tree comparison."""
 
-import distil_jax  # noqa: F401  (turns on jax_enable_x64)
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+
+import distil_jax  # noqa: F401  (turns on jax_enable_x64)
 
 
 def tree_allclose(a, b, *, rtol=1e-10, atol=1e-12) -> bool:
