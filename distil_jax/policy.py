@@ -1,0 +1,139 @@
+"""Static output-feedback policies u = κ(y) (paper §5.2.1, eq. control-policy; SPEC §4).
+
+Every policy maps the **full** vector of the candidate measurements as the policy sees them
+(``column.measurements(z, d) + η``, shape ``(n_measurements,)`` = (30,) for the SPEC column) to
+bounded inputs ``u = [L_T, V_B]`` (2,). Which entries a policy actually uses is its
+:attr:`AbstractPolicy.selection`, so the closed loop, the noise and the training never depend on
+the selection.
+
+:class:`MLPPolicy` is the paper's network::
+
+    u = ½·u_max ∘ (1 + σ(W1 σ(W0 (H ∘ ζ) + b0) + b1)),      ζ = selected measurements
+
+with a trained diagonal input gain ``H`` (stored as the vector of its diagonal), one hidden sigmoid
+layer of any width and a sigmoid output layer. Note what the paper's output transform implies: as
+σ ∈ (0, 1), ``u`` lies in the open box (½u_max, u_max) = (1.375, 2.75) × (1.625, 3.25) kmol/min, a
+subset of the input bounds [0, u_max]; the nominal inputs (2.564, 3.065) lie inside it.
+
+Initialisation (the paper's Flux.jl defaults, as the paper does not state one): weights
+Glorot-uniform, ``W ~ U(±sqrt(6/(fan_in + fan_out)))``; biases zero; ``H = 1``. ``u_max`` is a
+static field (a tuple), so it is never trained and never appears among the parameters θ̄ =
+(H, W0, b0, W1, b1).
+
+Users can plug in their own policy: subclass :class:`AbstractPolicy` (an Equinox module with a
+``selection`` field and a ``__call__(y) -> u``) and it works with the closed loop, training and
+saving.
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+import numbers
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, PRNGKeyArray
+
+from . import _numerics  # noqa: F401  (float64)
+from .column import Column
+from .measurements import MeasurementSelection, select_measurements
+
+__all__ = ["AbstractPolicy", "MLPPolicy", "trainable_params", "policy_with_params"]
+
+
+class AbstractPolicy(eqx.Module):
+    """A static output-feedback policy: full candidate measurements (m,) → inputs u (2,).
+
+    Concrete policies provide ``selection`` (a :class:`MeasurementSelection`, the measurements
+    the policy reads) and ``__call__``. The returned inputs must lie within the column's input
+    bounds for every parameter value (enforce it by construction, e.g. with a sigmoid output).
+    """
+
+    selection: eqx.AbstractVar[MeasurementSelection]
+
+    @abc.abstractmethod
+    def __call__(self, y: Float[Array, " m"]) -> Float[Array, " 2"]:
+        """Inputs ``[L_T, V_B]`` from the full (noisy) candidate-measurement vector ``y``."""
+
+    @property
+    def measurement_names(self) -> tuple[str, ...]:
+        """Names of the measurements the policy reads, in its input order."""
+        return self.selection.names
+
+    @property
+    def n_inputs(self) -> int:
+        """Number of measurements the policy reads."""
+        return len(self.selection)
+
+
+def _glorot_uniform(key: PRNGKeyArray, fan_out: int, fan_in: int) -> Float[Array, "o i"]:
+    limit = math.sqrt(6.0 / (fan_in + fan_out))
+    return jax.random.uniform(key, (fan_out, fan_in), jnp.float64, -limit, limit)
+
+
+class MLPPolicy(AbstractPolicy):
+    """The paper's policy (eq. control-policy): two sigmoid layers behind a diagonal gain H.
+
+    ``MLPPolicy(column, key, names=None, width=30)``: ``names`` selects measurements by name
+    (all 30 when None; e.g. ``["T5", "T10", "T16", "T21"]`` for κ_sel); ``width`` is the hidden
+    width (30 for the 30-input policies, 150 for κ_sel in the paper).
+    """
+
+    selection: MeasurementSelection
+    H: Float[Array, " k"]
+    W0: Float[Array, "w k"]
+    b0: Float[Array, " w"]
+    W1: Float[Array, "2 w"]
+    b1: Float[Array, " 2"]
+    u_max: tuple[float, float] = eqx.field(static=True)
+    n_candidates: int = eqx.field(static=True)
+
+    def __init__(
+        self,
+        column: Column,
+        key: PRNGKeyArray,
+        names: Sequence[str] | None = None,
+        width: int = 30,
+    ):
+        if not isinstance(width, numbers.Integral) or isinstance(width, bool) or width <= 0:
+            raise ValueError(f"policy width must be a positive integer; got {width!r}.")
+        self.selection = select_measurements(column, names)
+        k = len(self.selection)
+        k0, k1 = jax.random.split(key)
+        self.H = jnp.ones((k,), jnp.float64)
+        self.W0 = _glorot_uniform(k0, int(width), k)
+        self.b0 = jnp.zeros((int(width),), jnp.float64)
+        self.W1 = _glorot_uniform(k1, 2, int(width))
+        self.b1 = jnp.zeros((2,), jnp.float64)
+        self.u_max = tuple(float(v) for v in np.asarray(column.u_max))
+        self.n_candidates = column.n_measurements
+
+    @property
+    def width(self) -> int:
+        return self.W0.shape[0]
+
+    def __call__(self, y: Float[Array, " m"]) -> Float[Array, " 2"]:
+        if jnp.shape(y) != (self.n_candidates,):
+            raise ValueError(
+                f"the policy takes the full candidate-measurement vector of shape "
+                f"({self.n_candidates},); got shape {jnp.shape(y)}. Use jax.vmap for batches."
+            )
+        zeta = self.selection(y)
+        h = jax.nn.sigmoid(self.W0 @ (self.H * zeta) + self.b0)
+        out = jax.nn.sigmoid(self.W1 @ h + self.b1)
+        return 0.5 * jnp.asarray(self.u_max) * (1.0 + out)
+
+
+def trainable_params(policy: AbstractPolicy):
+    """θ̄: the inexact-array leaves of the policy (static fields such as ``u_max`` excluded)."""
+    return eqx.filter(policy, eqx.is_inexact_array)
+
+
+def policy_with_params(policy: AbstractPolicy, params) -> AbstractPolicy:
+    """``policy`` with its trainable leaves replaced by ``params`` (:func:`trainable_params`)."""
+    _, static = eqx.partition(policy, eqx.is_inexact_array)
+    return eqx.combine(params, static)
