@@ -6,7 +6,8 @@ Each iteration samples ``n_s`` trajectories and takes one RMSProp step on
 
 (paper eqs. nn-policy-sampled and elastic-reg; the penalty only for κ_reg, on all of θ̄ = (H, θ)),
 J = ∫_0^{t_f} l dt of the continuous closed loop
-(:func:`distil_jax.closed_loop.trajectory_objective`), the gradient by reverse mode through the solver.
+(:func:`distil_jax.closed_loop.trajectory_objective`), its gradient by reverse mode through the
+solver.
 
 Choices where the paper and SPEC are silent (a process-control reading of the paper):
 
