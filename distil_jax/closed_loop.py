@@ -69,6 +69,7 @@ __all__ = [
     "simulate_sampled",
     "trajectory_objective",
     "default_max_steps",
+    "sample_times",
 ]
 
 
@@ -526,7 +527,8 @@ def _sampled_policy_scan(column, policy, y0, noise, gain, dist, tgrid, cost_star
     return (cat(ys, y_end), cat(u_cs, u_c_end), cat(us, u_end), cat(ds, d_end), oks, steps, rej)
 
 
-def _sample_grid(t0: float, t_end: float, dt: float) -> np.ndarray:
+def sample_times(t0: float, t_end: float, dt: float) -> np.ndarray:
+    """Sample instants t0, t0 + dt, ... and finally t_end (the last interval may be shorter)."""
     n = int(math.ceil((t_end - t0) / dt - 1e-9))
     grid = t0 + dt * np.arange(n + 1, dtype=float)
     grid[-1] = t_end
@@ -576,7 +578,7 @@ def simulate_sampled(
     if not (math.isfinite(t_end) and t_end > t0):
         raise ValueError(f"t_end must be finite and > t0 = {t0}; got {t_end}.")
     dist = _as_sequence(disturbances, t0, t_end)
-    grid = _sample_grid(t0, t_end, dt)
+    grid = sample_times(t0, t_end, dt)
     max_steps = opts.max_steps or default_max_steps(dt)
     cs = _cost_start(cost_start)
     y0 = jnp.concatenate([z0, jnp.zeros(2)])

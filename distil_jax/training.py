@@ -46,6 +46,7 @@ Choices where the paper and SPEC are silent (a process-control reading of the pa
 from __future__ import annotations
 
 import dataclasses
+import functools
 import io
 import json
 import math
@@ -348,6 +349,9 @@ def _batch_objective(params, static, column, z0s, noises, ds, horizon, opts):
     )(z0s, noises, ds)
 
 
+_batch_objective_jit = eqx.filter_jit(_batch_objective)
+
+
 def _loss(params, static, column, batch, horizon, l1, l2_mix, opts):
     z0s, noises, ds = batch
     J, ok = _batch_objective(params, static, column, z0s, noises, ds, horizon, opts)
@@ -365,10 +369,25 @@ class TrainState(eqx.Module):
     n_skipped: Array
     n_failed_trajectories: Array
 
+    @classmethod
+    def initial(cls, params, optim: optax.GradientTransformation) -> TrainState:
+        """Fresh state; the counters are int64 (not weakly typed, so the step never retraces)."""
+        zero = jnp.zeros((), jnp.int64)
+        return cls(params, optim.init(params), zero, zero)
+
 
 def make_optimizer(config: TrainingConfig) -> optax.GradientTransformation:
-    """RMSProp with Flux.jl's defaults (module doc)."""
-    return optax.rmsprop(config.learning_rate, decay=0.9, eps=1e-8, eps_in_sqrt=False)
+    """RMSProp with Flux.jl's defaults (module doc).
+
+    Cached per learning rate: the same optimiser object keeps ``make_step``'s compilation cache
+    valid across runs (the optimiser is a static argument of the jitted step).
+    """
+    return _rmsprop(float(config.learning_rate))
+
+
+@functools.lru_cache(maxsize=32)
+def _rmsprop(learning_rate: float) -> optax.GradientTransformation:
+    return optax.rmsprop(learning_rate, decay=0.9, eps=1e-8, eps_in_sqrt=False)
 
 
 _TRACE_COUNT = {"make_step": 0}
@@ -432,7 +451,7 @@ def evaluate(
     """Mean J over given samples (a fixed evaluation set); raises if any solve fails."""
     opts = SolverOptions() if options is None else options
     params, static = eqx.partition(policy, eqx.is_inexact_array)
-    J, ok = eqx.filter_jit(_batch_objective)(
+    J, ok = _batch_objective_jit(
         params,
         static,
         column,
@@ -571,6 +590,7 @@ def train(
     progress: bool = True,
     callback: Callable[[int, int, float], None] | None = None,
     options: SolverOptions | None = None,
+    policy: AbstractPolicy | None = None,
 ) -> TrainingResult:
     """Train a policy per ``config`` (module doc); returns a :class:`TrainingResult`.
 
@@ -579,7 +599,9 @@ def train(
     atomically every ``checkpoint_every`` iterations and at the end of each phase;
     ``resume=True`` continues from it (same config and seed required) and ends bit-identical to
     an uninterrupted run. ``callback(phase, iteration, loss)`` is called after every iteration
-    (raising from it interrupts the run; the last checkpoint stays valid).
+    (raising from it interrupts the run; the last checkpoint stays valid). ``policy``: start
+    from this policy instead of the seed's :class:`MLPPolicy` (any :class:`AbstractPolicy`;
+    the κ_reg retrain needs an MLPPolicy).
     """
     if not isinstance(seed, int) or isinstance(seed, bool):
         raise ValueError(f"seed must be an integer; got {seed!r}.")
@@ -593,9 +615,16 @@ def train(
             raise ValueError(
                 f"batch size {b} exceeds the {N} initial states; cannot sample without replacement."
             )
-    init = initial_policy(column, config, seed)
+    if policy is None:
+        init = initial_policy(column, config, seed)
+    elif not isinstance(policy, AbstractPolicy):
+        raise TypeError(f"policy must be an AbstractPolicy; got {type(policy).__name__}.")
+    else:
+        init = policy
     optim = make_optimizer(config)
     n_phases = 2 if (config.penalised and config.retrain) else 1
+    if n_phases == 2 and not isinstance(init, MLPPolicy):
+        raise ValueError("the κ_reg selection-and-retrain procedure needs an MLPPolicy.")
     ckpt = None if checkpoint_path is None else os.fspath(checkpoint_path)
     if resume and ckpt is None:
         raise ValueError("resume=True needs a checkpoint_path.")
@@ -621,7 +650,7 @@ def train(
         if phase == 1:
             policy = _restrict(init, init, column, keep_idx)
         params0, static = eqx.partition(policy, eqx.is_inexact_array)
-        tmpl_state = TrainState(params0, optim.init(params0), jnp.array(0), jnp.array(0))
+        tmpl_state = TrainState.initial(params0, optim)
         pen_tmpl = eqx.filter(init, eqx.is_inexact_array) if phase == 1 else None
         state, pen_params = _deserialise(payload, (tmpl_state, pen_tmpl), ckpt)
         if phase == 1:
@@ -640,7 +669,7 @@ def train(
             l1 = config.l1 if phase == 0 else 0.0
             params, static = eqx.partition(policy, eqx.is_inexact_array)
             if state is None:
-                state = TrainState(params, optim.init(params), jnp.array(0), jnp.array(0))
+                state = TrainState.initial(params, optim)
             phase_key = _phase_iteration_keys(seed, phase)
             boundaries = np.cumsum([s[0] for s in config.schedule])
             running = None

@@ -1,0 +1,186 @@
+"""``distil-jax simulate``: one closed-loop run through a disturbance CSV (SPEC §9).
+
+The run starts from the equimolar state (SPEC §7). ``--controller`` is ``mpc`` (the NMPC,
+:class:`distil_jax.nmpc.NMPC`, sampled every 30 s with its output held), ``constant:LT,VB``, or
+the path of a saved policy. Saved policies are static feedback laws trained with the policy
+inside the vector field, so they are simulated the same way (continuous closed loop, as in the
+studies); the CSV samples that run every 30 s. The output CSV has the header
+``t,x1..xn,M1..Mn,LT,VB,F,zF,qF`` (inputs as applied to the plant, i.e. after ``--gain-error``)
+and is written atomically; the last stdout line is a JSON object with ``cumulative_objective``
+(∫ l dt from 15 min, SPEC §2) and ``total_objective``.
+
+``--noise``: ``none``; ``sample`` (one truncated-normal realisation from ``--seed``, held);
+``extreme`` (every entry at ± its bound, signs from ``--seed``). The NMPC receives the exact
+state, so noise only affects the measurement-based controllers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+
+__all__ = ["register", "run", "parse_controller"]
+
+DT = 0.5  # minutes between rows (and NMPC samples)
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "simulate",
+        help="simulate the column under a controller through a disturbance sequence",
+        description="Closed-loop run from the equimolar start; writes a CSV every 30 s.",
+    )
+    p.add_argument("--controller", required=True, help="mpc | constant:LT,VB | PATH (policy)")
+    p.add_argument("--disturbances", required=True, metavar="CSV", help="t,F,zF,qF sequence")
+    p.add_argument("--t-end", type=float, default=None, metavar="MIN", help="default: CSV end")
+    p.add_argument("--noise", choices=("none", "sample", "extreme"), default="none")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--gain-error", default=None, metavar="GL,GV", help="e.g. 1.1,0.9")
+    p.add_argument("--out", required=True, metavar="OUT.csv")
+    p.add_argument("--progress", action="store_true", help="progress bar (NMPC runs)")
+    p.set_defaults(func=run)
+
+
+def _floats(text: str, n: int, what: str) -> list[float]:
+    import math
+
+    from ..errors import UserInputError
+
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != n or not all(math.isfinite(v) for v in vals):
+        raise UserInputError(f"{what} must be {n} comma-separated finite numbers; got {text!r}.")
+    return vals
+
+
+def parse_controller(spec: str, column):
+    """``(kind, controller)`` for a ``--controller`` value; kind is mpc, constant or policy."""
+    from ..controllers import ConstantController
+    from ..errors import UserInputError
+
+    if spec == "mpc":
+        try:
+            from ..nmpc import NMPC
+        except ImportError:
+            raise UserInputError(
+                "--controller mpc: the NMPC (distil_jax.nmpc.NMPC) is not available in this "
+                "installation."
+            ) from None
+        return "mpc", NMPC(column)
+    if spec.startswith("constant:"):
+        u = _floats(spec[len("constant:") :], 2, "--controller constant:LT,VB")
+        lo, hi = column.u_min.tolist(), column.u_max.tolist()
+        if not all(lo[i] <= u[i] <= hi[i] for i in range(2)):
+            raise UserInputError(
+                f"--controller constant:{u[0]},{u[1]} is outside the input bounds "
+                f"L_T in [{lo[0]}, {hi[0]}], V_B in [{lo[1]}, {hi[1]}]."
+            )
+        return "constant", ConstantController(u)
+    from ..policy_io import load_policy, policy_paths
+
+    leaves, meta = policy_paths(spec)
+    if not (os.path.exists(leaves) or os.path.exists(meta)):
+        raise UserInputError(
+            f"--controller {spec!r} is neither 'mpc', 'constant:LT,VB' nor a saved policy "
+            f"(no {leaves})."
+        )
+    policy, _ = load_policy(spec, column)
+    return "policy", policy
+
+
+def _atomic_write_text(path: str, text: str) -> None:
+    directory = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(directory):
+        raise FileNotFoundError(f"output directory {directory} does not exist.")
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=".csv")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def run(args) -> int:
+    import io
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from ..closed_loop import sample_times, simulate, simulate_sampled
+    from ..column import Column
+    from ..disturbances import read_disturbances
+    from ..errors import UserInputError
+    from ..measurements import NoiseModel
+
+    column = Column()
+    seq = read_disturbances(args.disturbances)
+    t_end = float(seq.t_end) if args.t_end is None else float(args.t_end)
+    if not (np.isfinite(t_end) and t_end > 0):
+        raise UserInputError(f"--t-end must be > 0 minutes; got {args.t_end}.")
+    gain = None if args.gain_error is None else _floats(args.gain_error, 2, "--gain-error")
+    if gain is not None and not all(g > 0 for g in gain):
+        raise UserInputError(f"--gain-error factors must be > 0; got {args.gain_error}.")
+    kind, controller = parse_controller(args.controller, column)
+    key = jax.random.PRNGKey(args.seed)
+    noise_model = NoiseModel(column)
+    noise = {
+        "none": lambda: noise_model.zeros(),
+        "sample": lambda: noise_model.sample(key),
+        "extreme": lambda: noise_model.extreme(key),
+    }[args.noise]()
+    z0 = column.equimolar_state()
+    if kind == "policy":
+        ts = jnp.asarray(sample_times(0.0, t_end, DT))
+        sol = simulate(
+            column, controller, z0, seq, ts, noise=noise, gain_error=gain, cost_start=15.0
+        )
+        t, z, u, d = (np.asarray(a) for a in (sol.ts, sol.zs, sol.us, sol.ds))
+        cumulative, total = float(sol.cumulative_objective), float(sol.total_objective)
+    else:
+        res = simulate_sampled(
+            column,
+            controller,
+            seq,
+            z0,
+            t_end,
+            dt=DT,
+            noise=noise,
+            gain_error=gain,
+            cost_start=15.0,
+            progress=args.progress,
+        )
+        t, z, u, d = res.t, res.z, res.u, res.d
+        cumulative, total = res.cumulative_objective, res.total_objective
+    n = column.n_stages
+    header = (
+        ["t"]
+        + [f"x{i}" for i in range(1, n + 1)]
+        + [f"M{i}" for i in range(1, n + 1)]
+        + ["LT", "VB", "F", "zF", "qF"]
+    )
+    table = np.column_stack([t, z, u, d])
+    buf = io.StringIO()
+    np.savetxt(buf, table, delimiter=",", fmt="%.10g", header=",".join(header), comments="")
+    _atomic_write_text(args.out, buf.getvalue())
+    print(
+        json.dumps(
+            {
+                "controller": args.controller,
+                "out": args.out,
+                "t_end": t_end,
+                "rows": int(table.shape[0]),
+                "noise": args.noise,
+                "gain_error": gain,
+                "cumulative_objective": cumulative,
+                "total_objective": total,
+            }
+        )
+    )
+    return 0

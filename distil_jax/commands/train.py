@@ -1,0 +1,153 @@
+"""``distil-jax train``: train and save a policy (SPEC §9; presets SPEC §4).
+
+``--region FILE`` is the operating-region ``.npz``: the discretised initial states are read from
+its array ``initial_states`` (N, 2n) (through :func:`distil_jax.region.load_region` when that
+module provides it), and, if present, the discretised noise from ``noise`` (N_η, m). Without
+``--region`` the initial states are 200 states of short open-loop runs around the steady state
+(:func:`distil_jax.training.open_loop_states`) — a stand-in, announced on stderr.
+
+The policy is saved as ``OUT.eqx`` + ``OUT.json`` (:mod:`distil_jax.policy_io`); the checkpoint
+is ``OUT.ckpt`` (every ``--checkpoint-every`` iterations, atomic); ``--resume`` continues from
+it. An existing policy is never overwritten without ``--force`` (checked before training). The
+last stdout line is a JSON summary.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+__all__ = ["register", "run", "load_region_file"]
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "train",
+        help="train an output-feedback policy (presets all, all_nonoise, reg, sel)",
+        description="Optimise-and-learn training of a policy through the closed loop.",
+    )
+    p.add_argument("--preset", required=True, help="all | all_nonoise | reg | sel (SPEC §4)")
+    p.add_argument("--out", required=True, metavar="PATH", help="policy path (PATH.eqx/.json)")
+    p.add_argument("--region", default=None, metavar="FILE", help="operating-region .npz")
+    p.add_argument("--iterations", type=int, default=None, help="one stage of N iterations")
+    p.add_argument("--batch", type=int, default=None, help="minibatch size n_s")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--horizon", type=float, default=None, help="training horizon t_f, minutes")
+    p.add_argument("--checkpoint-every", type=int, default=100, metavar="N")
+    p.add_argument("--resume", action="store_true", help="continue from OUT.ckpt")
+    p.add_argument("--force", action="store_true", help="overwrite an existing policy")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def load_region_file(path: str, column) -> tuple:
+    """``(initial_states, noise_or_None)`` from an operating-region ``.npz`` (module doc)."""
+    import numpy as np
+
+    from ..errors import UserInputError
+
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"region file {path} does not exist.")
+    try:
+        from .. import region as region_mod  # the operating-region issue's module
+    except ImportError:
+        region_mod = None
+    loader = getattr(region_mod, "load_region", None)
+    if loader is not None:
+        reg = loader(path)
+        states = getattr(reg, "initial_states", None)
+        noise = getattr(reg, "noise", None)
+        if states is not None:
+            return np.asarray(states), None if noise is None else np.asarray(noise)
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            if "initial_states" not in f.files:
+                raise UserInputError(
+                    f"region file {path} has no array 'initial_states' (found {f.files})."
+                )
+            states = np.asarray(f["initial_states"])
+            noise = np.asarray(f["noise"]) if "noise" in f.files else None
+    except UserInputError:
+        raise
+    except Exception as err:
+        raise UserInputError(f"region file {path} is not a readable .npz: {err}") from None
+    n = column.n_states
+    if states.ndim != 2 or states.shape[1] != n or states.shape[0] == 0:
+        raise UserInputError(
+            f"region file {path}: initial_states must have shape (N >= 1, {n}); got {states.shape}."
+        )
+    return states, noise
+
+
+def run(args) -> int:
+    import jax
+
+    from ..column import Column
+    from ..errors import UserInputError
+    from ..policy_io import policy_paths, save_policy
+    from ..training import open_loop_states, preset, train
+
+    config = preset(args.preset)
+    overrides = {}
+    if args.horizon is not None:
+        overrides["horizon"] = args.horizon
+    for name in ("iterations", "batch"):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            raise UserInputError(f"--{name} must be a positive integer; got {v}.")
+    config = config.with_overrides(iterations=args.iterations, batch=args.batch, **overrides)
+    leaves, meta = policy_paths(args.out)
+    if not args.force and (os.path.exists(leaves) or os.path.exists(meta)):
+        raise FileExistsError(f"refusing to overwrite the existing policy {leaves}; pass --force.")
+    ckpt = os.path.splitext(leaves)[0] + ".ckpt"
+    if args.resume and not os.path.exists(ckpt):
+        raise UserInputError(f"--resume: no checkpoint at {ckpt}.")
+    column = Column()
+    if args.region is not None:
+        states, noise = load_region_file(args.region, column)
+    else:
+        print(
+            "distil-jax train: no --region given; using 200 states of short open-loop runs "
+            "around the steady state as initial states.",
+            file=sys.stderr,
+        )
+        states, noise = open_loop_states(column, jax.random.PRNGKey(args.seed + 7919), 200), None
+    result = train(
+        column,
+        config,
+        states,
+        seed=args.seed,
+        noise_set=noise,
+        checkpoint_path=ckpt,
+        checkpoint_every=args.checkpoint_every,
+        resume=args.resume,
+        progress=not args.no_progress,
+    )
+    summary = result.summary()
+    paths = save_policy(
+        args.out,
+        result.policy,
+        column=column,
+        training_config=config.to_json(),
+        seed=args.seed,
+        loss_history=result.history["loss"],
+        loss_summary=summary,
+        extra={
+            "selected_measurements": list(result.selected_names),
+            "region": args.region,
+        },
+        force=args.force,
+    )
+    print(
+        json.dumps(
+            {
+                "policy": paths[0],
+                "metadata": paths[1],
+                "preset": config.preset,
+                "selected_measurements": list(result.selected_names),
+                **summary,
+            }
+        )
+    )
+    return 0
