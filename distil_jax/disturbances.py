@@ -1,10 +1,32 @@
-"""Piecewise-constant disturbance sequences d(t) = [F, z_F, q_F] (SPEC §7, §9).
+"""Piecewise-constant disturbance sequences d(t) = [F, z_F, q_F] (paper §4.2.2; SPEC §7, §9).
 
 A sequence is a list of change times (minutes, first = 0) and the values held from each change
 until the next; the last row marks the end of the run (its values repeat the row before).
+
+* :func:`generate_sequence` draws the paper's multi-level pseudo-random sequence from a seed
+  (settings in :class:`SequenceSettings`; defaults SPEC §7).
+* :func:`write_disturbances` / :func:`read_disturbances` store a sequence as the SPEC §9 CSV
+  (``t,F,zF,qF``); reading validates the file and names the offending line.
+* :func:`plot_disturbances` draws a sequence (paper Fig. 2) to a PNG.
+
+**Start-up representation.** The column starts from the equimolar state with nominal
+disturbances, and the first change happens at ``t_start`` = 15 min. In the CSV (and in
+:class:`DisturbanceSequence`) that is the row ``t = 0`` holding the nominal values, then one row per
+change from ``t = 15``; the nominal row is *not* one of the ``n_changes`` changes. After the last
+change the values are held for one more drawn dwell time, and the final row (the end of the run)
+repeats them. So a generated sequence has ``n_changes + 2`` rows and lasts
+``t_start + Σ dwell`` (≈ 15 + 100 × 5.25 min on average; the paper's training run was 485 min).
 """
 
 from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -12,8 +34,28 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._numerics import is_concrete
+from .errors import UserInputError
 
-__all__ = ["DisturbanceSequence"]
+__all__ = [
+    "DisturbanceSequence",
+    "SequenceSettings",
+    "TRAINING_SEED",
+    "TEST_SEED",
+    "CSV_HEADER",
+    "amplitude_levels",
+    "generate_sequence",
+    "write_disturbances",
+    "read_disturbances",
+    "disturbances_to_csv",
+    "plot_disturbances",
+]
+
+CSV_HEADER = ("t", "F", "zF", "qF")
+DISTURBANCE_NAMES = ("F", "zF", "qF")
+TRAINING_SEED = 1
+"""Seed of the training sequence (operating region, SPEC §5/§7)."""
+TEST_SEED = 2
+"""Seed of the test sequence (controller comparison, SPEC §8)."""
 
 
 class DisturbanceSequence(eqx.Module):
@@ -66,3 +108,285 @@ class DisturbanceSequence(eqx.Module):
         """d(t): the row of the last change at or before t (right-continuous)."""
         k = jnp.searchsorted(self.times, t, side="right") - 1
         return self.values[jnp.clip(k, 0, self.times.shape[0] - 1)]
+
+
+# --------------------------------------------------------------------------- generator
+@dataclass(frozen=True)
+class SequenceSettings:
+    """Settings of the multi-level pseudo-random sequence (SPEC §7 defaults).
+
+    ``n_changes`` changes; before each the dwell time is drawn uniformly from ``n_dwell_levels``
+    values linearly spaced in ``[dwell_min, dwell_max]`` minutes (the time until the next
+    change, or until the end after the last one); at each change one of (F, z_F, q_F) is drawn
+    uniformly and set to one of ``n_amplitude_levels`` values equally spaced over its range
+    (:func:`amplitude_levels`). The first change is at ``t_start`` minutes.
+
+    ``force_change`` (default True, a choice the paper leaves open): the new level is drawn from
+    the levels *other than* the current value, so every change really changes the plant; with
+    False the current level may be redrawn (a "change" that changes nothing).
+    """
+
+    n_changes: int = 100
+    dwell_min: float = 0.5
+    dwell_max: float = 10.0
+    n_dwell_levels: int = 10
+    n_amplitude_levels: int = 15
+    t_start: float = 15.0
+    force_change: bool = True
+
+    def __post_init__(self):
+        def is_int(v) -> bool:
+            return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+        if not is_int(self.n_changes) or self.n_changes < 1:
+            raise ValueError(f"n_changes must be an integer >= 1; got {self.n_changes!r}.")
+        if not is_int(self.n_dwell_levels) or self.n_dwell_levels < 1:
+            raise ValueError(
+                f"n_dwell_levels must be an integer >= 1; got {self.n_dwell_levels!r}."
+            )
+        if not is_int(self.n_amplitude_levels) or self.n_amplitude_levels < 2:
+            raise ValueError(
+                f"n_amplitude_levels must be an integer >= 2; got {self.n_amplitude_levels!r}."
+            )
+        lo, hi = float(self.dwell_min), float(self.dwell_max)
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
+            raise ValueError(
+                f"dwell times must satisfy 0 < dwell_min <= dwell_max; got {self.dwell_min!r}, "
+                f"{self.dwell_max!r}."
+            )
+        if self.n_dwell_levels == 1 and lo != hi:
+            raise ValueError("with n_dwell_levels = 1, dwell_min must equal dwell_max.")
+        if not (math.isfinite(float(self.t_start)) and float(self.t_start) >= 0):
+            raise ValueError(f"t_start must be a finite number >= 0; got {self.t_start!r}.")
+
+    def dwell_levels(self) -> np.ndarray:
+        """The dwell-time levels (minutes)."""
+        return np.linspace(float(self.dwell_min), float(self.dwell_max), self.n_dwell_levels)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _ranges(column, d_min, d_max) -> tuple[np.ndarray, np.ndarray]:
+    if column is None and (d_min is None or d_max is None):
+        from .column import Column
+
+        column = Column()
+    lo = np.asarray(column.d_min if d_min is None else d_min, dtype=float)
+    hi = np.asarray(column.d_max if d_max is None else d_max, dtype=float)
+    if lo.shape != (3,) or hi.shape != (3,):
+        raise ValueError(f"d_min and d_max must have shape (3,); got {lo.shape} and {hi.shape}.")
+    if np.any(~np.isfinite(lo)) or np.any(~np.isfinite(hi)) or np.any(lo >= hi):
+        raise ValueError(f"disturbance ranges need finite d_min < d_max; got {lo} and {hi}.")
+    return lo, hi
+
+
+def amplitude_levels(n_levels: int = 15, column=None, *, d_min=None, d_max=None) -> np.ndarray:
+    """(3, n_levels) levels per disturbance, ``np.linspace(d_min[j], d_max[j], n_levels)``.
+
+    Ranges from ``column`` (default :class:`~distil_jax.column.Column`) unless given.
+    """
+    lo, hi = _ranges(column, d_min, d_max)
+    return np.stack([np.linspace(lo[j], hi[j], int(n_levels)) for j in range(3)])
+
+
+def generate_sequence(
+    seed: int,
+    column=None,
+    settings: SequenceSettings | None = None,
+    *,
+    d_min=None,
+    d_max=None,
+    d_start=None,
+) -> DisturbanceSequence:
+    """The multi-level pseudo-random disturbance sequence of SPEC §7 from ``seed``.
+
+    ``column`` supplies the ranges (``d_min``, ``d_max``) and the start values (``d_nominal``)
+    unless they are given. Uses ``numpy.random.default_rng(seed)``: the same seed and settings
+    give the same sequence (and the same CSV bytes). Layout: see the module docstring.
+    """
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer; got {seed!r}.")
+    s = SequenceSettings() if settings is None else settings
+    if not isinstance(s, SequenceSettings):
+        raise ValueError(f"settings must be a SequenceSettings; got {type(s).__name__}.")
+    levels = amplitude_levels(s.n_amplitude_levels, column, d_min=d_min, d_max=d_max)
+    if d_start is None:
+        if column is None:
+            from .column import Column
+
+            column = Column()
+        d_start = column.d_nominal
+    current = np.asarray(d_start, dtype=float).copy()
+    if current.shape != (3,) or not np.all(np.isfinite(current)):
+        raise ValueError(f"d_start must be three finite values [F, zF, qF]; got {d_start!r}.")
+
+    rng = np.random.default_rng(int(seed))
+    dwell = s.dwell_levels()
+    times, rows = [0.0], [current.copy()]
+    t = float(s.t_start)
+    for _ in range(s.n_changes):
+        j = int(rng.integers(3))
+        choices = np.arange(s.n_amplitude_levels)
+        if s.force_change:
+            choices = choices[levels[j] != current[j]]
+        current[j] = levels[j, int(rng.choice(choices))]
+        if t == 0.0:  # t_start = 0: the first change replaces the start row
+            rows[0] = current.copy()
+        else:
+            times.append(t)
+            rows.append(current.copy())
+        t = t + float(dwell[int(rng.integers(s.n_dwell_levels))])
+    times.append(t)
+    rows.append(current.copy())
+    return DisturbanceSequence(np.array(times), np.array(rows))
+
+
+# --------------------------------------------------------------------------- CSV
+def _fmt(v: float) -> str:
+    return repr(float(v))  # shortest string that round-trips exactly
+
+
+def disturbances_to_csv(seq: DisturbanceSequence) -> str:
+    """The SPEC §9 CSV text of ``seq`` (header ``t,F,zF,qF``; values printed round-trip exact)."""
+    t = np.asarray(seq.times, dtype=float)
+    v = np.asarray(seq.values, dtype=float)
+    lines = [",".join(CSV_HEADER)]
+    lines += [",".join(_fmt(a) for a in (t[k], *v[k])) for k in range(t.shape[0])]
+    return "\n".join(lines) + "\n"
+
+
+def write_disturbances(path, seq: DisturbanceSequence, *, force: bool = True) -> Path:
+    """Write ``seq`` to ``path`` as SPEC §9 CSV (atomically: a temporary file, then rename).
+
+    The file must be readable back: the last row must repeat the one before it (the end-of-run
+    marker). ``force=False`` refuses to overwrite an existing file.
+    """
+    path = Path(path)
+    if not force and path.exists():
+        raise FileExistsError(f"{path} exists; pass force=True to overwrite it.")
+    text = disturbances_to_csv(seq)
+    _parse_csv(text, str(path))  # never write a file read_disturbances would reject
+    _atomic_write_text(path, text)
+    return path
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", newline="") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+# Physical ranges checked on every file: a flow is non-negative, a mole fraction and a liquid
+# fraction lie in [0, 1]. Tighter operating ranges are optional (d_min/d_max).
+_PHYSICAL = {"F": (0.0, math.inf), "zF": (0.0, 1.0), "qF": (0.0, 1.0)}
+
+
+def read_disturbances(path, *, d_min=None, d_max=None) -> DisturbanceSequence:
+    """Read a SPEC §9 disturbance CSV, validating it; errors name the file and the line.
+
+    Checked: the header is exactly ``t,F,zF,qF``; every row has four finite numbers; the first
+    row is at t = 0; times strictly increase; F ≥ 0, 0 ≤ zF ≤ 1, 0 ≤ qF ≤ 1 (and, if given,
+    ``d_min ≤ d ≤ d_max``); at least two rows; the last row (the end of the run) repeats the
+    values of the row before it. Blank lines at the end are ignored. Raises
+    :class:`~distil_jax.errors.UserInputError` (a ValueError) or FileNotFoundError.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"disturbance file {path} does not exist.")
+    text = path.read_text()
+    times, values = _parse_csv(text, str(path), d_min=d_min, d_max=d_max)
+    return DisturbanceSequence(times, values)
+
+
+def _parse_csv(text: str, name: str, *, d_min=None, d_max=None):
+    lo = None if d_min is None else np.asarray(d_min, float)
+    hi = None if d_max is None else np.asarray(d_max, float)
+
+    def fail(line: int, msg: str):
+        raise UserInputError(f"{name}: line {line}: {msg}")
+
+    rows = list(csv.reader(io.StringIO(text)))
+    while rows and all(not c.strip() for c in rows[-1]):
+        rows.pop()
+    if not rows:
+        fail(1, f"empty file; expected the header {','.join(CSV_HEADER)}.")
+    header = [c.strip() for c in rows[0]]
+    if header != list(CSV_HEADER):
+        fail(1, f"header must be {','.join(CSV_HEADER)}; got {','.join(rows[0])!r}.")
+    times, values = [], []
+    for i, row in enumerate(rows[1:], start=2):
+        if len(row) != 4:
+            fail(i, f"expected 4 comma-separated values (t,F,zF,qF); got {len(row)}.")
+        try:
+            nums = [float(c) for c in row]
+        except ValueError:
+            fail(i, f"values must be numbers; got {','.join(row)!r}.")
+        if not all(math.isfinite(v) for v in nums):
+            fail(i, f"values must be finite; got {','.join(row)!r}.")
+        t, d = nums[0], nums[1:]
+        if not times and t != 0.0:
+            fail(i, f"the first row must be at t = 0 (the start of the run); got t = {t!r}.")
+        if times and not t > times[-1]:
+            fail(i, f"times must strictly increase; t = {t!r} follows t = {times[-1]!r}.")
+        for j, key in enumerate(DISTURBANCE_NAMES):
+            a, b = _PHYSICAL[key]
+            if not a <= d[j] <= b:
+                fail(i, f"{key} = {d[j]!r} is outside its physical range [{a}, {b}].")
+            if lo is not None and hi is not None and not lo[j] <= d[j] <= hi[j]:
+                fail(i, f"{key} = {d[j]!r} is outside the range [{lo[j]}, {hi[j]}].")
+        times.append(t)
+        values.append(d)
+    if len(times) < 2:
+        fail(
+            len(rows) + 1 if len(times) == 0 else len(rows),
+            "need at least two rows: the start (t = 0) and the end of the run.",
+        )
+    if values[-1] != values[-2]:
+        fail(
+            len(rows),
+            "the last row marks the end of the run and must repeat the values of the row "
+            f"before it ({','.join(_fmt(v) for v in values[-2])}); got "
+            f"{','.join(_fmt(v) for v in values[-1])}.",
+        )
+    return np.array(times), np.array(values)
+
+
+# --------------------------------------------------------------------------- plot
+def plot_disturbances(seq: DisturbanceSequence, path=None, *, column=None, title=None):
+    """Paper Fig. 2: F, z_F and q_F against time as step plots (three panels).
+
+    Dashed lines mark the disturbance ranges of ``column`` (default Column()). Returns the
+    matplotlib Figure; also saves it (PNG, 150 dpi) if ``path`` is given.
+    """
+    from matplotlib.figure import Figure
+
+    lo, hi = _ranges(column, None, None)
+    t = np.asarray(seq.times)
+    v = np.asarray(seq.values)
+    fig = Figure(figsize=(8, 6), layout="constrained")
+    axes = fig.subplots(3, 1, sharex=True)
+    labels = ("$F$ [kmol/min]", "$z_F$ [-]", "$q_F$ [-]")
+    for j, ax in enumerate(axes):
+        ax.step(t, v[:, j], where="post", color="C0", lw=1.2)
+        for bound in (lo[j], hi[j]):
+            ax.axhline(bound, color="k", ls="--", lw=0.7)
+        ax.set_ylabel(labels[j])
+        pad = 0.08 * (hi[j] - lo[j])
+        ax.set_ylim(min(lo[j], v[:, j].min()) - pad, max(hi[j], v[:, j].max()) + pad)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("time [min]")
+    axes[-1].set_xlim(t[0], t[-1])
+    axes[0].set_title(title or "Disturbance sequence")
+    if path is not None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=150)
+    return fig
