@@ -1,0 +1,230 @@
+"""CPU benchmarks of distil_jax against what a user would pick instead (issue 6).
+
+Run ``python -m benchmarks [--quick] [--only NAME]`` from the repository root. Each
+``bench_<name>.py`` module provides ``run(quick: bool) -> Result``; the runner prints one table
+and writes ``benchmarks/RESULTS.md``. The baselines (PyTorch + torchdiffeq, SciPy) live in the
+private modules here and need the ``bench`` extra; the package itself never imports torch.
+
+Timing conventions (shared by every benchmark): wall-clock ``time.perf_counter`` around a call that
+blocks until its result is ready; the first call of a jitted function is reported apart as
+"compile" (first call minus the median of the following ones); figures are medians over repeats;
+two competitors are timed alternately (A, B, A, B, …) so that background load hits both alike.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = [
+    "Figure",
+    "Result",
+    "Timing",
+    "TrainingSetup",
+    "fit_exponent",
+    "time_alternating",
+    "time_calls",
+    "training_setup",
+]
+
+
+@dataclass
+class Timing:
+    """Wall times (s) of repeated calls: ``first`` (includes compilation for jitted code) and the
+    ``times`` of the calls after it."""
+
+    first: float
+    times: list[float]
+
+    @property
+    def median(self) -> float:
+        return statistics.median(self.times)
+
+    @property
+    def p95(self) -> float:
+        s = sorted(self.times)
+        return s[min(len(s) - 1, math.ceil(0.95 * len(s)) - 1)]
+
+    @property
+    def compile(self) -> float:
+        """First call minus a typical call: the one-off tracing + compilation cost."""
+        return max(self.first - self.median, 0.0)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "first_s": self.first,
+            "median_s": self.median,
+            "p95_s": self.p95,
+            "compile_s": self.compile,
+            "repeats": len(self.times),
+        }
+
+
+def time_calls(fn: Callable[[], Any], repeats: int) -> Timing:
+    """Call ``fn`` once (timed as ``first``) and then ``repeats`` times. ``fn`` must block."""
+    start = time.perf_counter()
+    fn()
+    first = time.perf_counter() - start
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return Timing(first, times)
+
+
+def time_alternating(fns: dict[str, Callable[[], Any]], repeats: int) -> dict[str, Timing]:
+    """Time several competitors side by side: one warm-up call each, then ``repeats`` rounds
+    calling each once in turn (so that a load burst on the machine does not favour one)."""
+    firsts: dict[str, float] = {}
+    for name, fn in fns.items():
+        start = time.perf_counter()
+        fn()
+        firsts[name] = time.perf_counter() - start
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return {name: Timing(firsts[name], times[name]) for name in fns}
+
+
+def fit_exponent(sizes, times) -> float:
+    """Least-squares slope of log(time) against log(size): time ∝ size^exponent."""
+    lx = [math.log(s) for s in sizes]
+    ly = [math.log(t) for t in times]
+    mx, my = statistics.fmean(lx), statistics.fmean(ly)
+    sxx = sum((x - mx) ** 2 for x in lx)
+    sxy = sum((x - mx) * (y - my) for x, y in zip(lx, ly, strict=True))
+    return sxy / sxx
+
+
+@dataclass
+class Figure:
+    """One headline number of the suite: ``value`` against ``target`` (a comparison string such
+    as ``">= 100"``; empty when the issue sets none)."""
+
+    name: str
+    value: float
+    target: str = ""
+    unit: str = "×"
+
+    @property
+    def met(self) -> bool | None:
+        if not self.target:
+            return None
+        op, bound = self.target.split()
+        bound = float(bound)
+        return {">=": self.value >= bound, "<=": self.value <= bound}[op]
+
+
+@dataclass
+class Result:
+    """What one benchmark returns: headline figures, a detail table and notes."""
+
+    name: str
+    title: str
+    figures: list[Figure]
+    columns: list[str]
+    rows: list[list[Any]]
+    notes: list[str] = field(default_factory=list)
+    data: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class TrainingSetup:
+    """The project's training step and its inputs for one column (shared by several benchmarks).
+
+    ``step(key, batch)`` calls :func:`distil_jax.training.make_step` exactly as
+    :func:`distil_jax.training.train` does and blocks until the new state and loss are ready;
+    ``samples(key, batch)`` returns the ``(z0s, noises, ds)`` that the step with the same key
+    draws (the same :func:`distil_jax.training.sample_batch` call).
+    """
+
+    column: Any
+    config: Any
+    data: Any
+    policy: Any
+    static: Any
+    optim: Any
+    options: Any
+    state: Any
+
+    def step(self, key, batch: int):
+        import jax
+
+        from distil_jax import training
+
+        new_state, loss, info = training.make_step(
+            self.state,
+            self.static,
+            self.column,
+            self.data,
+            key,
+            batch,
+            float(self.config.horizon),
+            float(self.config.l1),
+            float(self.config.l2_mix),
+            self.config.replace,
+            self.optim,
+            self.options,
+        )
+        jax.block_until_ready((new_state, loss))
+        self.state = new_state
+        return float(loss), info
+
+    def samples(self, key, batch: int):
+        from distil_jax import training
+
+        return training.sample_batch(key, self.data, batch, self.config.replace)
+
+
+def training_setup(
+    column=None,
+    *,
+    initial_states: str = "open_loop",
+    n_states: int = 64,
+    seed: int = 0,
+    horizon: float = 20.0,
+    options=None,
+) -> TrainingSetup:
+    """κ_all's training set-up (SPEC §4–§5: 30→30→2 policy, noise, disturbance levels).
+
+    ``initial_states``: ``"open_loop"`` — :func:`distil_jax.training.open_loop_states` (short
+    open-loop runs around the steady state, the stand-in for the operating region) — or
+    ``"equimolar"`` — the SPEC §7 start-up state (used where no steady state is computed, e.g.
+    columns of other sizes).
+    """
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    import distil_jax as dj
+    from distil_jax import training
+    from distil_jax.closed_loop import SolverOptions
+
+    column = dj.Column() if column is None else column
+    config = training.preset("all", horizon=float(horizon))
+    if initial_states == "open_loop":
+        states = training.open_loop_states(column, jax.random.PRNGKey(seed + 1), n_states)
+    elif initial_states == "equimolar":
+        states = jnp.tile(column.equimolar_state(), (n_states, 1))
+    else:
+        raise ValueError(
+            f"initial_states must be 'open_loop' or 'equimolar'; got {initial_states!r}"
+        )
+    data = training.make_training_data(column, config, states)
+    policy = training.initial_policy(column, config, seed)
+    params, static = eqx.partition(policy, eqx.is_inexact_array)
+    optim = training.make_optimizer(config)
+    # Strongly typed counters: train() starts from weak-typed ``jnp.array(0)``, which makes its
+    # second step retrace and recompile once (the first step returns strong int64 counters).
+    count = jnp.zeros((), jnp.int64)
+    state = training.TrainState(params, optim.init(params), count, count)
+    opts = SolverOptions(rtol=config.rtol, atol=config.atol) if options is None else options
+    return TrainingSetup(column, config, data, policy, static, optim, opts, state)
