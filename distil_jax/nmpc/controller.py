@@ -1,0 +1,378 @@
+"""The NMPC baseline κ_mpc (paper §5.1, SPEC §6) on CasADi + IPOPT.
+
+Direct transcription of the optimal-control problem over the horizon with **implicit Euler** on the
+shared model (:func:`distil_jax.nmpc.model.casadi_rhs`, the same balances the JAX plant
+integrates): with ``h`` the sample time and ``N = horizon / h`` intervals (20 min / 0.5 min = 40,
+i.e. the paper's N_H = 41 time points ``t_0 … t_N``),
+
+    min   Σ_{k=0}^{N-1} h · l(z_{k+1}, u_k)                    (SPEC §2 at the discrete points)
+    s.t.  z_{k+1} = z_k + h f(z_{k+1}, u_k, d)                  k = 0 … N-1   (implicit Euler)
+          z_0 = measured state,  d = current disturbance held over the horizon
+          u_min ≤ u_k ≤ u_max,  0 ≤ x_{k+1} ≤ 1,  M_{k+1} ≥ 0
+
+The integral of the stage cost is the right-endpoint rectangle rule, consistent with implicit
+Euler: the input ``u_k`` held over ``[t_k, t_{k+1}]`` is charged with the state it produces at
+``t_{k+1}``; the state cost at ``t_0`` cannot be influenced and is left out. The first input
+``u_0`` is applied for one sample (zero-order hold), then the problem is solved again (receding
+horizon).
+
+Speed (PERFORMANCE.md): the NLP is built once in SX and solved with ``expand=True``, IPOPT's
+exact Hessian and MUMPS; each solve is warm-started from the previous solution shifted by one
+interval (the last interval repeated). Small ``bound_push``/``bound_frac`` keep IPOPT from moving
+that warm start away from the bounds (x_25 ≈ 0.99 sits close to x ≤ 1).
+
+Failures never stop a run: when IPOPT does not report success (iteration limit, restoration
+failure, …) or raises, the previously applied input is held (the nominal input, clipped to the
+bounds, before the first successful solve), the failure is counted and recorded in
+:attr:`NMPC.stats`, and the next solve is warm-started from the last good solution shifted again.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from ..column import Column
+from .model import casadi_rhs, casadi_stage_cost
+
+__all__ = ["NMPC", "NMPCSolveRecord", "NMPCPrediction"]
+
+_CONFIGURATION_ERRORS = ("Invalid_Option", "Invalid_Problem_Definition")
+
+
+@dataclass(frozen=True)
+class NMPCSolveRecord:
+    """One IPOPT solve: sample time ``t`` (min), IPOPT ``status`` string, ``success``,
+    ``iterations``, ``wall_time`` (s, measured around the solver call), ``objective`` (the
+    discretised SPEC §2 cost over the horizon, NaN if the solve raised) and the ``u`` applied."""
+
+    t: float
+    status: str
+    success: bool
+    iterations: int
+    wall_time: float
+    objective: float
+    u: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class NMPCPrediction:
+    """The open-loop plan of the last successful solve.
+
+    ``t``: (N+1,) minutes from the solve's sample time; ``z``: (N+1, n_states) with ``z[0]`` the
+    measured state; ``u``: (N, 2), ``u[k]`` held on ``[t[k], t[k+1]]``.
+    """
+
+    t: np.ndarray
+    z: np.ndarray
+    u: np.ndarray
+
+
+def _vector(value, size: int, name: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0:
+        arr = np.full(size, float(arr))
+    if arr.shape != (size,):
+        raise ValueError(f"{name} must be a scalar or have shape ({size},); got shape {arr.shape}.")
+    if np.any(np.isnan(arr)):
+        raise ValueError(f"{name} must not contain NaN; got {arr}.")
+    return arr
+
+
+class NMPC:
+    """Receding-horizon NMPC with full-state feedback; a
+    :class:`~distil_jax.controllers.SampledController`.
+
+    ``u = ctrl(t, z, y, d)`` solves the problem above from the exact state ``z`` (n_states,) with
+    the current disturbance ``d`` = [F, z_F, q_F] held over the horizon; ``y`` (the noisy
+    measurements) is ignored — the paper's κ_mpc sees the true state. Returns u = [L_T, V_B]
+    (kmol/min), always inside ``[u_min, u_max]``.
+
+    Arguments (keywords): ``sample_time`` h (min, 0.5 = 30 s), ``horizon`` (min, 20; a multiple
+    of h), ``u_min``/``u_max`` (default: the column's input bounds), ``x_min``/``x_max``
+    (composition bounds, default 0/1, scalars or per stage), ``M_min`` (holdup lower bound,
+    default 0), ``max_iter`` (IPOPT iteration limit per solve), ``tol`` (IPOPT ``tol``),
+    ``mu_init`` (initial barrier parameter; small because every solve but the first is
+    warm-started), ``objective_scale`` (IPOPT ``obj_scaling_factor``), ``warm_start`` (shifted
+    primal warm start, default True) and ``ipopt_options`` (extra IPOPT options, e.g.
+    ``{"print_level": 5}``; they override the defaults).
+
+    After (or during) a run: :attr:`stats` is the list of :class:`NMPCSolveRecord`,
+    :attr:`n_failures` the number of failed solves, :meth:`summary` a dict of timing/iteration
+    statistics and :attr:`prediction` the last successful plan. :meth:`reset` clears all of it
+    (the warm start, the held input and the records) before a new run.
+    """
+
+    def __init__(
+        self,
+        column: Column | None = None,
+        *,
+        sample_time: float = 0.5,
+        horizon: float = 20.0,
+        u_min=None,
+        u_max=None,
+        x_min=0.0,
+        x_max=1.0,
+        M_min=0.0,
+        max_iter: int = 100,
+        tol: float = 1e-8,
+        mu_init: float = 1e-4,
+        objective_scale: float = 1e4,
+        warm_start: bool = True,
+        ipopt_options: dict[str, Any] | None = None,
+    ):
+        column = Column() if column is None else column
+        if not isinstance(column, Column):
+            raise ValueError(f"column must be a distil_jax Column; got {type(column).__name__}.")
+        h = float(sample_time)
+        H = float(horizon)
+        if not (math.isfinite(h) and h > 0):
+            raise ValueError(
+                f"sample_time must be a finite number > 0 (minutes); got {sample_time!r}."
+            )
+        if not (math.isfinite(H) and H > 0):
+            raise ValueError(f"horizon must be a finite number > 0 (minutes); got {horizon!r}.")
+        N = round(H / h)
+        if N < 1 or abs(N * h - H) > 1e-9 * max(H, 1.0):
+            raise ValueError(
+                f"horizon must be a whole multiple of sample_time; got horizon={H} min and "
+                f"sample_time={h} min (ratio {H / h:g})."
+            )
+        if not (isinstance(max_iter, int) and max_iter >= 1):
+            raise ValueError(f"max_iter must be an integer >= 1; got {max_iter!r}.")
+        for name, value in (
+            ("tol", tol),
+            ("mu_init", mu_init),
+            ("objective_scale", objective_scale),
+        ):
+            if not (math.isfinite(float(value)) and float(value) > 0):
+                raise ValueError(f"{name} must be a finite number > 0; got {value!r}.")
+        self.max_iter = max_iter
+        n = column.n_stages
+        self.column = column
+        self.sample_time = h
+        self.horizon = H
+        self.n_intervals = N
+        self.u_min = _vector(column.u_min if u_min is None else u_min, 2, "u_min")
+        self.u_max = _vector(column.u_max if u_max is None else u_max, 2, "u_max")
+        x_lo = _vector(x_min, n, "x_min")
+        x_hi = _vector(x_max, n, "x_max")
+        M_lo = _vector(M_min, n, "M_min")
+        for lo_name, hi_name, lo, hi in (
+            ("u_min", "u_max", self.u_min, self.u_max),
+            ("x_min", "x_max", x_lo, x_hi),
+        ):
+            if np.any(lo > hi):
+                raise ValueError(
+                    f"bounds must satisfy {lo_name} <= {hi_name} entrywise; got {lo_name}={lo} "
+                    f"and {hi_name}={hi}."
+                )
+        if np.any(~np.isfinite(self.u_min)) or np.any(~np.isfinite(self.u_max)):
+            raise ValueError("input bounds u_min/u_max must be finite.")
+        self.z_min = np.concatenate([x_lo, M_lo])
+        self.z_max = np.concatenate([x_hi, np.full(n, np.inf)])
+        self.warm_start = bool(warm_start)
+        self._u_nominal = np.clip(np.asarray(column.u_nominal, float), self.u_min, self.u_max)
+
+        options = {
+            "print_level": 0,
+            "sb": "yes",
+            "max_iter": max_iter,
+            "tol": float(tol),
+            "mu_init": float(mu_init),
+            "hessian_approximation": "exact",
+            "linear_solver": "mumps",
+            # The cost is ~1e-5 near the set-point (squares of 1e-3 deviations): scale it up so
+            # IPOPT's relative tolerances resolve the input penalty (fewer iterations, too).
+            "obj_scaling_factor": float(objective_scale),
+            "mumps_pivot_order": 0,  # AMD: ~25 % faster than MUMPS' automatic choice here
+            # Keep the shifted warm start where it is (x_25 ≈ 0.99 lies 0.01 below its bound).
+            "bound_push": 1e-8,
+            "bound_frac": 1e-8,
+        }
+        options.update(ipopt_options or {})
+        self.ipopt_options = options
+        self._build()
+        self.reset()
+
+    # ------------------------------------------------------------------ the NLP
+    def _build(self) -> None:
+        nz, N, h = self.column.n_states, self.n_intervals, self.sample_time
+        f = casadi_rhs(self.column)
+        cost = casadi_stage_cost(self.column)
+        z0 = ca.SX.sym("z0", nz)
+        d = ca.SX.sym("d", 3)
+        U = ca.SX.sym("U", 2, N)
+        Z = ca.SX.sym("Z", nz, N)  # Z[:, k] = z_{k+1}
+        g, J = [], 0
+        z_prev = z0
+        for k in range(N):
+            zk1, uk = Z[:, k], U[:, k]
+            g.append(zk1 - z_prev - h * f(zk1, uk, d))
+            J += h * cost(zk1, uk)
+            z_prev = zk1
+        # Interleave [u_0, z_1, u_1, z_2, …]: a banded KKT matrix in time order.
+        w = ca.vec(ca.vertcat(U, Z))
+        nlp = {"x": w, "p": ca.vertcat(z0, d), "f": J, "g": ca.vertcat(*g)}
+        opts = {
+            "expand": True,
+            "print_time": False,
+            "error_on_fail": False,
+            "ipopt": self.ipopt_options,
+        }
+        try:
+            self._solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
+        except RuntimeError as err:  # IPOPT checks its options when the solver is created
+            raise ValueError(
+                f"IPOPT rejected the NMPC set-up; check ipopt_options {self.ipopt_options}: "
+                f"{str(err).splitlines()[-1]}"
+            ) from None
+        block_lo = np.concatenate([self.u_min, self.z_min])
+        block_hi = np.concatenate([self.u_max, self.z_max])
+        self._lbw = np.tile(block_lo, N)
+        self._ubw = np.tile(block_hi, N)
+        self._ng = nz * N
+
+    def _pack(self, U: np.ndarray, Z: np.ndarray) -> np.ndarray:
+        """(N, 2) inputs and (N, nz) states z_1..z_N → the interleaved decision vector."""
+        return np.concatenate([U, Z], axis=1).reshape(-1)
+
+    def _unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        blocks = np.asarray(w, dtype=float).reshape(self.n_intervals, 2 + self.column.n_states)
+        return blocks[:, :2].copy(), blocks[:, 2:].copy()
+
+    # ------------------------------------------------------------------ controller protocol
+    def reset(self) -> None:
+        """Forget the warm start, the held input and the solve records (call before a run)."""
+        self._guess: tuple[np.ndarray, np.ndarray] | None = None
+        self._u_prev = self._u_nominal.copy()
+        self.stats: list[NMPCSolveRecord] = []
+        self.prediction: NMPCPrediction | None = None
+
+    @property
+    def n_failures(self) -> int:
+        """Solves since :meth:`reset` that did not succeed (their input was the held one)."""
+        return sum(not r.success for r in self.stats)
+
+    def _initial_guess(self, z: np.ndarray) -> np.ndarray:
+        N = self.n_intervals
+        if self._guess is None or not self.warm_start:
+            U = np.tile(self._u_prev, (N, 1))
+            Z = np.tile(z, (N, 1))
+        else:
+            U_prev, Z_prev = self._guess
+            # Shift by one interval and repeat the last one.
+            U = np.concatenate([U_prev[1:], U_prev[-1:]], axis=0)
+            Z = np.concatenate([Z_prev[1:], Z_prev[-1:]], axis=0)
+            self._guess = (U, Z)  # a failed solve next time shifts again from here
+        w0 = self._pack(U, Z)
+        return np.clip(w0, self._lbw, self._ubw)
+
+    def __call__(self, t: float, z, y=None, d=None) -> np.ndarray:
+        """One receding-horizon step: solve from state ``z`` with disturbance ``d``, return u_0."""
+        nz = self.column.n_states
+        z = np.asarray(z, dtype=float)
+        if z.shape != (nz,):
+            raise ValueError(
+                f"NMPC needs the full state z = [x_1..x_n, M_1..M_n] of shape ({nz},); "
+                f"got shape {z.shape}."
+            )
+        if d is None:
+            raise ValueError("NMPC needs the current disturbance d = [F, z_F, q_F]; got None.")
+        d = np.asarray(d, dtype=float)
+        if d.shape != (3,):
+            raise ValueError(f"d must have shape (3,) = [F, z_F, q_F]; got shape {d.shape}.")
+        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(d))):
+            raise ValueError("NMPC got a non-finite state or disturbance.")
+
+        w0 = self._initial_guess(z)
+        start = time.perf_counter()
+        try:
+            sol = self._solver(
+                x0=w0, p=np.concatenate([z, d]), lbx=self._lbw, ubx=self._ubw, lbg=0.0, ubg=0.0
+            )
+            st = self._solver.stats()
+            status = str(st.get("return_status", "unknown"))
+            success = bool(st.get("success", False))
+            iterations = int(st.get("iter_count", -1))
+            if not 0 <= iterations <= self.max_iter:  # IPOPT stopped before iterating
+                iterations = -1
+            objective = float(sol["f"])
+            w = np.asarray(sol["x"], dtype=float).reshape(-1)
+            success = success and bool(np.all(np.isfinite(w)))
+        except RuntimeError as err:  # CasADi raises RuntimeError for evaluation errors
+            status, success, iterations, objective, w = (
+                f"exception: {err}",
+                False,
+                -1,
+                math.nan,
+                None,
+            )
+        wall = time.perf_counter() - start
+        if status in _CONFIGURATION_ERRORS:
+            # Not a numerical failure of this solve but a wrong set-up: holding the input would
+            # hide it for the whole run.
+            raise ValueError(
+                f"IPOPT rejected the NMPC set-up ({status}); check ipopt_options "
+                f"{self.ipopt_options}."
+            )
+
+        if success:
+            U, Z = self._unpack(w)
+            self._guess = (U, Z)
+            u = np.clip(U[0], self.u_min, self.u_max)
+            self.prediction = NMPCPrediction(
+                t=self.sample_time * np.arange(self.n_intervals + 1),
+                z=np.vstack([z, Z]),
+                u=U,
+            )
+        else:
+            u = self._u_prev.copy()
+        self._u_prev = u
+        self.stats.append(
+            NMPCSolveRecord(
+                t=float(t),
+                status=status,
+                success=success,
+                iterations=iterations,
+                wall_time=wall,
+                objective=objective,
+                u=(float(u[0]), float(u[1])),
+            )
+        )
+        return u.copy()
+
+    # ------------------------------------------------------------------ reporting
+    def summary(self) -> dict[str, Any]:
+        """Solve statistics since :meth:`reset`: counts, wall time (s) median/p95/max/total,
+        iterations median/max, and the IPOPT statuses with their counts."""
+        walls = np.array([r.wall_time for r in self.stats])
+        iters = np.array([r.iterations for r in self.stats if r.iterations >= 0])
+        empty = walls.size == 0
+        return {
+            "n_solves": len(self.stats),
+            "n_failures": self.n_failures,
+            "wall_time_median": math.nan if empty else float(np.median(walls)),
+            "wall_time_p95": math.nan if empty else float(np.percentile(walls, 95)),
+            "wall_time_max": math.nan if empty else float(walls.max()),
+            "wall_time_total": float(walls.sum()),
+            "iterations_median": math.nan if iters.size == 0 else float(np.median(iters)),
+            "iterations_max": -1 if iters.size == 0 else int(iters.max()),
+            "statuses": dict(Counter(r.status for r in self.stats)),
+        }
+
+    def stats_records(self) -> list[dict[str, Any]]:
+        """:attr:`stats` as plain dicts (for JSON)."""
+        return [asdict(r) for r in self.stats]
+
+    def __repr__(self) -> str:
+        return (
+            f"NMPC(sample_time={self.sample_time}, horizon={self.horizon}, "
+            f"N_H={self.n_intervals + 1}, u_min={self.u_min.tolist()}, u_max={self.u_max.tolist()})"
+        )

@@ -1,0 +1,208 @@
+"""The NMPC baseline κ_mpc (paper §5.1, SPEC §6) in the sampled-data closed loop.
+
+Accuracy of the prediction (the tolerance the tests state): the NMPC discretises the column with
+one implicit-Euler step per 30-s sample. For a mode with time constant τ the exact response to a
+held input over one step is (1 − e^{−r}) of its quasi-steady displacement, implicit Euler gives
+r/(1 + r), r = h/τ; the difference is at most ≈ 23 % of the exact change (at r ≈ 2). The column
+has liquid-hydraulic modes with τ of tenths of a minute (τ_L = 0.063 min per tray), so r spans
+≈ 0.01–8 at h = 0.5 min: over one sample the predicted state must agree with the plant to within
+30 % of the change the plant makes (measured: 15–20 %), and the error must shrink roughly in
+proportion to the step (first order) when the NMPC is discretised more finely.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from distil_jax import cli
+from distil_jax.closed_loop import simulate_sampled
+from distil_jax.column import Column
+from distil_jax.controllers import ConstantController, SampledController
+from distil_jax.nmpc import NMPC
+
+D_NOM = np.array([1.0, 0.5, 1.0])
+D_STEP = np.array([1.2, 0.4, 0.8])  # every disturbance at the end of its range
+
+
+@pytest.fixture(scope="module")
+def col():
+    return Column()
+
+
+@pytest.fixture(scope="module")
+def z_ss(col):
+    return np.asarray(col.steady_state())
+
+
+@pytest.fixture(scope="module")
+def nmpc(col):
+    return NMPC(col)
+
+
+class _Replay:
+    """Apply a given input sequence, one entry per sample (a SampledController)."""
+
+    def __init__(self, U, h):
+        self.U, self.h = np.asarray(U), h
+
+    def reset(self):
+        pass
+
+    def __call__(self, t, z, y, d):
+        return self.U[min(int(round(t / self.h)), len(self.U) - 1)]
+
+
+def test_formulation_sizes_and_protocol(nmpc, col):
+    assert isinstance(nmpc, SampledController)
+    assert nmpc.n_intervals == 40  # N_H = 41 time points over 20 min
+    assert "N_H=41" in repr(nmpc)
+    np.testing.assert_array_equal(nmpc.u_min, np.asarray(col.u_min))
+    np.testing.assert_array_equal(nmpc.u_max, np.asarray(col.u_max))
+
+
+def test_closed_loop_from_equimolar_reaches_specs_within_30_min(nmpc, col):
+    res = simulate_sampled(col, nmpc, D_NOM, col.equimolar_state(), 30.0)
+    u0 = res.u[0]
+    assert np.all(u0 >= np.asarray(col.u_min)) and np.all(u0 <= np.asarray(col.u_max))
+    assert np.all(res.u >= np.asarray(col.u_min)) and np.all(res.u <= np.asarray(col.u_max))
+    assert nmpc.n_failures == 0 and len(nmpc.stats) == res.t.shape[0]
+    # The start-up from x = 0.5 is far from the specifications ...
+    assert abs(res.z[0, 0] - 0.01) > 0.1
+    # ... and by 30 min (already for the last 5 min) both products are within 2e-3.
+    late = res.t >= 25.0
+    assert np.all(np.abs(res.z[late, 0] - 0.01) < 2e-3)
+    assert np.all(np.abs(res.z[late, 24] - 0.99) < 2e-3)
+    # Every solve is recorded with its status, iterations and wall time.
+    for rec in nmpc.stats:
+        assert rec.success and rec.status == "Solve_Succeeded"
+        assert rec.iterations >= 1 and rec.wall_time > 0
+    s = nmpc.summary()
+    assert s["n_solves"] == len(nmpc.stats) and s["n_failures"] == 0
+    assert s["statuses"] == {"Solve_Succeeded": len(nmpc.stats)}
+    assert s["wall_time_p95"] >= s["wall_time_median"] > 0
+
+
+def test_prediction_is_implicit_euler_of_the_shared_model(nmpc, col, z_ss):
+    nmpc.reset()
+    nmpc(0.0, z_ss, None, D_STEP)
+    P = nmpc.prediction
+    assert P.z.shape == (41, 50) and P.u.shape == (40, 2) and P.t[-1] == 20.0
+    np.testing.assert_array_equal(P.z[0], z_ss)
+    rhs = jax.jit(lambda z, u, d: col.rhs(z, u, d))
+    h = nmpc.sample_time
+    for k in range(40):
+        f = np.asarray(rhs(jnp.asarray(P.z[k + 1]), jnp.asarray(P.u[k]), jnp.asarray(D_STEP)))
+        np.testing.assert_allclose(P.z[k + 1], P.z[k] + h * f, rtol=0, atol=1e-7)
+    # State bounds of SPEC §6 hold on the plan.
+    assert np.all(P.z[:, :25] >= -1e-9) and np.all(P.z[:, :25] <= 1 + 1e-9)
+    assert np.all(P.z[:, 25:] >= 0)
+
+
+@pytest.mark.parametrize(("start", "d"), [("steady", D_STEP), ("equimolar", D_NOM)])
+def test_prediction_agrees_with_plant_over_one_sample(col, z_ss, start, d):
+    z0 = z_ss if start == "steady" else np.asarray(col.equimolar_state())
+    errors = {}
+    for h in (0.5, 0.125):
+        ctrl = NMPC(col, sample_time=h, horizon=40 * h)
+        u0 = ctrl(0.0, z0, None, d)
+        P = ctrl.prediction
+        # The first input is the one applied (clipped onto the bounds IPOPT relaxes by ~1e-8).
+        np.testing.assert_allclose(P.u[0], u0, rtol=0, atol=1e-7)
+        m = int(round(0.5 / h))
+        plant = simulate_sampled(col, _Replay(P.u[:m], h), d, z0, 0.5, dt=h)
+        change = np.abs(plant.z[-1] - z0).max()
+        errors[h] = np.abs(P.z[m] - plant.z[-1]).max()
+        if h == 0.5:
+            assert change > 5e-3  # a real transient, not a steady state
+            assert errors[h] <= 0.3 * change, (errors[h], change)
+    # First-order convergence: a 4x finer step cuts the error at 30 s by at least 40 %.
+    assert errors[0.125] < 0.6 * errors[0.5], errors
+
+
+def test_forced_ipopt_failure_holds_nominal_input_and_is_counted(col):
+    ctrl = NMPC(col, max_iter=1)
+    res = simulate_sampled(col, ctrl, D_NOM, col.equimolar_state(), 2.0)
+    n = res.t.shape[0]
+    assert ctrl.n_failures == n == len(ctrl.stats)
+    assert all(not r.success and r.status == "Maximum_Iterations_Exceeded" for r in ctrl.stats)
+    assert all(r.iterations == 1 for r in ctrl.stats)
+    np.testing.assert_array_equal(res.u, np.tile(np.asarray(col.u_nominal), (n, 1)))
+    ref = simulate_sampled(
+        col, ConstantController(np.asarray(col.u_nominal)), D_NOM, col.equimolar_state(), 2.0
+    )
+    np.testing.assert_allclose(res.z, ref.z, rtol=0, atol=1e-12)
+    s = ctrl.summary()
+    assert s["n_failures"] == n and s["statuses"] == {"Maximum_Iterations_Exceeded": n}
+    assert ctrl.prediction is None
+    ctrl.reset()
+    assert ctrl.stats == [] and ctrl.n_failures == 0
+
+
+def test_failure_after_success_holds_the_previous_input(col, z_ss):
+    ctrl = NMPC(col, max_iter=10)
+    u1 = ctrl(0.0, z_ss, None, D_NOM)
+    assert ctrl.stats[-1].success, ctrl.stats[-1]
+    plan = ctrl.prediction
+    # From the equimolar state IPOPT needs ~20-35 iterations: the limit of 10 makes it fail.
+    u2 = ctrl(0.5, np.asarray(col.equimolar_state()), None, D_NOM)
+    assert not ctrl.stats[-1].success and ctrl.stats[-1].status == "Maximum_Iterations_Exceeded"
+    np.testing.assert_array_equal(u2, u1)
+    assert ctrl.n_failures == 1 and ctrl.prediction is plan
+    assert ctrl.stats[-1].u == tuple(u1)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"horizon": 0.0}, "horizon must be a finite number > 0"),
+        ({"horizon": -20.0}, "horizon must be a finite number > 0"),
+        ({"sample_time": 0.0}, "sample_time must be a finite number > 0"),
+        ({"sample_time": -0.5}, "sample_time must be a finite number > 0"),
+        ({"horizon": 20.2}, "horizon must be a whole multiple of sample_time"),
+        ({"horizon": 0.25}, "horizon must be a whole multiple of sample_time"),
+        ({"u_min": [2.0, 0.0], "u_max": [1.0, 3.25]}, "u_min <= u_max"),
+        ({"x_min": 0.6, "x_max": 0.4}, "x_min <= x_max"),
+        ({"u_min": [0.0, 0.0, 0.0]}, r"u_min must be a scalar or have shape \(2,\)"),
+        ({"max_iter": 0}, "max_iter must be an integer >= 1"),
+        ({"tol": -1.0}, "tol must be a finite number > 0"),
+    ],
+)
+def test_bad_construction(col, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        NMPC(col, **kwargs)
+
+
+def test_bad_call_inputs(nmpc, z_ss):
+    with pytest.raises(ValueError, match=r"full state .* of shape \(50,\); got shape \(30,\)"):
+        nmpc(0.0, np.zeros(30), None, D_NOM)
+    with pytest.raises(ValueError, match=r"d must have shape \(3,\)"):
+        nmpc(0.0, z_ss, None, np.ones(2))
+    with pytest.raises(ValueError, match="needs the current disturbance"):
+        nmpc(0.0, z_ss, None, None)
+    bad = z_ss.copy()
+    bad[3] = np.nan
+    with pytest.raises(ValueError, match="non-finite state"):
+        nmpc(0.0, bad, None, D_NOM)
+
+
+def test_invalid_ipopt_option_is_an_error_not_a_held_input(col):
+    with pytest.raises(ValueError, match="IPOPT rejected the NMPC set-up"):
+        NMPC(col, ipopt_options={"linear_solver": "no_such_solver"})
+
+
+def test_cli_simulate_with_mpc_and_unknown_controller(tmp_path, capsys):
+    csv = tmp_path / "d.csv"
+    csv.write_text("t,F,zF,qF\n0.0,1.0,0.5,1.0\n1.0,1.1,0.5,1.0\n2.0,1.1,0.5,1.0\n")
+    out = tmp_path / "out.csv"
+    rc = cli.main(
+        ["simulate", "--controller", "mpc", "--disturbances", str(csv), "--out", str(out)]
+    )
+    assert rc == 0
+    rows = out.read_text().splitlines()
+    assert rows[0].startswith("t,x1,") and len(rows) == 1 + 5
+    rc = cli.main(
+        ["simulate", "--controller", "mcp", "--disturbances", str(csv), "--out", str(out)]
+    )
+    assert rc == 2
+    assert "neither 'mpc'" in capsys.readouterr().err
