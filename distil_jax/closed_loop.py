@@ -296,8 +296,8 @@ def _result_message(code: int) -> str:
     if code == 0:
         return "non-finite values in the solution (successful solver exit)"
     try:
-        return str(diffrax.RESULTS[code])
-    except Exception:  # pragma: no cover - diffrax internals differ between versions
+        return str(diffrax.RESULTS._index_to_message[code])
+    except Exception:  # pragma: no cover - equinox internals differ between versions
         return f"diffrax result code {code}"
 
 
@@ -478,9 +478,14 @@ class SampledResult:
 def _interval_solve(column, y, u, dist, ta, tb, cost_start, opts, max_steps):
     """The plant over [ta, tb] with the input u held; returns (y(tb), ok, steps, rejected)."""
 
+    # Stages evaluated at exactly t = tb belong to [ta, tb): clamp t so that a disturbance
+    # change or the cost start at tb takes effect in the next interval, not this one.
+    t_last = jnp.nextafter(jnp.asarray(tb, jnp.float64), -jnp.inf)
+
     def vf(t, y, args):
         u, dist, cost_start = args
-        return plant_vector_field(column, y, u, dist(t), t, cost_start)
+        tc = jnp.clip(t, ta, t_last)
+        return plant_vector_field(column, y, u, dist(tc), tc, cost_start)
 
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(vf),

@@ -305,8 +305,6 @@ def open_loop_states(
     holds constant inputs u⁰ ∘ (1 + ε), ε ~ U(±``input_spread``), and constant disturbances
     drawn from the 15 levels per range, for a duration ~ U(``duration``) minutes.
     """
-    import diffrax
-
     if not isinstance(n, int) or n < 1:
         raise ValueError(f"n must be a positive integer; got {n!r}.")
     z_ss = column.steady_state()
@@ -316,8 +314,14 @@ def open_loop_states(
     ds = levels[jax.random.randint(kd, (n, 3), 0, levels.shape[0]), jnp.arange(3)[None, :]]
     ts = jax.random.uniform(kt, (n,), minval=duration[0], maxval=duration[1])
 
-    @eqx.filter_jit
-    def run(col, u, d, t1):
+    return _open_loop_final(column, z_ss, us, ds, ts)
+
+
+@eqx.filter_jit
+def _open_loop_final(col: Column, z_ss, us, ds, ts):
+    import diffrax
+
+    def run(u, d, t1):
         sol = diffrax.diffeqsolve(
             diffrax.ODETerm(lambda t, z, args: col.rhs(z, u, d)),
             diffrax.Tsit5(),
@@ -330,7 +334,7 @@ def open_loop_states(
         )
         return sol.ys[-1]
 
-    return jax.vmap(lambda u, d, t1: run(column, u, d, t1))(us, ds, ts)
+    return jax.vmap(run)(us, ds, ts)
 
 
 # --------------------------------------------------------------------------- loss and step

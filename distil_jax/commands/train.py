@@ -1,8 +1,9 @@
 """``distil-jax train``: train and save a policy (SPEC §9; presets SPEC §4).
 
-``--region FILE`` is the operating-region ``.npz``: the discretised initial states are read from
-its array ``initial_states`` (N, 2n) (through :func:`distil_jax.region.load_region` when that
-module provides it), and, if present, the discretised noise from ``noise`` (N_η, m). Without
+``--region FILE`` is the operating-region ``.npz``: a file written by
+:func:`distil_jax.region.save_region` is read with :func:`distil_jax.region.load_region` (its
+``initial_states`` and ``noise``); any other ``.npz`` must hold an array ``initial_states``
+(N, 2n) and may hold ``noise`` (N_η, m). Without
 ``--region`` the initial states are 200 states of short open-loop runs around the steady state
 (:func:`distil_jax.training.open_loop_states`) — a stand-in, announced on stderr.
 
@@ -50,16 +51,15 @@ def load_region_file(path: str, column) -> tuple:
     if not os.path.isfile(path):
         raise FileNotFoundError(f"region file {path} does not exist.")
     try:
-        from .. import region as region_mod  # the operating-region issue's module
-    except ImportError:
-        region_mod = None
-    loader = getattr(region_mod, "load_region", None)
-    if loader is not None:
-        reg = loader(path)
-        states = getattr(reg, "initial_states", None)
-        noise = getattr(reg, "noise", None)
-        if states is not None:
-            return np.asarray(states), None if noise is None else np.asarray(noise)
+        with np.load(path, allow_pickle=False) as f:
+            files = list(f.files)
+    except Exception as err:
+        raise UserInputError(f"region file {path} is not a readable .npz: {err}") from None
+    if "metadata" in files:  # written by distil_jax.region.save_region: use its checked loader
+        from ..region import load_region
+
+        reg = load_region(path, column)
+        return np.asarray(reg.initial_states), np.asarray(reg.noise)
     try:
         with np.load(path, allow_pickle=False) as f:
             if "initial_states" not in f.files:
