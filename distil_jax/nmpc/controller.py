@@ -16,6 +16,16 @@ Euler: the input ``u_k`` held over ``[t_k, t_{k+1}]`` is charged with the state 
 ``u_0`` is applied for one sample (zero-order hold), then the problem is solved again (receding
 horizon).
 
+Accuracy of the prediction (tested in ``tests/test_nmpc.py``): one implicit-Euler step per 30-s
+sample is first-order accurate and misrepresents the fast liquid-hydraulic modes (τ_L = 0.063 min
+per tray). For a mode with time constant τ the exact one-sample response to a held input is
+(1 − e^{−r}) of its quasi-steady displacement and implicit Euler's r/(1 + r), r = h/τ: at most
+≈ 23 % of the exact change apart (r ≈ 2), stable for every r. Measured against the plant
+simulator (Tsit5, rtol 1e-6) over the first sample: 15–20 % of the one-sample change of the state
+(‖·‖∞ ≈ 0.007 after a step of all three disturbances to their range ends from the steady state,
+≈ 0.03 from the equimolar start); the error halves with the step (first order). The tests assert
+≤ 30 % and the first-order decrease.
+
 Speed (PERFORMANCE.md): the NLP is built once in SX and solved with ``expand=True``, IPOPT's
 exact Hessian and MUMPS; each solve is warm-started from the previous solution shifted by one
 interval (the last interval repeated). Small ``bound_push``/``bound_frac`` keep IPOPT from moving

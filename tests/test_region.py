@@ -1,0 +1,255 @@
+"""Operating region (paper §5.2.2 steps 1–3): NMPC run, fit, Sobol + Iman–Conover, the file."""
+
+import json
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from distil_jax import cli
+from distil_jax.column import Column
+from distil_jax.errors import UserInputError
+from distil_jax.measurements import NoiseModel
+from distil_jax.region import (
+    REGION_FORMAT_VERSION,
+    RegionSettings,
+    fit_region,
+    iman_conover,
+    load_region,
+    sample_noise,
+    sample_region,
+    sample_truncated_mvn,
+    save_region,
+    spearman_from_pearson,
+)
+
+
+def _spearman(X):
+    return stats.spearmanr(X).statistic
+
+
+def _check_ic(points, marginals, corr, mean, std, truncation=3.0):
+    # Each marginal is exactly a permutation of the Sobol-mapped values ...
+    for j in range(points.shape[1]):
+        np.testing.assert_array_equal(np.sort(points[:, j]), np.sort(marginals[:, j]))
+    # ... all points lie within ±3σ of the mean ...
+    assert np.all(points >= mean - truncation * std) and np.all(points <= mean + truncation * std)
+    # ... and the rank correlation is the Gaussian copula's (6/π) arcsin(ρ/2) within 0.05.
+    err = np.abs(_spearman(points) - spearman_from_pearson(corr))
+    np.fill_diagonal(err, 0.0)
+    assert err.max() < 0.05, err.max()
+    return err.max()
+
+
+def test_iman_conover_induces_target_rank_correlation():
+    k = 8
+    idx = np.arange(k)
+    sign = np.array([1, 1, 1, -1, 1, 1, -1, 1])  # negative correlations too (still SPD)
+    C = np.outer(sign, sign) * 0.9 ** np.abs(idx[:, None] - idx[None, :])
+    mean, std = np.linspace(340, 350, k), np.linspace(0.1, 1.0, k)
+    cov = C * np.outer(std, std)
+    rng = np.random.default_rng(0)
+    points, marginals, corr = sample_truncated_mvn(mean, cov, 1000, 3.0, rng)
+    np.testing.assert_allclose(corr, C, atol=1e-12)
+    _check_ic(points, marginals, C, mean, std)
+    # Without Iman–Conover the Sobol columns are nearly uncorrelated: the test above can fail.
+    assert np.abs(_spearman(marginals) - spearman_from_pearson(C)).max() > 0.5
+    # Marginals are the truncated-normal quantiles of the Sobol points: inside (−3σ, 3σ), with
+    # the truncated normal's standard deviation.
+    sd_trunc = stats.truncnorm.std(-3, 3)
+    np.testing.assert_allclose(marginals.std(axis=0, ddof=1) / std, sd_trunc, rtol=5e-3)
+
+
+def test_iman_conover_validates_inputs():
+    rng = np.random.default_rng(1)
+    X = rng.normal(size=(50, 3))
+    with pytest.raises(ValueError, match=r"target_corr must have shape \(3, 3\)"):
+        iman_conover(X, np.eye(2), rng)
+    with pytest.raises(ValueError, match="more points than variables"):
+        iman_conover(X[:3], np.eye(3), rng)
+    with pytest.raises(ValueError, match="positive definite"):
+        iman_conover(X, np.ones((3, 3)) * 2 - np.eye(3), rng)
+    with pytest.raises(ValueError, match="2-D array"):
+        iman_conover(X[:, 0], np.eye(1), rng)
+
+
+def test_noise_set_is_per_measurement_truncated_normal_without_correlation():
+    nm = NoiseModel(Column())
+    eta = sample_noise(nm, 1000, np.random.default_rng(3))
+    std, bound = np.asarray(nm.std), np.asarray(nm.bound)
+    assert eta.shape == (1000, 30)
+    assert np.all(np.abs(eta) <= bound)
+    expected_sd = std * np.array(
+        [stats.truncnorm.std(-b / s, b / s) for s, b in zip(std, bound, strict=True)]
+    )
+    np.testing.assert_allclose(eta.std(axis=0), expected_sd, rtol=0.02)
+    np.testing.assert_allclose(eta.mean(axis=0), 0.0, atol=0.05 * std.max())
+    rs = _spearman(eta)
+    np.fill_diagonal(rs, 0.0)
+    assert np.abs(rs).max() < 0.1
+
+
+def test_fit_keeps_samples_from_the_sequence_start():
+    col = Column()
+    t = np.arange(0, 40.5, 0.5)
+    z = np.tile(np.asarray(col.equimolar_state()), (t.size, 1))
+    rng = np.random.default_rng(0)
+    z[t >= 15, :25] = 0.5 + 0.01 * rng.normal(size=((t >= 15).sum(), 25))
+    z[t < 15, :25] = 0.9  # a "start-up" far away: must not enter the fit
+    fit, kept = fit_region(col, t, z, keep_from=15.0)
+    np.testing.assert_array_equal(kept, t >= 15)
+    T = np.asarray(col.temperatures(z[kept]))
+    np.testing.assert_allclose(fit.T_mean, T.mean(axis=0))
+    np.testing.assert_allclose(fit.T_cov, np.cov(T, rowvar=False))
+    with pytest.raises(ValueError, match="fewer than 2 trajectory samples"):
+        fit_region(col, t, z, keep_from=100.0)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"n_points": 1}, "n_points must be an integer >= 2"),
+        ({"truncation": 0.0}, "truncation must be > 0"),
+        ({"keep_from": -1.0}, "keep_from must be >= 0"),
+        ({"sample_time": 0.0}, "sample_time must be > 0"),
+    ],
+)
+def test_bad_region_settings(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        RegionSettings(**kwargs)
+
+
+# --------------------------------------------------------------------------- end to end (quick)
+@pytest.fixture(scope="module")
+def quick_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("region")
+    rc = cli.main(["region", "--out", str(out), "--quick", "--seed", "5", "--no-progress"])
+    assert rc == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def region(quick_dir):
+    return load_region(quick_dir / "region.npz", Column())
+
+
+def test_cli_region_writes_everything(quick_dir, capsys):
+    for name in (
+        "region.npz",
+        "region.json",
+        "train_sequence.csv",
+        "violin.png",
+        "disturbances.png",
+    ):
+        assert (quick_dir / name).stat().st_size > 0
+    assert (quick_dir / "violin.png").read_bytes()[:4] == b"\x89PNG"
+    meta = json.loads((quick_dir / "region.json").read_text())
+    assert meta["seed"] == 5 and meta["quick"] is True
+    assert meta["format_version"] == REGION_FORMAT_VERSION
+    assert meta["nmpc"]["n_points_horizon"] == 41
+    # A second run without --force refuses before simulating anything.
+    rc = cli.main(["region", "--out", str(quick_dir), "--quick", "--no-progress"])
+    assert rc == 2
+    assert "--force" in capsys.readouterr().err
+
+
+def test_region_run_and_fit(region):
+    tr = region.trajectory
+    meta = region.metadata
+    assert meta["nmpc"]["summary"]["n_failures"] == 0 and tr.solve_success.all()
+    assert tr.t[0] == 0.0 and tr.t[-1] == float(region.sequence.t_end)
+    np.testing.assert_array_equal(tr.kept, tr.t >= 15.0)
+    assert tr.solve_seconds.shape == tr.t.shape and np.all(tr.solve_iterations >= 1)
+    # The fit is the sample mean/covariance of the kept samples.
+    T = np.asarray(Column().temperatures(tr.z[tr.kept]))
+    np.testing.assert_allclose(region.fit.T_mean, T.mean(axis=0), rtol=1e-12)
+    np.testing.assert_allclose(region.fit.M_cov, np.cov(tr.z[tr.kept, 25:], rowvar=False))
+    # Under the NMPC the product ends stay close to their specifications (the region is small).
+    assert abs(region.fit.T_mean[0] - (357.4 - 0.01 * 15.5)) < 0.1
+    assert np.all(region.fit.T_std < 1.5)
+
+
+def test_region_points_iman_conover_and_conversion(region):
+    f = region.fit
+    # The Sobol-mapped marginal values (before reordering) of the same seed.
+    again = sample_region(Column(), f, 1000, region.metadata["sampling_seed"])
+    _check_ic(region.T_points, again["T_marginals"], region.T_target_corr, f.T_mean, f.T_std)
+    _check_ic(region.M_points, again["M_marginals"], region.M_target_corr, f.M_mean, f.M_std)
+    # The target is the fitted correlation (regularised only where not positive definite).
+    C = f.T_cov / np.outer(f.T_std, f.T_std)
+    assert np.abs(region.T_target_corr - C).max() < 1e-3
+    col = Column()
+    X = region.initial_states
+    assert X.shape == (1000, 50) and region.noise.shape == (1000, 30)
+    np.testing.assert_allclose(
+        X[:, :25], np.asarray(col.compositions_from_temperatures(region.T_points)), atol=1e-14
+    )
+    np.testing.assert_array_equal(X[:, 25:], region.M_points)
+    assert np.all((X[:, :25] >= 0) & (X[:, :25] <= 1)) and np.all(X[:, 25:] > 0)
+    assert np.all(np.abs(region.noise) <= np.asarray(NoiseModel(col).bound))
+
+
+def test_region_sampling_is_seeded(region):
+    col = Column()
+    a = sample_region(col, region.fit, 1000, 5)
+    np.testing.assert_array_equal(a["initial_states"], region.initial_states)
+    np.testing.assert_array_equal(a["noise"], region.noise)
+    b = sample_region(col, region.fit, 1000, 6)
+    assert not np.array_equal(b["initial_states"], a["initial_states"])
+    # Same marginals' support, different order and different Sobol scramble.
+    _check_ic(
+        b["T_points"], b["T_marginals"], b["T_target_corr"], region.fit.T_mean, region.fit.T_std
+    )
+
+
+def test_save_load_round_trip_and_no_overwrite(region, tmp_path):
+    p = tmp_path / "r.npz"
+    save_region(p, region)
+    back = load_region(p)
+    np.testing.assert_array_equal(back.initial_states, region.initial_states)
+    np.testing.assert_array_equal(back.noise, region.noise)
+    np.testing.assert_array_equal(back.fit.T_cov, region.fit.T_cov)
+    np.testing.assert_array_equal(
+        np.asarray(back.sequence.values), np.asarray(region.sequence.values)
+    )
+    assert back.metadata["seed"] == region.metadata["seed"]
+    before = p.read_bytes()
+    with pytest.raises(FileExistsError, match="force=True"):
+        save_region(p, region)
+    assert p.read_bytes() == before
+    save_region(p, region, force=True)
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["r.npz"]  # no temporary left behind
+
+
+def test_load_region_errors(region, tmp_path):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        load_region(tmp_path / "nope.npz")
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a zip file")
+    with pytest.raises(UserInputError, match="not a region file"):
+        load_region(junk)
+    p = tmp_path / "r.npz"
+    save_region(p, region)
+    with np.load(p) as npz:
+        data = {k: npz[k] for k in npz.files}
+
+    def variant(name, **changes):
+        q = tmp_path / name
+        d = {**data, **changes}
+        d = {k: v for k, v in d.items() if v is not None}
+        np.savez(q, **d)
+        return q
+
+    with pytest.raises(UserInputError, match="missing noise"):
+        load_region(variant("a.npz", noise=None))
+    meta = json.loads(str(data["metadata"]))
+    with pytest.raises(UserInputError, match="format_version 99 is not supported"):
+        load_region(variant("b.npz", metadata=np.array(json.dumps({**meta, "format_version": 99}))))
+    with pytest.raises(UserInputError, match=r"noise must have shape \(1000, 30\)"):
+        load_region(variant("c.npz", noise=data["noise"][:, :29]))
+    bad = data["initial_states"].copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(UserInputError, match="initial_states contains non-finite"):
+        load_region(variant("d.npz", initial_states=bad))
+    with pytest.raises(UserInputError, match="25-stage column; the column has 41 stages"):
+        load_region(p, Column(n_stages=41, feed_stage=21))
