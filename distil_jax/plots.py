@@ -143,7 +143,7 @@ def plot_loss_curves(histories: Mapping[str, Sequence[float]], *, smooth: int = 
             continue
         it = np.arange(1, h.size + 1)
         (line,) = ax.plot(it, h, lw=0.5, alpha=0.35)
-        w = max(1, min(smooth, h.size))
+        w = max(1, min(smooth, h.size // 5))
         run = np.convolve(np.nan_to_num(h, nan=np.nanmean(h)), np.ones(w) / w, mode="valid")
         ax.plot(it[w - 1 :], run, color=line.get_color(), lw=1.5, label=label)
     ax.set_yscale("log")

@@ -1,0 +1,56 @@
+"""``distil-jax reproduce [--quick] --out DIR``: the paper's study end to end (SPEC §9)."""
+
+from __future__ import annotations
+
+__all__ = ["register", "run"]
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "reproduce",
+        help="run the whole case study: sequences, region, four policies, studies, figures",
+        description=(
+            "Reproduce Turan & Jäschke end to end into DIR (results.json, results.md, figures/, "
+            "policies/, sequences/). An interrupted run resumes; a finished one is never "
+            "overwritten without --force (earlier results are moved to DIR/previous/)."
+        ),
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="small preset for CI and a first look (short sequences, few iterations)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of region sampling and training")
+    p.add_argument("--force", action="store_true", help="start afresh in a finished DIR")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import json
+
+    from ..reproduce import reproduce
+
+    results = reproduce(
+        args.out,
+        quick=args.quick,
+        force=args.force,
+        seed=args.seed,
+        progress=not args.no_progress,
+    )
+    ctrl = results["controllers"]
+    print(
+        json.dumps(
+            {
+                "out": args.out,
+                "preset": results["preset"],
+                "ratio_to_mpc_no_noise": {
+                    k: v["ratio_to_mpc"]["no_noise"] for k, v in ctrl.items()
+                },
+                "selected_measurements": results["selected_measurements"]["reg"],
+                "wall_seconds": results["run"]["wall_seconds"],
+            }
+        )
+    )
+    return 0
