@@ -450,12 +450,14 @@ def build_region(
     progress: bool = False,
 ) -> OperatingRegion:
     """The region end to end from ``seed``: the training sequence (``generate_sequence(seed)``
-    unless ``sequence`` is given), the NMPC run, the fit and the discretisation (sampling seed
-    = ``seed``, independent streams)."""
+    with ``sequence_settings`` unless ``sequence`` is given), the NMPC run, the fit and the
+    discretisation (sampling seed = ``seed``, independent streams). ``progress`` shows a tqdm
+    bar over the NMPC solves with the time of each."""
     column = Column() if column is None else column
     settings = RegionSettings() if settings is None else settings
-    seq_settings = SequenceSettings() if sequence_settings is None else sequence_settings
+    seq_settings = sequence_settings
     if sequence is None:
+        seq_settings = SequenceSettings() if seq_settings is None else seq_settings
         sequence = generate_sequence(seed, column, seq_settings)
     tic = time.perf_counter()
     result, ctrl = run_operating_region(
@@ -484,7 +486,8 @@ def build_region(
         "seed": int(seed),
         "sequence_seed": int(seed),
         "sampling_seed": int(seed),
-        "sequence_settings": seq_settings.to_dict(),
+        # None when a ready-made sequence was given without its generator settings.
+        "sequence_settings": None if seq_settings is None else seq_settings.to_dict(),
         "region_settings": asdict(settings),
         "column": {
             "n_stages": column.n_stages,

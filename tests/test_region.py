@@ -153,6 +153,15 @@ def test_cli_region_writes_everything(quick_dir, capsys):
     assert "--force" in capsys.readouterr().err
 
 
+def test_cli_region_bad_arguments(tmp_path, capsys):
+    rc = cli.main(["region", "--out", str(tmp_path), "--seed", "-1", "--quick"])
+    assert rc == 2 and "--seed must be a non-negative integer" in capsys.readouterr().err
+    f = tmp_path / "file"
+    f.write_text("x")
+    rc = cli.main(["region", "--out", str(f), "--quick"])
+    assert rc == 2 and "is not a directory" in capsys.readouterr().err
+
+
 def test_region_run_and_fit(region):
     tr = region.trajectory
     meta = region.metadata
