@@ -1,7 +1,8 @@
 """Item 2 — batched closed-loop forward simulation vs ``scipy.integrate.solve_ivp``.
 
-distil_jax: :func:`distil_jax.closed_loop.simulate_batch` — the whole test sequence (SPEC §7: 100
-disturbance changes from t = 15 min) from the equimolar start, 64 noise realisations (SPEC §3, each
+distil_jax: :func:`distil_jax.closed_loop.simulate_batch` — the whole test sequence
+(:func:`distil_jax.disturbances.generate_sequence` with ``TEST_SEED``; SPEC §7: 100 disturbance
+changes from t = 15 min) from the equimolar start, 64 noise realisations (SPEC §3, each
 held along its trajectory) in ONE vmapped diffrax solve (Tsit5, PID rtol 1e-6 / atol 1e-8, the
 changes as ``jump_ts``), saved every 30 s. Reported per trajectory (batch time / 64).
 
@@ -28,34 +29,11 @@ RTOL, ATOL = 1e-6, 1e-8
 SAVE_DT = 0.5
 
 
-def spec_sequence(column, seed: int, n_changes: int = 100, start: float = 15.0):
-    """A SPEC §7 multi-level pseudo-random sequence: ``(times, values)`` in the CSV layout.
-
-    Dwell times from 10 levels in [0.5, 10] min; at each change one of (F, z_F, q_F), drawn at
-    random, is set to one of 15 levels equally spaced over its range. Nominal until ``start``.
-    """
-    rng = np.random.default_rng(seed)
-    lo, hi = np.asarray(column.d_min), np.asarray(column.d_max)
-    dwell_levels = np.linspace(0.5, 10.0, 10)
-    d = np.array(column.d_nominal, dtype=float)
-    times, values = [0.0], [d.copy()]
-    t = start
-    for _ in range(n_changes):
-        j = rng.integers(3)
-        d[j] = np.linspace(lo[j], hi[j], 15)[rng.integers(15)]
-        times.append(t)
-        values.append(d.copy())
-        t += dwell_levels[rng.integers(10)]
-    times.append(t)
-    values.append(d.copy())
-    return np.array(times), np.array(values)
-
-
 def run(quick: bool = False) -> Result:
     import distil_jax as dj
     from benchmarks._numpy_baseline import NumpyClosedLoop
     from distil_jax.closed_loop import simulate_batch
-    from distil_jax.disturbances import DisturbanceSequence
+    from distil_jax.disturbances import TEST_SEED, SequenceSettings, generate_sequence
     from distil_jax.policy import MLPPolicy
 
     col = dj.Column()
@@ -64,9 +42,9 @@ def run(quick: bool = False) -> Result:
     batch = 4 if quick else 64
     n_scipy = 1 if quick else 2
     repeats = 1 if quick else 3
-    times, values = spec_sequence(col, seed=2, n_changes=n_changes)
+    seq = generate_sequence(TEST_SEED, col, SequenceSettings(n_changes=n_changes))
+    times, values = np.asarray(seq.times), np.asarray(seq.values)
     t_end = float(times[-1])
-    seq = DisturbanceSequence(times, values)
     ts = np.append(np.arange(0.0, t_end, SAVE_DT), t_end)
     z0 = np.asarray(col.equimolar_state())
     noise = np.asarray(dj.NoiseModel(col).sample(jax.random.PRNGKey(1), (batch,)))
@@ -132,8 +110,8 @@ def run(quick: bool = False) -> Result:
         figures.append(Figure(f"solve_ivp {method} / distil_jax per trajectory", ratio, ">= 100"))
         data[method] = {"median_s": wall, "times_s": walls, "steps": steps, "rel_diff": errs}
     notes = [
-        f"Sequence: {n_changes} changes, {t_end:.0f} min, saved every {SAVE_DT} min; "
-        f"rtol {RTOL}, atol {ATOL}; untrained κ_all-shaped policy (30→30→2).",
+        f"Test sequence (seed {TEST_SEED}): {n_changes} changes, {t_end:.0f} min, saved every "
+        f"{SAVE_DT} min; rtol {RTOL}, atol {ATOL}; untrained κ_all-shaped policy (30→30→2).",
         f"{n_scipy} solve_ivp trajectories per method (distinct noise realisations); distil_jax "
         f"median of {repeats} batched solves after the first (compile) call.",
         "'rel. diff J_c' compares each solve_ivp cumulative objective with the distil_jax one of "

@@ -32,11 +32,15 @@ def run(quick: bool = False) -> Result:
     from benchmarks import _torch_baseline as tb
 
     horizon = 2.0 if quick else 20.0
-    batches = (1, 4) if quick else (1, 64)
+    batches = (2,) if quick else (1, 64)
     repeats = 1 if quick else 3
     rows, figures, data = [], [], {}
     for batch in batches:
-        setup = training_setup(horizon=horizon, n_states=8 if quick else 64)
+        setup = training_setup(
+            horizon=horizon,
+            n_states=8 if quick else 64,
+            initial_states="equimolar" if quick else "open_loop",
+        )
         loop = tb.TorchClosedLoop(setup.column, setup.policy)
         step_torch = tb.make_step(
             loop, learning_rate=setup.config.learning_rate, decay=0.9, eps=1e-8

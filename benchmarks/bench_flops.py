@@ -1,0 +1,169 @@
+"""Item 6 — flop count of one forward closed-loop trajectory vs the measured time.
+
+Flops of one trajectory = solver steps × (vector-field evaluations per step × flops of one
+evaluation + flops of the Runge–Kutta update). The vector field is the project's own
+(:func:`distil_jax.closed_loop` policy-in-the-loop term: measurements, policy, balances, stage
+cost); XLA's cost analysis of its compiled evaluation gives the flops (exp counted as one flop,
+added from XLA's ``transcendentals``). The update is counted from the solver's Butcher tableau
+(stage combinations, solution, error estimate and the PID controller's scaled RMS norm, about
+7 flops per state). The steps (accepted + rejected) are the ones diffrax reports for the same
+trajectories.
+
+The machine's limit is measured in the same run: float64 matrix–matrix product throughput in JAX
+(``jnp.dot`` of 1024 × 1024 matrices, 2n³ flops), on all cores — the best this CPU does with
+float64. "Ratio" = measured time / (flops / peak). It is a bound no ODE solver reaches (its work
+is tiny, sequential vector operations), reported to show how far the run is from it.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks import Figure, Result, time_calls, training_setup
+
+ITEM = 6
+TITLE = "Flop count of one forward trajectory vs measured time"
+
+
+def matmul_peak(n: int = 1024, repeats: int = 5) -> float:
+    """Measured float64 matmul throughput (flop/s) of ``jnp.dot`` on this machine."""
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float64)
+    b = jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.float64)
+    f = jax.jit(jnp.dot)
+    jax.block_until_ready(f(a, b))
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(f(a, b))
+        times.append(time.perf_counter() - start)
+    return 2.0 * n**3 / min(times)
+
+
+def vector_field_flops(column, policy, noise, d) -> tuple[float, float]:
+    """(flops, transcendentals) of one evaluation of the closed loop's vector field."""
+    from distil_jax import closed_loop
+
+    term = closed_loop._policy_term(column)
+    dist = closed_loop._as_sequence(d, 0.0, 1.0)
+    args = (policy, noise, dist, jnp.ones(2), -jnp.inf)
+    y0 = jnp.concatenate([column.equimolar_state(), jnp.zeros(2)])
+    compiled = jax.jit(lambda y: term.vf(0.0, y, args)).lower(y0).compile()
+    cost = compiled.cost_analysis()
+    if isinstance(cost, list | tuple):  # older jax: one dict per computation
+        cost = cost[0]
+    return float(cost.get("flops", 0.0)), float(cost.get("transcendentals", 0.0))
+
+
+def rk_update_flops(tableau, n: int) -> tuple[int, float]:
+    """(vector-field evaluations per step, flops of one step's update) for an explicit RK pair."""
+    stages = len(tableau.a_lower) + 1
+    evals = stages - 1 if tableau.fsal else stages
+    flops = 0.0
+    for a in tableau.a_lower:  # stage i: y0 + dt · Σ_j a_ij k_j
+        nnz = int(np.count_nonzero(np.asarray(a)))
+        flops += (2 * nnz + 1) * n
+    flops += (2 * int(np.count_nonzero(np.asarray(tableau.b_sol))) + 1) * n  # solution
+    flops += 2 * int(np.count_nonzero(np.asarray(tableau.b_error))) * n  # error estimate
+    flops += 7 * n  # PID: scale = atol + rtol·max(|y0|, |y1|), error / scale, RMS
+    return evals, flops
+
+
+def run(quick: bool = False) -> Result:
+    import diffrax
+
+    from distil_jax.closed_loop import simulate_batch
+
+    horizon = 2.0 if quick else 20.0
+    big = 4 if quick else 64
+    repeats = 1 if quick else 5
+    setup = training_setup(n_states=8, horizon=horizon)
+    col, policy = setup.column, setup.policy
+    z0s, noises, ds = (np.asarray(a) for a in setup.samples(jax.random.PRNGKey(5), big))
+    n_aug = col.n_states + 2
+
+    f_vf, f_tr = vector_field_flops(col, policy, jnp.asarray(noises[0]), jnp.asarray(ds[0]))
+    evals, f_rk = rk_update_flops(diffrax.Tsit5.tableau, n_aug)
+    per_step = evals * (f_vf + f_tr) + f_rk
+    peak = statistics.median(matmul_peak() for _ in range(1 if quick else 3))
+
+    rows, figures, data = [], [], {}
+    for batch in (1,) if quick else (1, big):
+        out = {}
+
+        def forward(b=batch, out=out):
+            sol = simulate_batch(
+                col,
+                policy,
+                z0s[:b],
+                ds[:b],
+                np.array([horizon]),
+                noise=noises[:b],
+                cost_start=None,
+                options=setup.options,
+            )
+            out["sol"] = jax.block_until_ready(sol)
+
+        timing = time_calls(forward, repeats)
+        steps = np.asarray(out["sol"].num_steps)
+        per_traj = timing.median / batch
+        flops = float(np.mean(steps)) * per_step
+        bound = flops / peak
+        ratio = per_traj / bound
+        rows.append(
+            [
+                f"batch {batch}",
+                f"{np.mean(steps):.0f}",
+                f"{flops / 1e6:.2f}",
+                f"{per_traj * 1e3:.3f}",
+                f"{bound * 1e6:.1f}",
+                f"{flops / per_traj / 1e9:.2f}",
+                f"{ratio:.0f}",
+            ]
+        )
+        figures.append(Figure(f"measured / flop bound, batch {batch}", ratio, "<= 3"))
+        data[f"batch_{batch}"] = {
+            **timing.as_dict(),
+            "steps_mean": float(np.mean(steps)),
+            "steps_max": int(steps.max()),
+            "flops": flops,
+            "ratio": ratio,
+        }
+    data.update(
+        {
+            "vf_flops": f_vf,
+            "vf_transcendentals": f_tr,
+            "rk_update_flops": f_rk,
+            "evals_per_step": evals,
+            "peak_flops": peak,
+        }
+    )
+    notes = [
+        f"One vector-field evaluation: {f_vf:.0f} flops + {f_tr:.0f} exp (XLA cost analysis); "
+        f"Tsit5: {evals} evaluations per step + {f_rk:.0f} flops of update → {per_step:.0f} flops "
+        f"per step for {n_aug} states.",
+        f"Peak: {peak / 1e9:.1f} GFLOP/s (float64 1024² matmul, best of 5, all cores, same run).",
+        f"Horizon {horizon} min; per-trajectory time = batch time / batch; in a vmapped batch "
+        "every member pays for the slowest member's steps (the flop count uses each member's own).",
+    ]
+    return Result(
+        name="flops",
+        title=TITLE,
+        figures=figures,
+        columns=[
+            "forward",
+            "steps",
+            "Mflop / trajectory",
+            "measured (ms / traj.)",
+            "flop bound (µs)",
+            "achieved GFLOP/s",
+            "ratio",
+        ],
+        rows=rows,
+        notes=notes,
+        data=data,
+    )

@@ -1,0 +1,155 @@
+"""Item 7 — scaling out: the training loss and gradient with the minibatch sharded over devices.
+
+Runs in a child process with ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` (the flag must
+be set before JAX starts), so this CPU shows two JAX devices. There, side by side, the training
+loss and its gradient (:func:`distil_jax.sharding.loss_and_grad`: the loss of
+:mod:`distil_jax.training`, reverse mode through the closed loop) are computed for one minibatch
+on one device and with the batch sharded over both devices, and the results compared.
+
+On a 2-core CPU the single-device program already uses both cores (XLA's intra-op threads), so the
+forced devices only split the same cores: expect no speed-up — the point is that a user with GPUs
+or several hosts gets data parallelism by configuration (see :mod:`distil_jax.sharding`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from benchmarks import Figure, Result
+
+ITEM = 7
+TITLE = "Scaling out: minibatch sharded over 2 forced CPU devices (jax.sharding)"
+
+FLAG = "--xla_force_host_platform_device_count=2"
+
+
+def _child(quick: bool) -> dict:
+    """Executed in the child process (2 forced devices): time and compare both variants."""
+    import equinox as eqx
+    import jax
+    import numpy as np
+
+    from benchmarks import time_calls, training_setup
+    from distil_jax import sharding
+
+    if jax.device_count() < 2:
+        raise RuntimeError(f"expected 2 forced CPU devices, got {jax.devices()}")
+    horizon = 2.0 if quick else 20.0
+    batch = 4 if quick else 64
+    repeats = 1 if quick else 3
+    setup = training_setup(
+        n_states=8, horizon=horizon, initial_states="equimolar" if quick else "open_loop"
+    )
+    params = eqx.filter(setup.policy, eqx.is_inexact_array)
+    samples = setup.samples(jax.random.PRNGKey(9), batch)
+    one = jax.devices()[0]
+    out = {}
+
+    def single():
+        b, p, c = jax.device_put((samples, params, setup.column), one)
+        out["single"] = jax.block_until_ready(
+            sharding._value_and_grad(p, setup.static, c, b, horizon, 0.0, 0.99, setup.options)
+        )
+
+    mesh = sharding.batch_mesh()
+
+    def sharded():
+        out["sharded"] = jax.block_until_ready(
+            sharding.loss_and_grad(
+                params, setup.static, setup.column, samples, horizon, opts=setup.options, mesh=mesh
+            )
+        )
+
+    try:  # an odd minibatch cannot be split over 2 devices: the helper must say so
+        sharding.shard_batch(setup.samples(jax.random.PRNGKey(9), 3), mesh)
+        indivisible_rejected = False
+    except ValueError as err:
+        indivisible_rejected = "multiple of the number of devices" in str(err)
+
+    t_single = time_calls(single, repeats)
+    t_sharded = time_calls(sharded, repeats)
+    (l1, (J1, _)), g1 = out["single"]
+    (l2, (J2, _)), g2 = out["sharded"]
+    # Compare on the host: the two results live on different device sets.
+    leaves1 = [np.asarray(a) for a in jax.tree_util.tree_leaves(g1)]
+    leaves2 = [np.asarray(a) for a in jax.tree_util.tree_leaves(g2)]
+    grad_diff = max(float(np.max(np.abs(a - b))) for a, b in zip(leaves1, leaves2, strict=True))
+    grad_scale = max(float(np.max(np.abs(a))) for a in leaves1)
+    return {
+        "devices": [str(d) for d in jax.devices()],
+        "batch": batch,
+        "horizon": horizon,
+        "single": t_single.as_dict(),
+        "sharded": t_sharded.as_dict(),
+        "loss_single": float(l1),
+        "loss_sharded": float(l2),
+        "J_max_abs_diff": float(np.max(np.abs(np.asarray(J1) - np.asarray(J2)))),
+        "grad_max_abs_diff": grad_diff,
+        "grad_max_abs": grad_scale,
+        "J_sharding": str(J2.sharding),
+        "indivisible_rejected": indivisible_rejected,
+    }
+
+
+def run_child(quick: bool) -> dict:
+    """Run :func:`_child` in a fresh interpreter with 2 forced CPU devices; return its dict."""
+    root = Path(__file__).resolve().parent.parent
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + FLAG).strip()
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(root), env.get("PYTHONPATH", "")]))
+    code = (
+        "import json, sys; from benchmarks.bench_sharding import _child; "
+        f"print('RESULT ' + json.dumps(_child({bool(quick)})))"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], env=env, cwd=root, capture_output=True, text=True
+    )
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+    if proc.returncode != 0 or not lines:
+        raise RuntimeError(
+            f"sharding child process failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}"
+        )
+    return json.loads(lines[-1][len("RESULT ") :])
+
+
+def run(quick: bool = False) -> Result:
+    res = run_child(quick)
+    speedup = res["single"]["median_s"] / res["sharded"]["median_s"]
+    rel_loss = abs(res["loss_sharded"] - res["loss_single"]) / abs(res["loss_single"])
+    rows = [
+        [
+            "1 device",
+            f"{res['single']['median_s'] * 1e3:.1f}",
+            f"{res['single']['compile_s']:.1f}",
+            f"{res['loss_single']:.10g}",
+            "",
+        ],
+        [
+            f"sharded over {len(res['devices'])} devices",
+            f"{res['sharded']['median_s'] * 1e3:.1f}",
+            f"{res['sharded']['compile_s']:.1f}",
+            f"{res['loss_sharded']:.10g}",
+            f"{res['grad_max_abs_diff']:.1e}",
+        ],
+    ]
+    notes = [
+        f"Minibatch {res['batch']}, horizon {res['horizon']} min; loss + gradient "
+        "(distil_jax.sharding.loss_and_grad); medians after the first (compile) call.",
+        f"Relative loss difference {rel_loss:.1e}; largest gradient entry "
+        f"{res['grad_max_abs']:.2e}; per-trajectory J stays sharded ({res['J_sharding']}).",
+        "Both variants in one child process with XLA_FLAGS=" + FLAG + " (2 forced devices on "
+        "the same 2 cores).",
+    ]
+    return Result(
+        name="sharding",
+        title=TITLE,
+        figures=[Figure("speed-up, 2 forced CPU devices vs 1", speedup, "", "×")],
+        columns=["variant", "loss + gradient (ms)", "compile (s)", "loss", "max |Δ grad|"],
+        rows=rows,
+        notes=notes,
+        data=res,
+    )

@@ -1,0 +1,164 @@
+"""Item 5 — solver comparison behind the defaults: explicit vs implicit, tolerances, adjoints.
+
+Every configuration is a :class:`distil_jax.closed_loop.SolverOptions` handed to the project's
+closed loop, on one training sample (an open-loop state, κ_all-shaped untrained policy, noise and
+disturbances drawn as training draws them):
+
+* forward — :func:`distil_jax.closed_loop.simulate_batch` of the one trajectory (it also reports
+  the solver's steps, accepted + rejected);
+* gradient — reverse mode through :func:`distil_jax.closed_loop.trajectory_objective` (the
+  training loss of one sample) with respect to the policy parameters, jitted.
+
+The gradient error is relative (2-norm over all parameters) to the tightest explicit run of the
+same horizon. Two horizons: the training horizon (20 min) and a long one (200 min), where the
+fast liquid mode holds explicit solvers to small steps and implicit ones may win.
+"""
+
+from __future__ import annotations
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks import Figure, Result, time_calls, training_setup
+
+ITEM = 5
+TITLE = "Solver comparison (forward and gradient of one closed-loop trajectory)"
+
+
+def _configs(quick: bool, horizon_long: float):
+    from distil_jax.closed_loop import SolverOptions, default_max_steps
+
+    short = 2.0 if quick else 20.0
+    ref = ("Tsit5 1e-8/1e-10", SolverOptions(rtol=1e-8, atol=1e-10))
+    if quick:  # a tight reference and the default: checks the machinery, not the figures
+        return [
+            (short, ref[0], ref[1], True),
+            (short, "Tsit5 1e-6/1e-8 (default)", SolverOptions(), False),
+        ]
+    all_ckpt = diffrax.RecursiveCheckpointAdjoint(checkpoints=default_max_steps(short))
+    return [
+        (short, ref[0], ref[1], True),
+        (short, "Tsit5 1e-6/1e-8 (default)", SolverOptions(), False),
+        (short, "Dopri5 1e-6/1e-8", SolverOptions(solver=diffrax.Dopri5()), False),
+        (short, "Tsit5 1e-4/1e-6", SolverOptions(rtol=1e-4, atol=1e-6), False),
+        (short, "Kvaerno3 1e-6/1e-8", SolverOptions(solver=diffrax.Kvaerno3()), False),
+        (short, "Kvaerno5 1e-6/1e-8", SolverOptions(solver=diffrax.Kvaerno5()), False),
+        (
+            short,
+            "Tsit5 default, checkpoint every step",
+            SolverOptions(adjoint=all_ckpt),
+            False,
+        ),
+        (
+            short,
+            "Tsit5 default, BacksolveAdjoint",
+            SolverOptions(adjoint=diffrax.BacksolveAdjoint()),
+            False,
+        ),
+        (horizon_long, ref[0], ref[1], True),
+        (horizon_long, "Tsit5 1e-6/1e-8 (default)", SolverOptions(), False),
+        (horizon_long, "Kvaerno3 1e-6/1e-8", SolverOptions(solver=diffrax.Kvaerno3()), False),
+    ]
+
+
+def run(quick: bool = False) -> Result:
+    from distil_jax.closed_loop import simulate_batch, trajectory_objective
+
+    horizon_long = 200.0
+    setup = training_setup(n_states=8)
+    col, policy = setup.column, setup.policy
+    z0s, noises, ds = setup.samples(jax.random.PRNGKey(11), 1)
+    z0, eta, d = z0s[0], noises[0], ds[0]
+    params, static = eqx.partition(policy, eqx.is_inexact_array)
+    repeats = 1 if quick else 3
+
+    rows, data, refs, figures = [], {}, {}, []
+    for horizon, label, opts, is_ref in _configs(quick, horizon_long):
+        out = {}
+
+        def forward(o=opts, h=horizon, out=out):
+            sol = simulate_batch(
+                col, policy, z0s, ds, np.array([h]), noise=noises, cost_start=None, options=o
+            )
+            out["fwd"] = jax.block_until_ready(sol)
+
+        grad_fn = eqx.filter_jit(
+            eqx.filter_value_and_grad(
+                lambda p, o, h: trajectory_objective(
+                    col, eqx.combine(p, static), z0, eta, d, h, options=o
+                )[0]
+            )
+        )
+
+        def gradient(o=opts, h=horizon, out=out, grad_fn=grad_fn):
+            out["grad"] = jax.block_until_ready(grad_fn(params, o, h))
+
+        tf = time_calls(forward, repeats)
+        tg = time_calls(gradient, repeats)
+        sol = out["fwd"]
+        J, g = out["grad"]
+        flat = jnp.concatenate([jnp.ravel(x) for x in jax.tree_util.tree_leaves(g)])
+        if is_ref:
+            refs[horizon] = flat
+            err = 0.0
+        else:
+            err = float(jnp.linalg.norm(flat - refs[horizon]) / jnp.linalg.norm(refs[horizon]))
+        ok = bool(np.asarray(sol.ok)[0]) and bool(jnp.all(jnp.isfinite(flat)))
+        rows.append(
+            [
+                f"{horizon:g}",
+                label,
+                int(np.asarray(sol.num_steps)[0]),
+                f"{tf.median * 1e3:.1f}",
+                f"{tg.median * 1e3:.1f}",
+                f"{tf.compile + tg.compile:.1f}",
+                "reference" if is_ref else f"{err:.1e}",
+                "yes" if ok else "NO",
+            ]
+        )
+        data[f"{horizon:g} {label}"] = {
+            "steps": int(np.asarray(sol.num_steps)[0]),
+            "forward": tf.as_dict(),
+            "gradient": tg.as_dict(),
+            "grad_rel_err": err,
+            "J": float(J),
+            "ok": ok,
+        }
+    default = {k: v for k, v in data.items() if "(default)" in k}
+    for key, v in default.items():
+        figures.append(
+            Figure(
+                f"default gradient @ {key.split()[0]} min",
+                v["gradient"]["median_s"] * 1e3,
+                "",
+                "ms",
+            )
+        )
+    notes = [
+        "Forward = simulate_batch of the single trajectory; gradient = jitted value_and_grad of "
+        "trajectory_objective w.r.t. the policy parameters; medians of "
+        f"{repeats} calls after the first; compile = both first calls minus their medians.",
+        "grad. rel. error: ‖g − g_ref‖ / ‖g_ref‖ with g_ref the Tsit5 1e-8/1e-10 gradient of the "
+        "same horizon. BacksolveAdjoint solves the adjoint ODE backwards (approximate gradient).",
+    ]
+    return Result(
+        name="solvers",
+        title=TITLE,
+        figures=figures,
+        columns=[
+            "horizon (min)",
+            "solver",
+            "steps",
+            "forward (ms)",
+            "gradient (ms)",
+            "compile (s)",
+            "grad. rel. error",
+            "ok",
+        ],
+        rows=rows,
+        notes=notes,
+        data=data,
+    )

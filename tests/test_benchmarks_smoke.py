@@ -1,0 +1,122 @@
+"""Smoke tests: every benchmark runs at a tiny size and reports well-formed, finite numbers.
+
+No timing is asserted (benchmarks are not tests). The PyTorch benchmark is skipped when torch is
+not installed (the ``test`` extra does not install it; the ``bench`` extra does). The sharding
+benchmark (item 7) runs in tests/test_sharding.py, which also checks its equality.
+"""
+
+import math
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:  # benchmarks/ is a top-level directory, not part of the package
+    sys.path.insert(0, str(ROOT))
+
+
+def _check(result, name):
+    from benchmarks import Result
+
+    assert isinstance(result, Result)
+    assert result.name == name and result.title
+    assert result.figures, "a benchmark must report at least one headline figure"
+    for fig in result.figures:
+        assert isinstance(fig.value, float) and math.isfinite(fig.value), fig
+        assert fig.met in (None, True, False)
+    assert result.columns and result.rows
+    for row in result.rows:
+        assert len(row) == len(result.columns), row
+    return result
+
+
+def test_gradient_benchmark_tiny():
+    pytest.importorskip("torch")
+    pytest.importorskip("torchdiffeq")
+    from benchmarks import bench_gradient
+
+    r = _check(bench_gradient.run(quick=True), "gradient")
+    for entry in r.data.values():
+        assert entry["ratio"] > 0 and math.isfinite(entry["ratio"])
+        # Same closed loop on both sides: the per-step losses agree to the solver tolerance.
+        assert max(entry["loss_rel_diff"]) < 1e-4
+
+
+def test_forward_benchmark_tiny():
+    from benchmarks import bench_forward
+
+    r = _check(bench_forward.run(quick=True), "forward")
+    assert {"LSODA", "RK45"} <= set(r.data)
+    for method in ("LSODA", "RK45"):
+        # solve_ivp and distil_jax integrate the same closed loop.
+        assert max(r.data[method]["rel_diff"]) < 1e-4
+        assert r.data[method]["median_s"] > 0
+    assert r.data["jax_per_trajectory_s"] > 0
+
+
+def test_online_benchmark_tiny():
+    from benchmarks import bench_online
+
+    r = _check(bench_online.run(quick=True), "online")
+    assert r.data["n_warm_solves"] >= 1
+    assert 0 < r.data["policy_jit_s"] < r.data["nmpc_median_s"]
+    assert r.data["nmpc_median_s"] <= r.data["nmpc_p95_s"]
+
+
+def test_scaling_benchmark_tiny():
+    from benchmarks import bench_scaling
+
+    r = _check(bench_scaling.run(quick=True), "scaling")
+    assert math.isfinite(r.data["exponent"]) and math.isfinite(r.data["per_step_exponent"])
+    assert all(r.data[k]["steps"] > 0 for k in r.data if k.startswith("n"))
+
+
+def test_solvers_benchmark_tiny():
+    from benchmarks import bench_solvers
+
+    r = _check(bench_solvers.run(quick=True), "solvers")
+    for entry in r.data.values():
+        assert entry["ok"] and entry["steps"] > 0
+        assert math.isfinite(entry["J"]) and entry["grad_rel_err"] < 1e-2
+
+
+def test_flops_benchmark_tiny():
+    from benchmarks import bench_flops
+
+    r = _check(bench_flops.run(quick=True), "flops")
+    assert r.data["vf_flops"] > 1000  # policy matvecs + balances of 25 stages
+    assert r.data["evals_per_step"] == 6  # Tsit5 is FSAL: 7 stages, 6 new evaluations
+    assert r.data["peak_flops"] > 0
+
+
+def test_runner_renders_and_writes(tmp_path, monkeypatch):
+    """The runner's report from a real (tiny) result: Markdown and JSON with the expected parts."""
+    import json
+
+    from benchmarks import Figure, Result
+    from benchmarks import __main__ as runner
+
+    res = Result(
+        name="demo",
+        title="demo",
+        figures=[Figure("ratio", 123.0, ">= 100"), Figure("exponent", 1.5, "<= 1.2", "")],
+        columns=["a", "b"],
+        rows=[["x", 1.0]],
+        notes=["a note"],
+    )
+    assert res.figures[0].met is True and res.figures[1].met is False
+    info = runner.machine_info()
+    assert {"date", "cpu", "cores", "versions"} <= set(info)
+    md = runner.render_markdown(info, {"demo": res, "other": "skipped: torch"}, quick=True, wall=1)
+    for part in ("## Machine", "## Summary", "MISSED", "met", "skipped: torch", "a note"):
+        assert part in md
+    # main() end to end, with the suite replaced by the result above (the benchmarks themselves
+    # are exercised by the tests above).
+    monkeypatch.setattr(runner, "run_suite", lambda names, quick: {"online": res})
+    out = tmp_path / "R.md"
+    assert runner.main(["--quick", "--only", "online", "--out", str(out)]) == 0
+    assert "## online: demo" in out.read_text()
+    payload = json.loads(out.with_suffix(".json").read_text())
+    assert payload["quick"] is True
+    assert payload["results"]["online"]["figures"][0]["value"] == 123.0
