@@ -15,8 +15,13 @@ layer of any width and a sigmoid output layer. Note what the paper's output tran
 σ ∈ (0, 1), ``u`` lies in the open box (½u_max, u_max) = (1.375, 2.75) × (1.625, 3.25) kmol/min, a
 subset of the input bounds [0, u_max]; the nominal inputs (2.564, 3.065) lie inside it.
 
-Initialisation (the paper's Flux.jl defaults, as the paper does not state one): weights
-Glorot-uniform, ``W ~ U(±sqrt(6/(fan_in + fan_out)))``; biases zero; ``H = 1``. ``u_max`` is a
+Initialisation (the paper does not state one): weights Glorot-uniform,
+``W ~ U(±sqrt(6/(fan_in + fan_out)))`` and ``b0 = 0`` (Flux.jl's defaults); ``H = 1``; the output
+bias ``b1`` is set so that the policy returns the nominal inputs u⁰ when every hidden unit sits at
+its midpoint 0.5 (``output_bias="nominal"``, the default): training then starts at the operating
+point instead of at ¾·u_max, far from u⁰, which RMSProp's small steps take ~2000 iterations to
+leave (measured: test objective after 400 iterations 0.035 vs 0.136 with ``b1 = 0``).
+``output_bias="zero"`` gives Flux's zero bias. ``u_max`` is a
 static field (a tuple), so it is never trained and never appears among the parameters θ̄ =
 (H, W0, b0, W1, b1).
 
@@ -98,9 +103,12 @@ class MLPPolicy(AbstractPolicy):
         key: PRNGKeyArray,
         names: Sequence[str] | None = None,
         width: int = 30,
+        output_bias: str = "nominal",
     ):
         if not isinstance(width, numbers.Integral) or isinstance(width, bool) or width <= 0:
             raise ValueError(f"policy width must be a positive integer; got {width!r}.")
+        if output_bias not in ("nominal", "zero"):
+            raise ValueError(f"output_bias must be 'nominal' or 'zero'; got {output_bias!r}.")
         self.selection = select_measurements(column, names)
         k = len(self.selection)
         k0, k1 = jax.random.split(key)
@@ -108,7 +116,16 @@ class MLPPolicy(AbstractPolicy):
         self.W0 = _glorot_uniform(k0, int(width), k)
         self.b0 = jnp.zeros((int(width),), jnp.float64)
         self.W1 = _glorot_uniform(k1, 2, int(width))
-        self.b1 = jnp.zeros((2,), jnp.float64)
+        if output_bias == "zero":
+            self.b1 = jnp.zeros((2,), jnp.float64)
+        else:  # u = u⁰ when every hidden unit sits at its midpoint 0.5 (module doc)
+            frac = 2.0 * np.asarray(column.u_nominal) / np.asarray(column.u_max) - 1.0
+            if not np.all((frac > 0) & (frac < 1)):
+                raise ValueError(
+                    "output_bias='nominal' needs u_max/2 < u_nominal < u_max; got u_nominal="
+                    f"{np.asarray(column.u_nominal)}, u_max={np.asarray(column.u_max)}."
+                )
+            self.b1 = jnp.asarray(np.log(frac / (1 - frac))) - 0.5 * jnp.sum(self.W1, axis=1)
         self.u_max = tuple(float(v) for v in np.asarray(column.u_max))
         self.n_candidates = column.n_measurements
 

@@ -49,7 +49,13 @@ def test_initialisation_glorot_zero_bias_unit_gain(column, key):
     assert pol.W0.shape == (150, 30) and pol.W1.shape == (2, 150)
     np.testing.assert_array_equal(pol.H, np.ones(30))
     np.testing.assert_array_equal(pol.b0, 0.0)
-    np.testing.assert_array_equal(pol.b1, 0.0)
+    # b1 puts the output at u⁰ when the hidden units sit at their midpoint 0.5
+    mid = 0.5 * column.u_max * (1 + jax.nn.sigmoid(pol.W1 @ jnp.full(150, 0.5) + pol.b1))
+    np.testing.assert_allclose(mid, column.u_nominal, rtol=1e-12)
+    zero = MLPPolicy(column, key, width=150, output_bias="zero")
+    np.testing.assert_array_equal(zero.b1, 0.0)
+    with pytest.raises(ValueError, match="output_bias must be 'nominal' or 'zero'"):
+        MLPPolicy(column, key, output_bias="mean")
     lim0, lim1 = np.sqrt(6 / 180), np.sqrt(6 / 152)
     assert np.abs(pol.W0).max() <= lim0 and np.abs(pol.W0).max() > 0.9 * lim0
     assert np.abs(pol.W1).max() <= lim1
