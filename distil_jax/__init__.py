@@ -1,21 +1,95 @@
 """distil_jax: closed-loop training of output-feedback NN control policies for distillation.
 
-``import distil_jax as dj`` turns on float64 in JAX (see :mod:`distil_jax._numerics`).
+``import distil_jax as dj`` turns on float64 in JAX (see :mod:`distil_jax._numerics`). CasADi is
+only imported by :mod:`distil_jax.nmpc`; ``dj.NMPC`` imports it on first use.
 """
 
 from . import _numerics  # noqa: F401  (enables float64 before any array is made)
 from ._version import __version__
-from .column import Column
-from .measurements import (
-    MeasurementSelection,
-    NoiseModel,
-    select_measurements,
+from .closed_loop import (
+    ClosedLoopSolution,
+    SampledResult,
+    SolverOptions,
+    simulate,
+    simulate_batch,
+    simulate_sampled,
+    trajectory_objective,
 )
+from .column import Column
+from .controllers import ConstantController, SampledController
+from .disturbances import (
+    TEST_SEED,
+    TRAINING_SEED,
+    DisturbanceSequence,
+    SequenceSettings,
+    generate_sequence,
+    plot_disturbances,
+    read_disturbances,
+    write_disturbances,
+)
+from .errors import SolverFailure, UserInputError
+from .measurements import MeasurementSelection, NoiseModel, select_measurements
+from .policy import AbstractPolicy, MLPPolicy
+from .policy_io import load_policy, save_policy
+from .region import (
+    OperatingRegion,
+    RegionSettings,
+    build_region,
+    iman_conover,
+    load_region,
+    plot_region_violin,
+    save_region,
+)
+from .training import PRESETS, TrainingConfig, TrainingResult, preset, train
 
 __all__ = [
     "__version__",
+    "AbstractPolicy",
+    "ClosedLoopSolution",
     "Column",
+    "ConstantController",
+    "DisturbanceSequence",
+    "MLPPolicy",
     "MeasurementSelection",
+    "NMPC",
     "NoiseModel",
+    "OperatingRegion",
+    "PRESETS",
+    "RegionSettings",
+    "SampledController",
+    "SampledResult",
+    "SequenceSettings",
+    "SolverFailure",
+    "SolverOptions",
+    "TEST_SEED",
+    "TRAINING_SEED",
+    "TrainingConfig",
+    "TrainingResult",
+    "UserInputError",
+    "build_region",
+    "generate_sequence",
+    "iman_conover",
+    "load_policy",
+    "load_region",
+    "plot_disturbances",
+    "plot_region_violin",
+    "preset",
+    "read_disturbances",
+    "save_policy",
+    "save_region",
     "select_measurements",
+    "simulate",
+    "simulate_batch",
+    "simulate_sampled",
+    "train",
+    "trajectory_objective",
+    "write_disturbances",
 ]
+
+
+def __getattr__(name: str):
+    if name == "NMPC":  # lazy: importing CasADi is the NMPC's business only
+        from .nmpc import NMPC
+
+        return NMPC
+    raise AttributeError(f"module 'distil_jax' has no attribute {name!r}")
