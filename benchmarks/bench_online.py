@@ -3,7 +3,8 @@
 The NN side is :class:`distil_jax.policy.MLPPolicy` (κ_all's architecture: 30 inputs, width 30)
 evaluated on one measurement vector, jitted, result ready on the host. Two ways of calling it are
 timed: ``jax.jit`` (what a user writes; includes JAX's per-call dispatch) and the ahead-of-time
-compiled executable (``jit(...).lower(...).compile()``, dispatch without tracing-cache lookup).
+compiled executable (``jit(...).lower(...).compile()``, dispatch without tracing-cache lookup);
+a NumPy copy of the same network is timed for context (not a figure of the issue).
 The NMPC side is :class:`distil_jax.nmpc.controller.NMPC` (CasADi + IPOPT, SPEC §6) driven by the
 project's sampled-data closed loop (:func:`distil_jax.closed_loop.simulate_sampled`) from the
 nominal steady state through a feed-flow step, so every solve after the first is warm-started from
@@ -41,7 +42,15 @@ def _policy_timings(policy, y, repeats: int) -> dict[str, float]:
             times.append((time.perf_counter() - start) / n_inner)
         return statistics.median(times)
 
-    return {"jit": per_call(f), "aot": per_call(compiled)}
+    from benchmarks._numpy_baseline import NumpyPolicy
+
+    np_policy = NumpyPolicy(policy)
+    y_np = np.asarray(y)
+    return {
+        "jit": per_call(f),
+        "aot": per_call(compiled),
+        "numpy": per_call(lambda _p, _v: np_policy(y_np)),
+    }
 
 
 def run(quick: bool = False) -> Result:
@@ -80,6 +89,7 @@ def run(quick: bool = False) -> Result:
     rows = [
         ["NN policy, jax.jit call", f"{pol['jit'] * 1e6:.1f} µs", "", ""],
         ["NN policy, AOT-compiled call", f"{pol['aot'] * 1e6:.1f} µs", "", ""],
+        ["NN policy, NumPy copy (context)", f"{pol['numpy'] * 1e6:.1f} µs", "", ""],
         ["NMPC solve, warm (median)", f"{median * 1e3:.1f} ms", f"{np.median(iters):.0f}", ""],
         ["NMPC solve, warm (p95)", f"{p95 * 1e3:.1f} ms", f"{iters.max()}", ""],
         ["NMPC solve, cold (first)", f"{cold * 1e3:.1f} ms", f"{records[0].iterations}", ""],
@@ -90,7 +100,8 @@ def run(quick: bool = False) -> Result:
         f"{len(warm)} warm-started NMPC solves ({len(records) - 1 - len(warm)} failed) in a "
         f"sampled closed loop (dt = {dt} min, F step 1.0 → 1.2 at t = 1 min); "
         f"loop wall time {loop_s:.1f} s.",
-        "NN per-call time is the median over repeats of the mean of 200 back-to-back calls.",
+        "NN per-call time is the median over repeats of the mean of 200 back-to-back calls; the "
+        "policy's arithmetic is ≈ 2 kflop, so the jitted call is JAX's per-call dispatch cost.",
     ]
     return Result(
         name="online",
@@ -106,6 +117,7 @@ def run(quick: bool = False) -> Result:
         data={
             "policy_jit_s": pol["jit"],
             "policy_aot_s": pol["aot"],
+            "policy_numpy_s": pol["numpy"],
             "nmpc_median_s": median,
             "nmpc_p95_s": p95,
             "nmpc_cold_s": cold,
