@@ -46,7 +46,6 @@ Choices where the paper and SPEC are silent (a process-control reading of the pa
 from __future__ import annotations
 
 import dataclasses
-import functools
 import io
 import json
 import math
@@ -256,8 +255,9 @@ def make_training_data(
         if not np.all(np.isfinite(ns)):
             raise ValueError("noise_set contains non-finite values.")
         noise_set = jnp.asarray(ns)
-    if not config.noise:
-        noise_set, noise_model = None, None
+    if not config.noise:  # κ_all^{no noise}: a zero noise model (η ≡ 0, same code path)
+        zeros = np.zeros(m)
+        noise_set, noise_model = None, NoiseModel(column, std=zeros, bound=zeros)
     elif noise_set is None and noise_model is None:
         noise_model = NoiseModel(column)
     if config.disturbances == "levels":
@@ -360,8 +360,8 @@ def _loss(params, static, column, batch, horizon, l1, l2_mix, opts):
     z0s, noises, ds = batch
     J, ok = _batch_objective(params, static, column, z0s, noises, ds, horizon, opts)
     loss = jnp.mean(J)
-    if l1 > 0:
-        loss = loss + elastic_net(params, l1, l2_mix)
+    # λ1 is traced (0 without the penalty) so that penalised and plain runs share one compile.
+    loss = loss + elastic_net(params, l1, l2_mix)
     return loss, (J, ok)
 
 
@@ -374,24 +374,31 @@ class TrainState(eqx.Module):
     n_failed_trajectories: Array
 
     @classmethod
-    def initial(cls, params, optim: optax.GradientTransformation) -> TrainState:
-        """Fresh state; the counters are int64 (not weakly typed, so the step never retraces)."""
+    def initial(
+        cls, params, optim: optax.GradientTransformation, learning_rate: float = 1e-3
+    ) -> TrainState:
+        """Fresh state at ``learning_rate``; the counters are int64 (not weakly typed, so the
+        step never retraces)."""
         zero = jnp.zeros((), jnp.int64)
-        return cls(params, optim.init(params), zero, zero)
+        opt_state = optim.init(params)
+        hyper = dict(opt_state.hyperparams)
+        hyper["learning_rate"] = jnp.asarray(learning_rate, jnp.float64)
+        return cls(params, opt_state._replace(hyperparams=hyper), zero, zero)
 
 
-def make_optimizer(config: TrainingConfig) -> optax.GradientTransformation:
-    """RMSProp with Flux.jl's defaults (module doc).
+def make_optimizer(config: TrainingConfig | None = None) -> optax.GradientTransformation:
+    """RMSProp with Flux.jl's defaults (module doc), the learning rate a hyperparameter in the
+    optimiser *state* (``optax.inject_hyperparams``; set by :meth:`TrainState.initial`).
 
-    Cached per learning rate: the same optimiser object keeps ``make_step``'s compilation cache
-    valid across runs (the optimiser is a static argument of the jitted step).
+    One shared object: the optimiser is a static argument of the jitted step, so every run
+    (any learning rate) reuses ``make_step``'s compilation.
     """
-    return _rmsprop(float(config.learning_rate))
+    return _RMSPROP
 
 
-@functools.lru_cache(maxsize=32)
-def _rmsprop(learning_rate: float) -> optax.GradientTransformation:
-    return optax.rmsprop(learning_rate, decay=0.9, eps=1e-8, eps_in_sqrt=False)
+_RMSPROP = optax.inject_hyperparams(optax.rmsprop)(
+    learning_rate=1e-3, decay=0.9, eps=1e-8, eps_in_sqrt=False
+)
 
 
 _TRACE_COUNT = {"make_step": 0}
@@ -406,8 +413,8 @@ def make_step(
     key: PRNGKeyArray,
     batch_size: int,
     horizon: float,
-    l1: float,
-    l2_mix: float,
+    l1: Float[Array, ""],
+    l2_mix: Float[Array, ""],
     replace: bool,
     optim: optax.GradientTransformation,
     opts: SolverOptions,
@@ -527,9 +534,10 @@ def _deserialise(payload: bytes, template, path: str):
 # --------------------------------------------------------------------------- the training loop
 @dataclasses.dataclass
 class TrainingResult:
-    """``policy`` the trained policy; ``history`` per-iteration arrays (``loss``, NaN where
-    skipped; ``skipped``; ``failed`` trajectories; ``phase``); counters; ``selected_names``
-    (κ_reg: the measurements kept) and ``initial_policy``."""
+    """``policy`` the trained policy; ``history`` per-iteration arrays (``loss`` as computed,
+    ``skipped`` whether the update was discarded, ``failed`` trajectories, ``phase``); counters;
+    ``selected_names`` (κ_reg: the measurements kept); ``initial_policy``; for κ_reg the
+    ``penalised_policy`` of the first stage."""
 
     policy: AbstractPolicy
     initial_policy: AbstractPolicy
@@ -543,7 +551,7 @@ class TrainingResult:
 
     def summary(self) -> dict:
         loss = np.asarray(self.history["loss"], dtype=float)
-        finite = loss[np.isfinite(loss)]
+        finite = loss[np.isfinite(loss) & ~np.asarray(self.history["skipped"], bool)]
         tail = finite[-min(50, finite.size) :] if finite.size else finite
         return {
             "iterations": int(loss.size),
@@ -654,7 +662,7 @@ def train(
         if phase == 1:
             policy = _restrict(init, init, column, keep_idx)
         params0, static = eqx.partition(policy, eqx.is_inexact_array)
-        tmpl_state = TrainState.initial(params0, optim)
+        tmpl_state = TrainState.initial(params0, optim, config.learning_rate)
         pen_tmpl = eqx.filter(init, eqx.is_inexact_array) if phase == 1 else None
         state, pen_params = _deserialise(payload, (tmpl_state, pen_tmpl), ckpt)
         if phase == 1:
@@ -673,7 +681,7 @@ def train(
             l1 = config.l1 if phase == 0 else 0.0
             params, static = eqx.partition(policy, eqx.is_inexact_array)
             if state is None:
-                state = TrainState.initial(params, optim)
+                state = TrainState.initial(params, optim, config.learning_rate)
             phase_key = _phase_iteration_keys(seed, phase)
             boundaries = np.cumsum([s[0] for s in config.schedule])
             running = None
@@ -688,14 +696,14 @@ def train(
                     key,
                     b,
                     float(config.horizon),
-                    float(l1),
-                    float(config.l2_mix),
+                    jnp.asarray(l1, jnp.float64),
+                    jnp.asarray(config.l2_mix, jnp.float64),
                     config.replace,
                     optim,
                     opts,
                 )
                 loss_f, skipped = float(loss), bool(info["skipped"])
-                history["loss"].append(loss_f if not skipped else float("nan"))
+                history["loss"].append(loss_f)
                 history["skipped"].append(skipped)
                 history["failed"].append(int(np.sum(~np.asarray(info["ok"]))))
                 history["phase"].append(phase)

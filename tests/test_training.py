@@ -1,0 +1,319 @@
+"""Training: presets, the jitted step, skipping bad steps, elastic net + retrain, resume."""
+
+import glob
+import os
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from distil_jax import training as tr
+from distil_jax.closed_loop import SolverOptions
+from distil_jax.errors import UserInputError
+from distil_jax.measurements import select_measurements
+from distil_jax.policy import AbstractPolicy, MLPPolicy
+
+
+@pytest.fixture(scope="module")
+def states(column):
+    return tr.open_loop_states(column, jax.random.PRNGKey(11), 8)
+
+
+def _leaves_equal(a, b) -> bool:
+    la = jax.tree_util.tree_leaves(eqx.filter(a, eqx.is_array))
+    lb = jax.tree_util.tree_leaves(eqx.filter(b, eqx.is_array))
+    return len(la) == len(lb) and all(np.array_equal(x, y) for x, y in zip(la, lb, strict=True))
+
+
+def _step_args(column, config, states, noise_set=None):
+    data = tr.make_training_data(column, config, states, noise_set)
+    pol = tr.initial_policy(column, config, 0)
+    params, static = eqx.partition(pol, eqx.is_inexact_array)
+    optim = tr.make_optimizer(config)
+    return data, tr.TrainState.initial(params, optim, config.learning_rate), static, optim
+
+
+def _step(state, static, column, data, key, optim):
+    """One training step at batch 2, horizon 0.5 min, no penalty (as :func:`tr.train` calls it)."""
+    l1, l2 = jnp.asarray(0.0), jnp.asarray(0.99)
+    return tr.make_step(
+        state, static, column, data, key, 2, 0.5, l1, l2, True, optim, SolverOptions()
+    )
+
+
+def test_presets_follow_spec():
+    assert tr.preset("all").names is None and tr.preset("all").noise
+    assert not tr.preset("all_nonoise").noise
+    reg = tr.preset("reg")
+    assert (reg.l1, reg.l2_mix, reg.select_threshold) == (0.01, 0.99, 1e-3)
+    sel = tr.preset("sel")
+    assert sel.names == ("T5", "T10", "T16", "T21") and sel.width == 150
+    assert tr.preset("all").schedule == ((2000, 1), (750, 2))
+    assert tr.preset("all").iterations == 2750
+    assert tr.preset("all").horizon == 20.0
+    cfg = tr.preset("all").with_overrides(iterations=10, batch=4)
+    assert cfg.schedule == ((10, 4),)
+    assert tr.TrainingConfig.from_json(reg.to_json()) == reg
+
+
+def test_jitted_step_does_not_retrace(column, states):
+    config = tr.preset("all", horizon=0.5)
+    data, state, static, optim = _step_args(column, config, states)
+    before = tr._TRACE_COUNT["make_step"]
+    for i in range(3):
+        state, loss, info = _step(state, static, column, data, jax.random.PRNGKey(i), optim)
+        assert np.isfinite(float(loss)) and not bool(info["skipped"])
+    assert tr._TRACE_COUNT["make_step"] - before == 1
+    # A new but equal optimiser (another run with the same config) hits the same cache.
+    _step(state, static, column, data, jax.random.PRNGKey(9), tr.make_optimizer(config))
+    assert tr._TRACE_COUNT["make_step"] - before == 1
+
+
+@pytest.mark.parametrize("name", ["all", "all_nonoise", "sel", "reg"])
+def test_short_training_lowers_the_loss(column, states, name):
+    config = tr.preset(name, horizon=0.5, schedule=((12, 2),), learning_rate=1e-2)
+    res = tr.train(column, config, states, seed=3, progress=False)
+    data = tr.make_training_data(column, config, states)
+    z0s, noises, ds = tr.sample_batch(jax.random.PRNGKey(123), data, 6)
+    before = tr.evaluate(column, res.initial_policy, z0s, noises, ds, 0.5)
+    after = tr.evaluate(column, res.policy, z0s, noises, ds, 0.5)
+    assert float(after) < float(before)
+    n_phases = 2 if name == "reg" else 1
+    assert res.history["loss"].shape == (12 * n_phases,) and res.n_skipped == 0
+    if name == "sel":
+        assert res.policy.measurement_names == ("T5", "T10", "T16", "T21")
+        assert res.policy.W0.shape == (150, 4)
+    if name == "all_nonoise":
+        assert data.noise_set is None
+        np.testing.assert_array_equal(data.noise_model.std, 0.0)
+        np.testing.assert_array_equal(data.noise_model.bound, 0.0)
+        np.testing.assert_array_equal(noises, 0.0)
+    else:
+        assert float(jnp.abs(noises).max()) > 0
+    if name == "reg":
+        assert res.penalised_policy is not None
+        assert set(res.selected_names) <= set(column.measurement_names)
+
+
+def test_nonoise_preset_ignores_a_given_noise_set(column, states):
+    config = tr.preset("all_nonoise")
+    data = tr.make_training_data(column, config, states, noise_set=np.ones((5, 30)))
+    _, noises, _ = tr.sample_batch(jax.random.PRNGKey(0), data, 4)
+    np.testing.assert_array_equal(noises, 0.0)
+    data = tr.make_training_data(column, tr.preset("all"), states, noise_set=np.ones((5, 30)))
+    _, noises, ds = tr.sample_batch(jax.random.PRNGKey(0), data, 4)
+    np.testing.assert_array_equal(noises, 1.0)
+    levels = np.asarray(tr.disturbance_levels(column))
+    for j in range(3):
+        assert np.all(np.isin(np.asarray(ds[:, j]), levels[:, j]))
+
+
+def test_elastic_net_removes_inputs_and_retrain_keeps_them_out(column, states):
+    """Large λ1 drives the small H entries to (oscillate about) zero; they are dropped.
+
+    The RMSProp step is about lr per iteration once the L1 term dominates, so |H| of a removed
+    entry ends of the order of lr; the threshold is set to match (SPEC's 0.001 goes with the
+    paper's lr = 0.001 over thousands of iterations).
+    """
+    start = MLPPolicy(column, jax.random.PRNGKey(5))
+    H0 = jnp.where(jnp.arange(30) % 3 == 0, 3.0, 0.3)  # 10 large, 20 small gains
+    start = eqx.tree_at(lambda p: p.H, start, H0)
+    config = tr.preset(
+        "reg", horizon=0.5, schedule=((12, 2),), learning_rate=0.1, l1=1.0, select_threshold=0.3
+    )
+    res = tr.train(column, config, states, seed=0, progress=False, policy=start)
+    H_pen = np.abs(np.asarray(res.penalised_policy.H))
+    kept = np.flatnonzero(H_pen >= 0.3)
+    np.testing.assert_array_equal(kept, np.arange(0, 30, 3))
+    assert np.all(H_pen[np.arange(30) % 3 != 0] < 0.3)
+    names = tuple(column.measurement_names[i] for i in kept)
+    assert res.selected_names == names == res.policy.measurement_names
+    # The retrain start: initial weights on the kept inputs, the trained H entries.
+    restart = tr._restrict(start, res.penalised_policy, column, list(kept))
+    np.testing.assert_array_equal(restart.W0, start.W0[:, kept])
+    np.testing.assert_array_equal(restart.H, res.penalised_policy.H[kept])
+    # ... which is the full policy with zero H on the dropped entries.
+    zeroed = eqx.tree_at(
+        lambda p: (p.H, p.W0, p.b0, p.W1, p.b1),
+        start,
+        (
+            jnp.where(jnp.arange(30) % 3 == 0, res.penalised_policy.H, 0.0),
+            start.W0,
+            start.b0,
+            start.W1,
+            start.b1,
+        ),
+    )
+    y = column.measurements(states[0], column.d_nominal)
+    np.testing.assert_allclose(restart(y), zeroed(y), rtol=1e-14)
+    # The retrained policy never reads a dropped measurement.
+    dropped = np.setdiff1d(np.arange(30), kept)
+    np.testing.assert_array_equal(res.policy(y), res.policy(y.at[dropped].add(5.0)))
+    assert not _leaves_equal(res.policy, restart)  # and it was retrained
+
+
+def test_injected_nan_is_skipped_and_counted(column, states):
+    """A NaN state (failed solves) leaves parameters and optimiser state unchanged."""
+    config = tr.preset("all", horizon=0.5)
+    data, state, static, optim = _step_args(column, config, states)
+    poisoned = data.initial_states.at[:, 3].set(jnp.nan)
+    data = eqx.tree_at(lambda d: d.initial_states, data, poisoned)
+    new, loss, info = _step(state, static, column, data, jax.random.PRNGKey(0), optim)
+    # The solve of a NaN state fails (diffrax may still hand back a finite J): skipped anyway.
+    assert bool(info["skipped"]) and not np.any(np.asarray(info["ok"]))
+    assert _leaves_equal(new.params, state.params) and _leaves_equal(new.opt_state, state.opt_state)
+    assert int(new.n_skipped) == 1 and int(new.n_failed_trajectories) == 2
+
+
+class _NaNGradPolicy(AbstractPolicy):
+    """The MLP plus a term whose value is finite but whose gradient is NaN on a sentinel."""
+
+    selection: object
+    mlp: MLPPolicy
+    a: jax.Array
+
+    def __call__(self, y):
+        s = y[-1]  # M25 (+ noise); the sentinel noise puts it above 1
+        extra = jnp.where(s > 1.0, 0.0, 1e-3 * jnp.sqrt(self.a - s))
+        return self.mlp(y) + extra
+
+
+def test_injected_nan_gradient_skipped_training_continues(column, states):
+    mlp = MLPPolicy(column, jax.random.PRNGKey(2))
+    pol = _NaNGradPolicy(select_measurements(column), mlp, jnp.array(1.0))
+    noise_set = np.zeros((2, 30))
+    noise_set[1, -1] = 5.0  # sentinel: finite loss, NaN gradient
+    config = tr.preset("all", horizon=0.5, schedule=((8, 2),), learning_rate=1e-2)
+    res = tr.train(column, config, states, seed=4, noise_set=noise_set, policy=pol, progress=False)
+    data = tr.make_training_data(column, config, states, noise_set)
+    key = tr._phase_iteration_keys(4, 0)
+    expected = np.array(
+        [
+            bool(jnp.any(tr.sample_batch(jax.random.fold_in(key, i), data, 2)[1][:, -1] > 1))
+            for i in range(8)
+        ]
+    )
+    assert 0 < expected.sum() < 8  # the run hits the sentinel, but not always
+    np.testing.assert_array_equal(res.history["skipped"], expected)
+    assert res.n_skipped == expected.sum()
+    assert np.all(np.isfinite(res.history["loss"]))  # finite losses, NaN gradients
+    leaves = jax.tree_util.tree_leaves(eqx.filter(res.policy, eqx.is_inexact_array))
+    assert all(np.all(np.isfinite(x)) for x in leaves)
+    assert not _leaves_equal(res.policy, pol)  # the good steps did update
+
+
+def _resume_case(column, states, tmp_path, config, interrupt_at):
+    full = tr.train(column, config, states, seed=7, progress=False)
+    ckpt = tmp_path / "run.ckpt"
+
+    def stop(phase, i, loss):
+        if (phase, i) == interrupt_at:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        tr.train(
+            column,
+            config,
+            states,
+            seed=7,
+            progress=False,
+            checkpoint_path=ckpt,
+            checkpoint_every=2,
+            callback=stop,
+        )
+    assert ckpt.exists() and not glob.glob(os.path.join(tmp_path, ".tmp-*"))
+    resumed = tr.train(
+        column,
+        config,
+        states,
+        seed=7,
+        progress=False,
+        checkpoint_path=ckpt,
+        resume=True,
+        checkpoint_every=2,
+    )
+    assert _leaves_equal(resumed.policy, full.policy)
+    for k in ("loss", "skipped", "phase"):
+        np.testing.assert_array_equal(resumed.history[k], full.history[k])
+    return full, resumed
+
+
+def test_kill_and_resume_is_bit_identical(column, states, tmp_path):
+    config = tr.preset("all", horizon=0.5, schedule=((3, 1), (3, 2)), learning_rate=1e-2)
+    _resume_case(column, states, tmp_path, config, interrupt_at=(0, 4))
+    # A checkpoint of another configuration or seed is refused.
+    other = tr.preset("all", horizon=0.5, schedule=((3, 1), (3, 2)), learning_rate=2e-2)
+    with pytest.raises(UserInputError, match="different configuration or seed"):
+        tr.train(
+            column,
+            other,
+            states,
+            seed=7,
+            checkpoint_path=tmp_path / "run.ckpt",
+            resume=True,
+            progress=False,
+        )
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        tr.train(
+            column,
+            config,
+            states,
+            seed=7,
+            checkpoint_path=tmp_path / "none.ckpt",
+            resume=True,
+            progress=False,
+        )
+    (tmp_path / "bad.ckpt").write_bytes(b"garbage")
+    with pytest.raises(UserInputError, match="not a distil_jax training checkpoint"):
+        tr.train(
+            column,
+            config,
+            states,
+            seed=7,
+            checkpoint_path=tmp_path / "bad.ckpt",
+            resume=True,
+            progress=False,
+        )
+
+
+@pytest.mark.slow
+def test_kill_and_resume_in_the_reg_retrain_phase(column, states, tmp_path):
+    config = tr.preset("reg", horizon=0.5, schedule=((4, 2),), learning_rate=1e-2)
+    full, resumed = _resume_case(column, states, tmp_path, config, interrupt_at=(1, 2))
+    assert resumed.selected_names == full.selected_names
+    assert _leaves_equal(resumed.penalised_policy, full.penalised_policy)
+
+
+def test_bad_inputs_raise(column, states):
+    with pytest.raises(UserInputError, match="unknown preset 'best'"):
+        tr.preset("best")
+    with pytest.raises(ValueError, match="width must be a positive integer"):
+        tr.TrainingConfig(width=0)
+    with pytest.raises(ValueError, match="horizon must be > 0"):
+        tr.TrainingConfig(horizon=0.0)
+    with pytest.raises(ValueError, match="horizon must be > 0"):
+        tr.TrainingConfig(horizon=-5.0)
+    with pytest.raises(ValueError, match="unknown measurement name"):
+        tr.train(column, tr.TrainingConfig(names=("T5", "X9")), states, progress=False)
+    with pytest.raises(ValueError, match=r"initial_states is empty"):
+        tr.train(column, tr.preset("all"), np.zeros((0, 50)), progress=False)
+    with pytest.raises(ValueError, match=r"initial_states must have shape \(N, 50\)"):
+        tr.train(column, tr.preset("all"), np.zeros((4, 49)), progress=False)
+    with pytest.raises(ValueError, match=r"initial_states must have shape \(N, 50\)"):
+        tr.train(column, tr.preset("all"), np.zeros(50), progress=False)
+    with pytest.raises(ValueError, match="non-finite"):
+        tr.train(column, tr.preset("all"), np.full((2, 50), np.nan), progress=False)
+    cfg = tr.preset("all", schedule=((2, 9),), replace=False)
+    with pytest.raises(ValueError, match="batch size 9 exceeds the 8 initial states"):
+        tr.train(column, cfg, states, progress=False)
+    with pytest.raises(ValueError, match="batch size 9 exceeds"):
+        data = tr.make_training_data(column, cfg, states)
+        tr.sample_batch(jax.random.PRNGKey(0), data, 9, replace=False)
+    with pytest.raises(ValueError, match=r"noise_set must have shape \(N, 30\)"):
+        tr.train(column, tr.preset("all"), states, noise_set=np.zeros((3, 4)), progress=False)
+    with pytest.raises(ValueError, match="schedule stage"):
+        tr.TrainingConfig(schedule=((10, 0),))
+    with pytest.raises(ValueError, match="resume=True needs a checkpoint_path"):
+        tr.train(column, tr.preset("all"), states, resume=True, progress=False)
