@@ -1,0 +1,294 @@
+"""``distil-jax train`` and ``distil-jax simulate`` (SPEC §9): outputs, errors, no partial files."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from distil_jax.cli import main
+from distil_jax.closed_loop import simulate_sampled
+from distil_jax.controllers import ConstantController
+from distil_jax.disturbances import read_disturbances
+from distil_jax.measurements import NoiseModel
+from distil_jax.policy import MLPPolicy
+from distil_jax.policy_io import load_policy, save_policy
+from distil_jax.training import open_loop_states
+
+SEQ = "t,F,zF,qF\n0,1,0.5,1\n1.2,1.1,0.5,1\n2.1,1.1,0.45,0.9\n3,1.1,0.45,0.9\n"
+HEADER = (
+    ["t"]
+    + [f"x{i}" for i in range(1, 26)]
+    + [f"M{i}" for i in range(1, 26)]
+    + ["LT", "VB", "F", "zF", "qF"]
+)
+
+
+@pytest.fixture
+def seq_csv(tmp_path):
+    p = tmp_path / "seq.csv"
+    p.write_text(SEQ)
+    return p
+
+
+def _run(capsys, argv):
+    rc = main(argv)
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def _one_line_error(rc, err, match):
+    assert rc == 2
+    lines = [line for line in err.strip().splitlines() if line]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert match in lines[0], lines[0]
+
+
+def test_simulate_constant_csv_and_json(tmp_path, seq_csv, capsys, column):
+    out = tmp_path / "run.csv"
+    rc, stdout, _ = _run(
+        capsys,
+        [
+            "simulate",
+            "--controller",
+            "constant:2.564,3.065",
+            "--disturbances",
+            str(seq_csv),
+            "--out",
+            str(out),
+        ],
+    )
+    assert rc == 0
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    lines = out.read_text().splitlines()
+    assert lines[0].split(",") == HEADER
+    table = np.loadtxt(out, delimiter=",", skiprows=1)
+    np.testing.assert_allclose(table[:, 0], np.arange(0, 3.01, 0.5))
+    np.testing.assert_allclose(table[:, 51:53], [[2.564, 3.065]] * 7)
+    np.testing.assert_allclose(
+        table[:, 53:], [[1, 0.5, 1]] * 3 + [[1.1, 0.5, 1]] * 2 + [[1.1, 0.45, 0.9]] * 2
+    )
+    ref = simulate_sampled(
+        column,
+        ConstantController([2.564, 3.065]),
+        read_disturbances(seq_csv),
+        column.equimolar_state(),
+    )
+    assert summary["total_objective"] == pytest.approx(ref.total_objective, rel=1e-12)
+    assert summary["cumulative_objective"] == pytest.approx(ref.cumulative_objective, abs=1e-15)
+    assert summary["cumulative_objective"] == 0.0  # the run ends before 15 min
+
+
+def test_simulate_saved_policy_noise_and_gain_error(tmp_path, seq_csv, capsys, column):
+    pol = MLPPolicy(column, jax.random.PRNGKey(0))
+    save_policy(tmp_path / "pol", pol, column=column)
+    out = tmp_path / "run.csv"
+    rc, stdout, _ = _run(
+        capsys,
+        [
+            "simulate",
+            "--controller",
+            str(tmp_path / "pol"),
+            "--disturbances",
+            str(seq_csv),
+            "--noise",
+            "extreme",
+            "--seed",
+            "3",
+            "--gain-error",
+            "1.1,0.9",
+            "--t-end",
+            "2.5",
+            "--out",
+            str(out),
+        ],
+    )
+    assert rc == 0
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    table = np.loadtxt(out, delimiter=",", skiprows=1)
+    np.testing.assert_allclose(table[:, 0], np.arange(0, 2.51, 0.5))
+    # Row 0: the applied input is the gain error times the policy at the noisy measurements.
+    eta = NoiseModel(column).extreme(jax.random.PRNGKey(3))
+    z0, d0 = column.equimolar_state(), column.d_nominal
+    u = np.array([1.1, 0.9]) * np.asarray(pol(column.measurements(z0, d0) + eta))
+    np.testing.assert_allclose(table[0, 51:53], u, rtol=1e-9)
+    assert summary["total_objective"] > 0 and summary["noise"] == "extreme"
+
+
+def test_malformed_csv_is_one_line_error_and_no_output(tmp_path, capsys):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,F,zF,qF\n0,1,0.5,1\n1,abc,0.5,1\n")
+    out = tmp_path / "run.csv"
+    rc, _, err = _run(
+        capsys,
+        [
+            "simulate",
+            "--controller",
+            "constant:2.5,3.0",
+            "--disturbances",
+            str(bad),
+            "--out",
+            str(out),
+        ],
+    )
+    _one_line_error(rc, err, "bad.csv")
+    assert not out.exists() and not list(tmp_path.glob(".tmp-*"))
+
+
+def test_corrupt_policy_is_one_line_error_and_no_output(tmp_path, seq_csv, capsys, column):
+    save_policy(tmp_path / "pol", MLPPolicy(column, jax.random.PRNGKey(0)), column=column)
+    leaves = tmp_path / "pol.eqx"
+    leaves.write_bytes(leaves.read_bytes()[:100])
+    out = tmp_path / "run.csv"
+    rc, _, err = _run(
+        capsys,
+        [
+            "simulate",
+            "--controller",
+            str(tmp_path / "pol"),
+            "--disturbances",
+            str(seq_csv),
+            "--out",
+            str(out),
+        ],
+    )
+    _one_line_error(rc, err, "truncated or corrupt")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "controller, match",
+    [
+        ("constant:1,2,3", "2 comma-separated finite numbers"),
+        ("constant:3.0,3.0", "outside the input bounds"),
+        ("nowhere/policy", "neither 'mpc', 'constant:LT,VB' nor a saved policy"),
+    ],
+)
+def test_bad_controller(tmp_path, seq_csv, capsys, controller, match):
+    out = tmp_path / "run.csv"
+    rc, _, err = _run(
+        capsys,
+        ["simulate", "--controller", controller, "--disturbances", str(seq_csv), "--out", str(out)],
+    )
+    _one_line_error(rc, err, match)
+    assert not out.exists()
+
+
+def test_bad_gain_error_and_t_end(tmp_path, seq_csv, capsys):
+    base = [
+        "simulate",
+        "--controller",
+        "constant:2.5,3.0",
+        "--disturbances",
+        str(seq_csv),
+        "--out",
+        str(tmp_path / "o.csv"),
+    ]
+    _one_line_error(*_run(capsys, base + ["--gain-error", "1.1"])[::2], "--gain-error")
+    _one_line_error(*_run(capsys, base + ["--t-end", "-1"])[::2], "--t-end must be > 0")
+
+
+def test_mpc_controller(tmp_path, seq_csv, capsys):
+    try:
+        from distil_jax.nmpc import NMPC  # noqa: F401
+    except ImportError:
+        rc, _, err = _run(
+            capsys,
+            [
+                "simulate",
+                "--controller",
+                "mpc",
+                "--disturbances",
+                str(seq_csv),
+                "--out",
+                str(tmp_path / "o.csv"),
+            ],
+        )
+        _one_line_error(rc, err, "NMPC")
+        return
+    out = tmp_path / "o.csv"
+    rc, stdout, _ = _run(
+        capsys,
+        [
+            "simulate",
+            "--controller",
+            "mpc",
+            "--disturbances",
+            str(seq_csv),
+            "--t-end",
+            "1.0",
+            "--out",
+            str(out),
+        ],
+    )
+    assert rc == 0 and "cumulative_objective" in json.loads(stdout.strip().splitlines()[-1])
+    assert np.loadtxt(out, delimiter=",", skiprows=1).shape == (3, 56)
+
+
+@pytest.fixture(scope="module")
+def region_file(tmp_path_factory, column):
+    path = tmp_path_factory.mktemp("region") / "region.npz"
+    np.savez(path, initial_states=np.asarray(open_loop_states(column, jax.random.PRNGKey(11), 8)))
+    return path
+
+
+def test_train_saves_refuses_overwrite_and_resumes(tmp_path, region_file, capsys):
+    out = tmp_path / "pols" / "all"
+    argv = [
+        "train",
+        "--preset",
+        "all",
+        "--out",
+        str(out),
+        "--region",
+        str(region_file),
+        "--iterations",
+        "4",
+        "--batch",
+        "2",
+        "--horizon",
+        "0.5",
+        "--seed",
+        "1",
+        "--checkpoint-every",
+        "2",
+        "--no-progress",
+    ]
+    rc, stdout, _ = _run(capsys, argv)
+    assert rc == 0
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    assert summary["iterations"] == 4 and len(summary["selected_measurements"]) == 30
+    policy, meta = load_policy(out)
+    assert meta["seed"] == 1 and meta["training_config"]["preset"] == "all"
+    assert len(meta["loss_history"]) == 4 and (tmp_path / "pols" / "all.ckpt").exists()
+    # Never overwrite without --force.
+    rc, _, err = _run(capsys, argv)
+    _one_line_error(rc, err, "refusing to overwrite the existing policy")
+    assert load_policy(out)[1]["leaves_sha256"] == meta["leaves_sha256"]
+    # --resume from the finished checkpoint reproduces the same parameters.
+    rc, _, _ = _run(capsys, argv + ["--resume", "--force"])
+    assert rc == 0 and load_policy(out)[1]["leaves_sha256"] == meta["leaves_sha256"]
+
+
+def test_train_bad_inputs(tmp_path, region_file, capsys):
+    base = ["train", "--out", str(tmp_path / "p"), "--no-progress"]
+    _one_line_error(*_run(capsys, base + ["--preset", "best"])[::2], "unknown preset 'best'")
+    _one_line_error(
+        *_run(capsys, base + ["--preset", "all", "--iterations", "0"])[::2],
+        "--iterations must be a positive integer",
+    )
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, states=np.zeros((3, 50)))
+    _one_line_error(
+        *_run(capsys, base + ["--preset", "all", "--region", str(bad)])[::2],
+        "no array 'initial_states'",
+    )
+    np.savez(bad, initial_states=np.zeros((3, 49)))
+    _one_line_error(
+        *_run(capsys, base + ["--preset", "all", "--region", str(bad)])[::2], "shape (N >= 1, 50)"
+    )
+    _one_line_error(
+        *_run(capsys, base + ["--preset", "all", "--region", str(region_file), "--resume"])[::2],
+        "no checkpoint",
+    )
+    assert not (tmp_path / "p.eqx").exists()

@@ -1,0 +1,135 @@
+"""Saving and loading policies: round trip, metadata, refusal to overwrite, every bad file."""
+
+import json
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from distil_jax import Column
+from distil_jax.errors import UserInputError
+from distil_jax.policy import MLPPolicy
+from distil_jax.policy_io import FORMAT_VERSION, load_policy, policy_paths, save_policy
+
+
+@pytest.fixture
+def policy(column):
+    p = MLPPolicy(column, jax.random.PRNGKey(8), names=["T5", "T10", "T16", "T21"], width=150)
+    # Trained-looking values, so that a load from a fresh template cannot pass by accident.
+    return eqx.tree_at(lambda q: q.H, p, jnp.array([0.5, -1.25, 2.0, 0.003]))
+
+
+def _save(tmp_path, policy, column, **kw):
+    return save_policy(
+        tmp_path / "sel",
+        policy,
+        column=column,
+        training_config={"preset": "sel", "width": 150},
+        seed=5,
+        loss_history=np.array([3.0, 2.0, np.nan, 1.0]),
+        loss_summary={"final": 1.0},
+        **kw,
+    )
+
+
+def _equal(a, b):
+    la = jax.tree_util.tree_leaves(eqx.filter(a, eqx.is_array))
+    lb = jax.tree_util.tree_leaves(eqx.filter(b, eqx.is_array))
+    return all(np.array_equal(x, y) for x, y in zip(la, lb, strict=True))
+
+
+def test_round_trip_and_metadata(tmp_path, column, policy):
+    leaves, meta_path = _save(tmp_path, policy, column)
+    assert (leaves, meta_path) == policy_paths(tmp_path / "sel.eqx")
+    loaded, meta = load_policy(tmp_path / "sel")
+    assert _equal(loaded, policy) and loaded.measurement_names == policy.measurement_names
+    y = column.measurements(column.equimolar_state(), column.d_nominal)
+    np.testing.assert_array_equal(loaded(y), policy(y))
+    assert meta["format_version"] == FORMAT_VERSION
+    assert meta["measurement_names"] == ["T5", "T10", "T16", "T21"] and meta["width"] == 150
+    assert meta["seed"] == 5 and meta["training_config"]["preset"] == "sel"
+    assert meta["loss_summary"] == {"final": 1.0}
+    assert meta["loss_history"] == [3.0, 2.0, None, 1.0]
+    assert "package_version" in meta
+    # Loading by the .eqx path works too.
+    assert _equal(load_policy(leaves)[0], policy)
+
+
+def test_never_overwrites_without_force(tmp_path, column, policy):
+    _save(tmp_path, policy, column)
+    other = eqx.tree_at(lambda q: q.b1, policy, jnp.array([1.0, 2.0]))
+    with pytest.raises(FileExistsError, match="refusing to overwrite the existing policy"):
+        _save(tmp_path, other, column)
+    assert _equal(load_policy(tmp_path / "sel")[0], policy)
+    _save(tmp_path, other, column, force=True)
+    assert _equal(load_policy(tmp_path / "sel")[0], other)
+
+
+def test_wrong_version(tmp_path, column, policy):
+    _, meta_path = _save(tmp_path, policy, column)
+    meta = json.loads(open(meta_path).read())
+    meta["format_version"] = 99
+    open(meta_path, "w").write(json.dumps(meta))
+    with pytest.raises(UserInputError, match="format version 99"):
+        load_policy(tmp_path / "sel")
+
+
+def test_truncated_and_corrupt_leaves(tmp_path, column, policy):
+    leaves, _ = _save(tmp_path, policy, column)
+    data = open(leaves, "rb").read()
+    open(leaves, "wb").write(data[: len(data) // 2])
+    with pytest.raises(UserInputError, match="truncated or corrupt"):
+        load_policy(tmp_path / "sel")
+    flipped = bytearray(data)
+    flipped[len(data) // 2] ^= 0xFF
+    open(leaves, "wb").write(bytes(flipped))
+    with pytest.raises(UserInputError, match="truncated or corrupt"):
+        load_policy(tmp_path / "sel")
+
+
+def test_corrupt_or_missing_metadata(tmp_path, column, policy):
+    leaves, meta_path = _save(tmp_path, policy, column)
+    open(meta_path, "w").write("{not json")
+    with pytest.raises(UserInputError, match="metadata .* is corrupt"):
+        load_policy(tmp_path / "sel")
+    open(meta_path, "w").write(json.dumps({"hello": 1}))
+    with pytest.raises(UserInputError, match="not distil_jax policy metadata"):
+        load_policy(tmp_path / "sel")
+    import os
+
+    os.unlink(meta_path)
+    with pytest.raises(UserInputError, match="metadata file .* is missing"):
+        load_policy(tmp_path / "sel")
+    os.unlink(leaves)
+    with pytest.raises(UserInputError, match="no saved policy"):
+        load_policy(tmp_path / "sel")
+
+
+def test_mismatched_architecture(tmp_path, column, policy):
+    _, meta_path = _save(tmp_path, policy, column)
+    meta = json.loads(open(meta_path).read())
+    for field, value, match in (
+        ("width", 149, "does not match its metadata"),
+        ("measurement_names", ["T5", "T10", "T16"], "does not match its metadata"),
+        ("measurement_names", ["T5", "T10", "T16", "T99"], "does not fit this column"),
+        ("policy_class", "Transformer", "unknown policy class"),
+    ):
+        bad = dict(meta, **{field: value})
+        open(meta_path, "w").write(json.dumps(bad))
+        with pytest.raises(UserInputError, match=match):
+            load_policy(tmp_path / "sel")
+    open(meta_path, "w").write(json.dumps(meta))
+    col_a = Column(n_stages=41, feed_stage=21, alpha=1.5)
+    with pytest.raises(UserInputError, match="mismatched architecture"):
+        load_policy(tmp_path / "sel", col_a)
+    del meta["width"]
+    open(meta_path, "w").write(json.dumps(meta))
+    with pytest.raises(UserInputError, match="incomplete"):
+        load_policy(tmp_path / "sel")
+
+
+def test_only_mlp_policies_are_saved(tmp_path):
+    with pytest.raises(TypeError, match="MLPPolicy"):
+        save_policy(tmp_path / "x", object())
