@@ -37,3 +37,31 @@ def column_a():
     return distil_jax.Column(
         n_stages=41, feed_stage=21, alpha=1.5, LT_nominal=2.70629, VB_nominal=3.20629
     )
+
+
+@pytest.fixture(scope="session")
+def quick_study(tmp_path_factory):
+    """``distil-jax reproduce --quick`` run once per test session (through the real CLI)."""
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path_factory.mktemp("quick") / "study"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "distil_jax.cli",
+            "reproduce",
+            "--quick",
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=1800,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    return out, summary

@@ -1,0 +1,169 @@
+"""``distil-jax reproduce --quick`` end to end: every file, sane results, resume, no overwrite."""
+
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from distil_jax.reproduce import POLICY_NAMES
+
+pytestmark = pytest.mark.slow
+
+CONTROLLERS = ("mpc", *POLICY_NAMES)
+NN_STUDIES = ("no_noise", "one_noise", "mean_noise", "extreme_mean", "extreme_worst", "gain_error")
+
+
+def _cli(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "distil_jax.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=1800,
+    )
+
+
+def test_every_output_exists(quick_study):
+    out, summary = quick_study
+    assert summary["preset"] == "quick"
+    for rel in (
+        "results.json",
+        "results.md",
+        "sequences/train.csv",
+        "sequences/test.csv",
+        "region/region.npz",
+        "reproduce.json",
+    ):
+        assert (out / rel).is_file(), rel
+    for name in POLICY_NAMES:
+        assert (out / "policies" / f"{name}.eqx").is_file()
+        assert (out / "policies" / f"{name}.json").is_file()
+        assert not (out / "policies" / f"{name}.ckpt").exists()  # superseded by the policy
+    results = json.loads((out / "results.json").read_text())
+    assert results["figures"]
+    for rel in results["figures"]:
+        path = out / rel
+        assert path.is_file() and path.stat().st_size > 5000, rel
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    expected = {
+        "disturbances_test.png",
+        "region_violin.png",
+        "temperature_mpc.png",
+        "gain_error.png",
+        "training_loss.png",
+        "reg_selection.png",
+    }
+    for name in POLICY_NAMES:
+        expected |= {
+            f"temperature_{name}.png",
+            f"noise_output_{name}.png",
+            f"noise_temperature_{name}.png",
+            f"extreme_output_{name}.png",
+            f"extreme_temperature_{name}.png",
+        }
+    assert expected <= {os.path.basename(f) for f in results["figures"]}
+
+
+def test_results_are_sane(quick_study):
+    out, _ = quick_study
+    results = json.loads((out / "results.json").read_text())
+    assert results["quick"] is True and results["preset"] == "quick"
+    ctrl = results["controllers"]
+    assert set(ctrl) == set(CONTROLLERS)
+    assert math.isfinite(ctrl["mpc"]["no_noise"]) and ctrl["mpc"]["no_noise"] > 0
+    assert math.isfinite(ctrl["mpc"]["gain_error"])
+    assert ctrl["mpc"]["ratio_to_mpc"]["no_noise"] == pytest.approx(1.0)
+    for name in POLICY_NAMES:
+        m = ctrl[name]
+        for study in NN_STUDIES:
+            assert math.isfinite(m[study]) and m[study] > 0, (name, study)
+            assert m["ratio_to_mpc"][study] == pytest.approx(m[study] / ctrl["mpc"]["no_noise"])
+        assert m["extreme_worst"] >= m["extreme_mean"]
+        assert m["n_noise"] >= 100 and m["n_extreme"] >= 20
+    assert ctrl["all_nonoise"]["training"]["iterations"] > 0
+    sel = results["selected_measurements"]
+    assert sel["paper"] == ["T1", "T3", "T5", "T6", "T7", "T10", "T13", "F", "qF"]
+    assert 1 <= len(sel["reg"]) <= 30
+    assert set(results["findings"]) == {
+        "sel_most_robust_to_gain_error",
+        "all_nonoise_more_noise_sensitive",
+    }
+    md = (out / "results.md").read_text()
+    assert "QUICK PRESET" in md and "κ_mpc" in md and "0.0076" in md  # beside the paper's values
+
+
+def test_saved_policies_simulate(quick_study, tmp_path):
+    out, _ = quick_study
+    csv = tmp_path / "sel.csv"
+    proc = _cli(
+        "simulate",
+        "--controller",
+        str(out / "policies" / "sel"),
+        "--disturbances",
+        str(out / "sequences" / "test.csv"),
+        "--t-end",
+        "20",
+        "--noise",
+        "sample",
+        "--seed",
+        "3",
+        "--out",
+        str(csv),
+    )
+    assert proc.returncode == 0, proc.stderr
+    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert math.isfinite(res["cumulative_objective"]) and math.isfinite(res["total_objective"])
+    assert csv.read_text().splitlines()[0].startswith("t,x1,")
+
+
+def test_rerun_refuses_then_resumes_and_force_keeps_old(quick_study, tmp_path):
+    src, _ = quick_study
+    out = tmp_path / "copy"
+    shutil.copytree(src, out)
+    # A finished study is never overwritten without --force.
+    proc = _cli("reproduce", "--quick", "--out", str(out), "--no-progress")
+    assert proc.returncode == 2 and "already holds a finished study" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    # Other settings into an unfinished run: refused.
+    os.unlink(out / "results.json")
+    proc = _cli("reproduce", "--out", str(out), "--no-progress")
+    assert proc.returncode == 2 and "other settings" in proc.stderr
+    # Interrupted run (one evaluation and the results missing): resumes, reusing the rest.
+    os.unlink(out / "evaluations" / "sel.npz")
+    stamps = {p: os.stat(out / "policies" / p).st_mtime_ns for p in os.listdir(out / "policies")}
+    mpc_stamp = os.stat(out / "evaluations" / "mpc.npz").st_mtime_ns
+    proc = _cli("reproduce", "--quick", "--out", str(out), "--no-progress")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "resuming" in proc.stdout
+    assert (out / "evaluations" / "sel.npz").is_file() and (out / "results.json").is_file()
+    assert stamps == {p: os.stat(out / "policies" / p).st_mtime_ns for p in stamps}
+    assert os.stat(out / "evaluations" / "mpc.npz").st_mtime_ns == mpc_stamp
+    new = json.loads((out / "results.json").read_text())
+    old = json.loads((src / "results.json").read_text())
+    assert new["controllers"]["sel"]["no_noise"] == old["controllers"]["sel"]["no_noise"]
+    # --force: the earlier contents are moved aside, never deleted.
+    (out / "results.json").write_text(json.dumps(new))  # keep it finished
+    marker = (out / "results.json").read_text()
+    os.makedirs(out / "previous", exist_ok=True)
+    from distil_jax.reproduce import _prepare_dir, PRESETS  # noqa: I001
+
+    _prepare_dir(str(out), PRESETS["quick"], 0, force=True)
+    backups = os.listdir(out / "previous")
+    assert len(backups) == 1
+    assert (out / "previous" / backups[0] / "results.json").read_text() == marker
+    assert (out / "previous" / backups[0] / "policies" / "sel.eqx").is_file()
+    assert not (out / "results.json").exists()
+
+
+def test_bad_out_is_refused(tmp_path):
+    (tmp_path / "notes.txt").write_text("mine")
+    proc = _cli("reproduce", "--quick", "--out", str(tmp_path), "--no-progress")
+    assert proc.returncode == 2 and "not made by `distil-jax reproduce`" in proc.stderr
+    assert (tmp_path / "notes.txt").read_text() == "mine"
+    f = tmp_path / "file"
+    f.write_text("x")
+    proc = _cli("reproduce", "--quick", "--out", str(f), "--no-progress")
+    assert proc.returncode == 2 and "not a directory" in proc.stderr
