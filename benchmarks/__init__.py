@@ -222,9 +222,6 @@ def training_setup(
     policy = training.initial_policy(column, config, seed)
     params, static = eqx.partition(policy, eqx.is_inexact_array)
     optim = training.make_optimizer(config)
-    # Strongly typed counters: train() starts from weak-typed ``jnp.array(0)``, which makes its
-    # second step retrace and recompile once (the first step returns strong int64 counters).
-    count = jnp.zeros((), jnp.int64)
-    state = training.TrainState(params, optim.init(params), count, count)
+    state = training.TrainState.initial(params, optim)
     opts = SolverOptions(rtol=config.rtol, atol=config.atol) if options is None else options
     return TrainingSetup(column, config, data, policy, static, optim, opts, state)

@@ -9,9 +9,10 @@ disturbances drawn as training draws them):
 * gradient — reverse mode through :func:`distil_jax.closed_loop.trajectory_objective` (the
   training loss of one sample) with respect to the policy parameters, jitted.
 
-The gradient error is relative (2-norm over all parameters) to the tightest explicit run of the
-same horizon. Two horizons: the training horizon (20 min) and a long one (200 min), where the
-fast liquid mode holds explicit solvers to small steps and implicit ones may win.
+The gradient error is relative (2-norm over all parameters) to the reference run of the same
+horizon (Tsit5 at 1e-8/1e-10 for the training horizon; the default for the long one). Two
+horizons: the training horizon (20 min) and a long one (200 min), where the fast liquid mode holds
+explicit solvers to small steps and implicit ones may win.
 """
 
 from __future__ import annotations
@@ -58,8 +59,7 @@ def _configs(quick: bool, horizon_long: float):
             SolverOptions(adjoint=diffrax.BacksolveAdjoint()),
             False,
         ),
-        (horizon_long, ref[0], ref[1], True),
-        (horizon_long, "Tsit5 1e-6/1e-8 (default)", SolverOptions(), False),
+        (horizon_long, "Tsit5 1e-6/1e-8 (default)", SolverOptions(), True),
         (horizon_long, "Kvaerno3 1e-6/1e-8", SolverOptions(solver=diffrax.Kvaerno3()), False),
     ]
 
@@ -141,8 +141,9 @@ def run(quick: bool = False) -> Result:
         "Forward = simulate_batch of the single trajectory; gradient = jitted value_and_grad of "
         "trajectory_objective w.r.t. the policy parameters; medians of "
         f"{repeats} calls after the first; compile = both first calls minus their medians.",
-        "grad. rel. error: ‖g − g_ref‖ / ‖g_ref‖ with g_ref the Tsit5 1e-8/1e-10 gradient of the "
-        "same horizon. BacksolveAdjoint solves the adjoint ODE backwards (approximate gradient).",
+        "grad. rel. error: ‖g − g_ref‖ / ‖g_ref‖ with g_ref the 'reference' row of the same "
+        "horizon (Tsit5 1e-8/1e-10 at the short one, the default at the long one). "
+        "BacksolveAdjoint solves the adjoint ODE backwards (approximate gradient).",
     ]
     return Result(
         name="solvers",
