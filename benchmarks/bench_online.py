@@ -1,10 +1,11 @@
 """Item 3 — online cost: one NN policy evaluation vs one warm-started NMPC solve.
 
 The NN side is :class:`distil_jax.policy.MLPPolicy` (κ_all's architecture: 30 inputs, width 30)
-evaluated on one measurement vector, jitted, result ready on the host. Two ways of calling it are
-timed: ``jax.jit`` (what a user writes; includes JAX's per-call dispatch) and the ahead-of-time
-compiled executable (``jit(...).lower(...).compile()``, dispatch without tracing-cache lookup);
-a NumPy copy of the same network is timed for context (not a figure of the issue).
+evaluated on one measurement vector, jitted, result ready on the host. Three ways of calling it
+are timed: ``jax.jit`` with the weights as constants of the compiled function (a deployed,
+trained controller: one input buffer), ``jax.jit`` with the weights as arguments (six buffers to
+dispatch) and the ahead-of-time compiled executable of the latter
+(``jit(...).lower(...).compile()``); a NumPy copy of the network is timed for context.
 The NMPC side is :class:`distil_jax.nmpc.controller.NMPC` (CasADi + IPOPT, SPEC §6) driven by the
 project's sampled-data closed loop (:func:`distil_jax.closed_loop.simulate_sampled`) from the
 nominal steady state through a feed-flow step, so every solve after the first is warm-started from
@@ -31,6 +32,10 @@ def _policy_timings(policy, y, repeats: int) -> dict[str, float]:
     jax.block_until_ready(f(policy, y))
     compiled = jax.jit(lambda p, v: p(v)).lower(policy, y).compile()
     jax.block_until_ready(compiled(policy, y))
+    # A deployed (trained, fixed) policy: the weights are constants of the compiled function, so
+    # a call passes one buffer (the measurements) instead of six.
+    baked = jax.jit(lambda v: policy(v))
+    jax.block_until_ready(baked(y))
 
     def per_call(fn, n_inner: int = 200) -> float:
         times = []
@@ -48,6 +53,7 @@ def _policy_timings(policy, y, repeats: int) -> dict[str, float]:
     y_np = np.asarray(y)
     return {
         "jit": per_call(f),
+        "baked": per_call(lambda _p, v: baked(v)),
         "aot": per_call(compiled),
         "numpy": per_call(lambda _p, _v: np_policy(y_np)),
     }
@@ -86,14 +92,17 @@ def run(quick: bool = False) -> Result:
 
     ratio_jit = median / pol["jit"]
     ratio_aot = median / pol["aot"]
+    ratio_baked = median / pol["baked"]
     rows = [
-        ["NN policy, jax.jit call", f"{pol['jit'] * 1e6:.1f} µs", "", ""],
+        ["NN policy, jax.jit, weights as constants", f"{pol['baked'] * 1e6:.1f} µs", "", ""],
+        ["NN policy, jax.jit, weights as arguments", f"{pol['jit'] * 1e6:.1f} µs", "", ""],
         ["NN policy, AOT-compiled call", f"{pol['aot'] * 1e6:.1f} µs", "", ""],
         ["NN policy, NumPy copy (context)", f"{pol['numpy'] * 1e6:.1f} µs", "", ""],
         ["NMPC solve, warm (median)", f"{median * 1e3:.1f} ms", f"{np.median(iters):.0f}", ""],
         ["NMPC solve, warm (p95)", f"{p95 * 1e3:.1f} ms", f"{iters.max()}", ""],
         ["NMPC solve, cold (first)", f"{cold * 1e3:.1f} ms", f"{records[0].iterations}", ""],
-        ["ratio NMPC median / NN (jit)", f"{ratio_jit:.3g}", "", ">= 1e4"],
+        ["ratio NMPC median / NN (jit, constants)", f"{ratio_baked:.3g}", "", ">= 1e4"],
+        ["ratio NMPC median / NN (jit, arguments)", f"{ratio_jit:.3g}", "", ">= 1e4"],
         ["ratio NMPC median / NN (AOT)", f"{ratio_aot:.3g}", "", ">= 1e4"],
     ]
     notes = [
@@ -107,7 +116,8 @@ def run(quick: bool = False) -> Result:
         name="online",
         title=TITLE,
         figures=[
-            Figure("NMPC solve / NN policy eval (jit)", ratio_jit, ">= 1e4"),
+            Figure("NMPC solve / NN eval (jit, weights constant)", ratio_baked, ">= 1e4"),
+            Figure("NMPC solve / NN eval (jit, weights as args)", ratio_jit, ">= 1e4"),
             Figure("NMPC solve median", median * 1e3, "", "ms"),
             Figure("NMPC solve p95", p95 * 1e3, "", "ms"),
         ],
@@ -123,6 +133,8 @@ def run(quick: bool = False) -> Result:
             "nmpc_cold_s": cold,
             "n_warm_solves": len(warm),
             "ratio_jit": ratio_jit,
+            "ratio_baked": ratio_baked,
+            "policy_baked_s": pol["baked"],
             "ratio_aot": ratio_aot,
         },
     )
