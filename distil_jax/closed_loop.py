@@ -25,10 +25,15 @@ their change times, and ``cost_start``, are given to the step-size controller as
 (``diffrax.ClipStepSizeController``) so the solver steps up to just before and restarts just after
 each discontinuity instead of rejecting steps to locate it.
 
-Solver defaults (PERFORMANCE.md, measured in ``benchmarks/bench_training.py``): Tsit5 with a PID
-controller at rtol 1e-6, atol 1e-8. The fastest liquid mode (≈ −33 min⁻¹) holds an explicit solver
-to ≈ 0.1 min steps, so a 20-minute training horizon takes ≈ 200 steps, where explicit is fastest;
-for long horizons an implicit solver (``diffrax.Kvaerno5()``) can be passed as ``solver``.
+Solver defaults (measured with ``benchmarks/bench_training.py --compare-solvers``): Tsit5 with a
+PID controller at rtol 1e-6, atol 1e-8. The fastest liquid mode (≈ −33 min⁻¹) holds an explicit
+solver to ≈ 0.1 min steps (≈ 245 steps for 20 min, ≈ 2400 for 200 min). The implicit Kvaerno5
+takes far fewer steps (58 / 141) but each costs a Newton solve with the policy inside the
+Jacobian; one gradient step at minibatch 8 (untrained κ_all policy, 2 shared cores) took
+Tsit5 135 ms / 2.3 s, Dopri5 116 ms / 1.8 s, Kvaerno5 3.0 s / 7.6 s at 20 / 200 min, so an explicit
+solver is used at both horizons. Any diffrax solver can be passed through
+:class:`SolverOptions`. ``RecursiveCheckpointAdjoint`` (exact gradients of the discretised
+solve; BacksolveAdjoint's are approximate) is the default adjoint.
 ``max_steps`` defaults to ``64 + 40·(t1 − t0)`` (≈ 4× the explicit step count), tight because the
 reverse-mode cost of ``RecursiveCheckpointAdjoint`` grows with it.
 
