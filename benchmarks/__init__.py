@@ -157,6 +157,7 @@ class TrainingSetup:
 
     def step(self, key, batch: int):
         import jax
+        import jax.numpy as jnp
 
         from distil_jax import training
 
@@ -168,8 +169,8 @@ class TrainingSetup:
             key,
             batch,
             float(self.config.horizon),
-            float(self.config.l1),
-            float(self.config.l2_mix),
+            jnp.asarray(self.config.l1, jnp.float64),
+            jnp.asarray(self.config.l2_mix, jnp.float64),
             self.config.replace,
             self.optim,
             self.options,
@@ -222,6 +223,6 @@ def training_setup(
     policy = training.initial_policy(column, config, seed)
     params, static = eqx.partition(policy, eqx.is_inexact_array)
     optim = training.make_optimizer(config)
-    state = training.TrainState.initial(params, optim)
+    state = training.TrainState.initial(params, optim, config.learning_rate)
     opts = SolverOptions(rtol=config.rtol, atol=config.atol) if options is None else options
     return TrainingSetup(column, config, data, policy, static, optim, opts, state)

@@ -47,12 +47,13 @@ def _child(quick: bool) -> dict:
     params = eqx.filter(setup.policy, eqx.is_inexact_array)
     samples = setup.samples(jax.random.PRNGKey(9), batch)
     one = jax.devices()[0]
+    l1, l2 = jax.device_put((np.float64(0.0), np.float64(0.99)), one)
     out = {}
 
     def single():
         b, p, c = jax.device_put((samples, params, setup.column), one)
         out["single"] = jax.block_until_ready(
-            sharding._value_and_grad(p, setup.static, c, b, horizon, 0.0, 0.99, setup.options)
+            sharding._value_and_grad(p, setup.static, c, b, horizon, l1, l2, setup.options)
         )
 
     mesh = sharding.batch_mesh()

@@ -47,6 +47,7 @@ from typing import Any
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
@@ -163,6 +164,5 @@ def loss_and_grad(
     batch = shard_batch(tuple(batch), mesh)
     params = replicate(params, mesh)
     column = replicate(column, mesh)
-    return _value_and_grad(
-        params, static, column, batch, float(horizon), float(l1), float(l2_mix), opts
-    )
+    l1, l2_mix = (jnp.asarray(v, jnp.float64) for v in (l1, l2_mix))  # traced, as in training
+    return _value_and_grad(params, static, column, batch, float(horizon), l1, l2_mix, opts)
