@@ -61,7 +61,7 @@ def _step_timer(column, config, data, batch, opts):
     params, static = eqx.partition(pol, eqx.is_inexact_array)
     optim = make_optimizer(config)
     state = TrainState.initial(params, optim, config.learning_rate)
-    l1, l2 = jnp.asarray(0.0), jnp.asarray(config.l2_mix)
+    l1, l2 = jnp.asarray(0.0, jnp.float64), jnp.asarray(config.l2_mix, jnp.float64)
     counter = iter(range(10**9))
 
     def call():

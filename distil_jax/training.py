@@ -404,8 +404,50 @@ _RMSPROP = optax.inject_hyperparams(optax.rmsprop)(
 _TRACE_COUNT = {"make_step": 0}
 
 
-@eqx.filter_jit
 def make_step(
+    state: TrainState,
+    static,
+    column: Column,
+    data: TrainingData,
+    key: PRNGKeyArray,
+    batch_size: int,
+    horizon: float,
+    l1,
+    l2_mix,
+    replace: bool,
+    optim: optax.GradientTransformation,
+    opts: SolverOptions,
+):
+    """One iteration: sample, loss and gradient through the closed loop, guarded RMSProp update.
+
+    ``static`` is the non-array part of the policy (``eqx.partition(policy,
+    eqx.is_inexact_array)[1]``), ``state.params`` the rest; ``batch_size``, ``horizon``,
+    ``replace``, ``optim`` and ``opts`` are static (changing them recompiles); ``l1``/``l2_mix``
+    (the elastic net's λ1, λ2) and the learning rate (in ``state.opt_state``) are traced.
+    Returns ``(new_state, loss, info)`` where ``info`` has per-trajectory ``J`` and ``ok`` and the
+    flag ``skipped`` (the update was not applied: non-finite loss/gradient or a failed solve).
+    """
+    # Normalise the traced scalars so that a Python float and an array hit the same compilation.
+    l1 = jnp.asarray(l1, jnp.float64)
+    l2_mix = jnp.asarray(l2_mix, jnp.float64)
+    return _make_step(
+        state,
+        static,
+        column,
+        data,
+        key,
+        int(batch_size),
+        float(horizon),
+        l1,
+        l2_mix,
+        bool(replace),
+        optim,
+        opts,
+    )
+
+
+@eqx.filter_jit
+def _make_step(
     state: TrainState,
     static,
     column: Column,
@@ -419,11 +461,6 @@ def make_step(
     optim: optax.GradientTransformation,
     opts: SolverOptions,
 ):
-    """One iteration: sample, loss and gradient through the closed loop, guarded RMSProp update.
-
-    Returns ``(new_state, loss, info)`` where ``info`` has per-trajectory ``J`` and ``ok`` and the
-    flag ``skipped`` (the update was not applied: non-finite loss/gradient or a failed solve).
-    """
     _TRACE_COUNT["make_step"] += 1
     batch = sample_batch(key, data, batch_size, replace)
     (loss, (J, ok)), grads = eqx.filter_value_and_grad(_loss, has_aux=True)(

@@ -37,7 +37,7 @@ def _step_args(column, config, states, noise_set=None):
 
 def _step(state, static, column, data, key, optim):
     """One training step at batch 2, horizon 0.5 min, no penalty (as :func:`tr.train` calls it)."""
-    l1, l2 = jnp.asarray(0.0), jnp.asarray(0.99)
+    l1, l2 = jnp.asarray(0.0, jnp.float64), jnp.asarray(0.99, jnp.float64)  # as train passes them
     return tr.make_step(
         state, static, column, data, key, 2, 0.5, l1, l2, True, optim, SolverOptions()
     )
