@@ -110,6 +110,7 @@ def test_nonoise_preset_ignores_a_given_noise_set(column, states):
         assert np.all(np.isin(np.asarray(ds[:, j]), levels[:, j]))
 
 
+@pytest.mark.slow
 def test_elastic_net_removes_inputs_and_retrain_keeps_them_out(column, states):
     """Large λ1 drives the small H entries to (oscillate about) zero; they are dropped.
 
@@ -180,6 +181,7 @@ class _NaNGradPolicy(AbstractPolicy):
         return self.mlp(y) + extra
 
 
+@pytest.mark.slow
 def test_injected_nan_gradient_skipped_training_continues(column, states):
     mlp = MLPPolicy(column, jax.random.PRNGKey(2))
     pol = _NaNGradPolicy(select_measurements(column), mlp, jnp.array(1.0))
@@ -278,7 +280,6 @@ def test_kill_and_resume_is_bit_identical(column, states, tmp_path):
         )
 
 
-@pytest.mark.slow
 def test_kill_and_resume_in_the_reg_retrain_phase(column, states, tmp_path):
     config = tr.preset("reg", horizon=0.5, schedule=((4, 2),), learning_rate=1e-2)
     full, resumed = _resume_case(column, states, tmp_path, config, interrupt_at=(1, 2))
