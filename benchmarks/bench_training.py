@@ -34,6 +34,7 @@ from distil_jax.column import Column
 from distil_jax.measurements import NoiseModel
 from distil_jax.training import (
     TrainState,
+    _make_step,
     initial_policy,
     make_optimizer,
     make_step,
@@ -109,10 +110,39 @@ def main(argv=None) -> None:
     print(f"jax {jax.__version__}, diffrax {diffrax.__version__}, devices {jax.devices()}")
     print(f"horizon {args.horizon:g} min, Tsit5 + PID(rtol 1e-6, atol 1e-8), recursive checkpoints")
 
+    # Compile alone (ahead of time: trace + lower, then XLA compile) of the batch-1 step.
+    pol = initial_policy(column, config, 0)
+    params, static = eqx.partition(pol, eqx.is_inexact_array)
+    state = TrainState.initial(params, make_optimizer(config), config.learning_rate)
+    step_args = (
+        state,
+        static,
+        column,
+        data,
+        jax.random.PRNGKey(0),
+        1,
+        float(config.horizon),
+        jnp.asarray(0.0),
+        jnp.asarray(config.l2_mix),
+        True,
+        make_optimizer(config),
+        opts,
+    )
+    tic = time.perf_counter()
+    lowered = _make_step.lower(*step_args)
+    traced = time.perf_counter() - tic
+    lowered.compile()
+    compiled = time.perf_counter() - tic - traced
+    print(
+        f"compile of the training step (batch 1), ahead of time: {traced + compiled:.2f} s "
+        f"(trace + lower {traced:.2f} s, XLA {compiled:.2f} s)"
+    )
     for batch in (1, 64):
         first, warm = time_step(column, config, data, batch, opts, args.repeats)
         if batch == 1:
-            print(f"compile time of the training step (batch 1): {first - warm:.2f} s")
+            print(
+                f"first call minus warm call of the training step (batch 1): {first - warm:.2f} s"
+            )
         print(f"training step, minibatch {batch:3d}: {warm * 1e3:9.1f} ms per step")
 
     policy = initial_policy(column, config, 0)
