@@ -130,11 +130,22 @@ def render_markdown(info, results, *, quick: bool, wall: float) -> str:
         "## Machine",
         "",
         f"- Date: {info['date']}; suite wall time {wall:.0f} s",
-        f"- CPU: {info['cpu']}, {info['cores']} cores; load average at start "
-        f"{info['load_average']}",
+        f"- CPU: {info['cpu']}, {info['cores']} cores; load average (1, 5, 15 min) at start "
+        f"{info['load_average']}"
+        + (f", at end {info['load_average_end']}" if info.get("load_average_end") else ""),
         f"- OS: {info['os']}; Python {info['python']}",
         f"- JAX devices: {', '.join(info['jax_devices'])}",
         "- Versions: " + ", ".join(f"{k} {val}" for k, val in v.items()),
+    ]
+    # The suite itself keeps about `cores` threads busy; more load means other work competed.
+    loads = info["load_average"] + info.get("load_average_end", [])
+    if loads and info["cores"] and max(loads) > info["cores"] + 1:
+        lines.append(
+            f"- **Shared machine**: the load average exceeded {info['cores'] + 1} on "
+            f"{info['cores']} cores, so other work competed for the CPU during the run; absolute "
+            "times are inflated and noisy (the side-by-side ratios less so)."
+        )
+    lines += [
         "",
         "## Summary",
         "",
@@ -189,6 +200,34 @@ def run_suite(names: list[str], *, quick: bool) -> dict[str, Result | str]:
     return results
 
 
+def _results_from_json(payload: dict) -> dict[str, Result | str]:
+    from benchmarks import Figure
+
+    out: dict[str, Result | str] = {}
+    for name, r in payload["results"].items():
+        if isinstance(r, str):
+            out[name] = r
+            continue
+        figures = [Figure(f["name"], f["value"], f["target"], f["unit"]) for f in r["figures"]]
+        out[name] = Result(
+            name, r["title"], figures, r["columns"], r["rows"], r["notes"], r.get("data", {})
+        )
+    return out
+
+
+def rerender(json_path: Path, out: Path | None) -> int:
+    """Write the Markdown report of a saved RESULTS.json (beside it unless ``out``)."""
+    payload = json.loads(Path(json_path).read_text())
+    results = _results_from_json(payload)
+    md = render_markdown(
+        payload["machine"], results, quick=payload["quick"], wall=payload["wall_s"]
+    )
+    out = Path(json_path).with_suffix(".md") if out is None else out
+    out.write_text(md)
+    print(f"wrote {out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m benchmarks", description=__doc__.split("\n")[0]
@@ -208,7 +247,16 @@ def main(argv: list[str] | None = None) -> int:
         help="Markdown report path, JSON written beside it (default benchmarks/RESULTS.md, "
         "or benchmarks/RESULTS.quick.md with --quick so that a check never overwrites results)",
     )
+    parser.add_argument(
+        "--from-json",
+        type=Path,
+        default=None,
+        metavar="JSON",
+        help="do not run: re-render the Markdown report from a RESULTS.json written earlier",
+    )
     args = parser.parse_args(argv)
+    if args.from_json is not None:
+        return rerender(args.from_json, args.out)
     if args.out is None:
         args.out = Path(__file__).with_name("RESULTS.quick.md" if args.quick else "RESULTS.md")
     names = [n for n in BENCHMARKS if args.only is None or n in args.only]
@@ -216,6 +264,8 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     results = run_suite(names, quick=args.quick)
     wall = time.perf_counter() - start
+    if hasattr(os, "getloadavg"):
+        info["load_average_end"] = [round(v, 2) for v in os.getloadavg()]
     md = render_markdown(info, results, quick=args.quick, wall=wall)
     print()
     print(_table(["benchmark", "figure", "value", "target", "status"], _summary_rows(results)))

@@ -120,3 +120,7 @@ def test_runner_renders_and_writes(tmp_path, monkeypatch):
     payload = json.loads(out.with_suffix(".json").read_text())
     assert payload["quick"] is True
     assert payload["results"]["online"]["figures"][0]["value"] == 123.0
+    # The report can be re-rendered from the JSON without running anything.
+    again = tmp_path / "again.md"
+    assert runner.main(["--from-json", str(out.with_suffix(".json")), "--out", str(again)]) == 0
+    assert again.read_text() == out.read_text()
