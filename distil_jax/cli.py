@@ -14,7 +14,7 @@ import os
 import sys
 
 from ._version import __version__
-from .errors import UserInputError
+from .errors import SolverFailure, UserInputError
 
 __all__ = ["main"]
 
@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         return int(args.func(args) or 0)
-    except (UserInputError, ValueError, FileNotFoundError, FileExistsError) as err:
+    except (UserInputError, SolverFailure, ValueError, FileNotFoundError, FileExistsError) as err:
         if os.environ.get("DISTIL_JAX_DEBUG"):
             raise
         print(f"distil-jax {args.command}: error: {err}", file=sys.stderr)

@@ -34,7 +34,14 @@ from .column import Column
 from .errors import UserInputError
 from .policy import AbstractPolicy, MLPPolicy
 
-__all__ = ["FORMAT_VERSION", "policy_paths", "save_policy", "load_policy", "read_metadata"]
+__all__ = [
+    "FORMAT_VERSION",
+    "policy_paths",
+    "save_policy",
+    "save_training_result",
+    "load_policy",
+    "read_metadata",
+]
 
 FORMAT_VERSION = 1
 _FORMAT_NAME = "distil_jax.policy"
@@ -212,3 +219,26 @@ def load_policy(path: str | os.PathLike, column: Column | None = None) -> tuple[
     if not all(np.all(np.isfinite(np.asarray(x))) for x in leaves):
         raise UserInputError(f"policy {leaves_path} contains non-finite parameters.")
     return policy, meta
+
+
+def save_training_result(
+    path: str | os.PathLike,
+    result,
+    *,
+    column: Column | None = None,
+    extra: dict | None = None,
+    force: bool = False,
+) -> tuple[str, str]:
+    """Save a :class:`~distil_jax.training.TrainingResult`'s policy with its configuration,
+    seed, loss history and summary, and κ_reg's selected measurements (``extra`` adds to it)."""
+    return save_policy(
+        path,
+        result.policy,
+        column=column,
+        training_config=result.config.to_json(),
+        seed=result.seed,
+        loss_history=result.history["loss"],
+        loss_summary=result.summary(),
+        extra={"selected_measurements": list(result.selected_names), **(extra or {})},
+        force=force,
+    )

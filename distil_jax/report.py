@@ -145,6 +145,13 @@ def results_markdown(results: Mapping[str, Any]) -> str:
         common = sorted(set(sel.get("reg", [])) & set(PAPER_SELECTION), key=_order)
         lines.append(f"- in both: {', '.join(common) or '—'}")
         lines.append("")
+    dev = results.get("deviations", {}).get("reg_l1")
+    if dev:
+        lines.append(
+            f"Note: κ_reg was trained with λ1 = {dev['used']:g} (SPEC: {dev['spec']:g}): "
+            f"{dev['why']}."
+        )
+        lines.append("")
     fnd = results.get("findings", {})
     if fnd:
         lines.append("## Qualitative findings of the paper, checked")

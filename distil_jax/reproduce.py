@@ -17,6 +17,16 @@ settings is refused. **Never destroying results.** When DIR already holds a fini
 (``results.json``), a re-run is refused unless ``force=True``; then the earlier contents are moved
 to ``DIR/previous/<timestamp>/`` (nothing is deleted) and the study starts afresh.
 
+**κ_reg's λ1 (a measured deviation from SPEC §4).** With SPEC's λ1 = 0.01 (λ2 = 0.99) the
+penalty's gradient (≈ 0.01 per parameter) dominates the objective's at our objective's scale (J
+over the 20-minute horizon ≈ 1e-4–1e-3): after the paper's 2750 iterations every |H| sat at
+RMSProp's noise floor (largest 0.000994 < 0.001, W0 ≈ 5e-4: a constant controller) — nothing
+is selected, for either output-bias initialisation. With λ1 = 0.001 five measurements stand
+clear of the floor (|H| 0.1–0.6 against < 0.001) and the rest collapse, which is the
+behaviour the paper describes; with λ1 = 1e-4, 21 survive. The study therefore runs κ_reg with
+λ1 = 0.001 (``ReproducePreset.reg_l1``) and says so in results.md; ``distil-jax train --preset
+reg`` keeps SPEC's 0.01 (``--l1`` overrides it).
+
 **Presets.** ``full`` is the paper's study: 100-change sequences, the paper's training schedule
 (2000 iterations at n_s = 1, then 750 at n_s = 2; κ_reg runs it twice), ≥ 100 noise and 20
 extreme-noise realisations. ``quick`` (for CI and a first look, labelled as such in every output)
@@ -57,6 +67,7 @@ class ReproducePreset:
     n_noise: int = 100
     n_extreme: int = 20
     horizon: float | None = None  # None: the training preset's default
+    reg_l1: float = 1e-3  # κ_reg's λ1 (SPEC: 0.01; see the module doc)
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
@@ -205,7 +216,7 @@ def _region(out: str, column: Column, preset: ReproducePreset, train_seq, seed: 
 
 
 def _train_policy(out, column, name, preset, region, seed, progress):
-    from .policy_io import load_policy, policy_paths, save_policy
+    from .policy_io import load_policy, policy_paths, save_training_result
     from .training import preset as training_preset
     from .training import train
 
@@ -217,6 +228,8 @@ def _train_policy(out, column, name, preset, region, seed, progress):
     overrides: dict[str, Any] = {"schedule": preset.schedule}
     if preset.horizon is not None:
         overrides["horizon"] = preset.horizon
+    if name == "reg":
+        overrides["l1"] = preset.reg_l1
     config = training_preset(name, **overrides)
     ckpt = path + ".ckpt"
     _log(f"training {name} ({config.iterations} iterations per phase)")
@@ -231,20 +244,14 @@ def _train_policy(out, column, name, preset, region, seed, progress):
         resume=os.path.exists(ckpt),
         progress=progress,
     )
-    summary = result.summary()
-    summary["wall_seconds"] = time.perf_counter() - tic
-    save_policy(
+    save_training_result(
         path,
-        result.policy,
+        result,
         column=column,
-        training_config=config.to_json(),
-        seed=seed,
-        loss_history=result.history["loss"],
-        loss_summary=summary,
         extra={
-            "selected_measurements": list(result.selected_names),
             "region": os.path.join("region", "region.npz"),
             "reproduce_preset": preset.name,
+            "train_wall_seconds": time.perf_counter() - tic,
         },
     )
     if os.path.exists(ckpt):
@@ -390,6 +397,14 @@ def reproduce(
         "controllers": controllers,
         "paper": {"table5": PAPER_TABLE5, "selection": list(PAPER_SELECTION)},
         "selected_measurements": {"reg": selected, "paper": list(PAPER_SELECTION)},
+        "deviations": {
+            "reg_l1": {
+                "used": preset.reg_l1,
+                "spec": 0.01,
+                "why": "with λ1 = 0.01 every |H| fell to RMSProp's noise floor (< 0.001) and "
+                "no measurement was selected (see distil_jax.reproduce)",
+            }
+        },
         "findings": findings(controllers),
         "figures": [os.path.relpath(f, out) for f in figs],
         "sequences": {

@@ -35,6 +35,13 @@ def register(sub) -> None:
     p.add_argument("--batch", type=int, default=None, help="minibatch size n_s")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--horizon", type=float, default=None, help="training horizon t_f, minutes")
+    p.add_argument(
+        "--l1",
+        type=float,
+        default=None,
+        help="elastic-net strength λ1 (preset reg: SPEC's 0.01; see the training module doc)",
+    )
+    p.add_argument("--learning-rate", type=float, default=None, help="RMSProp step size")
     p.add_argument("--checkpoint-every", type=int, default=100, metavar="N")
     p.add_argument("--resume", action="store_true", help="continue from OUT.ckpt")
     p.add_argument("--force", action="store_true", help="overwrite an existing policy")
@@ -85,13 +92,17 @@ def run(args) -> int:
 
     from ..column import Column
     from ..errors import UserInputError
-    from ..policy_io import policy_paths, save_policy
+    from ..policy_io import policy_paths, save_training_result
     from ..training import open_loop_states, preset, train
 
     config = preset(args.preset)
     overrides = {}
     if args.horizon is not None:
         overrides["horizon"] = args.horizon
+    if args.l1 is not None:
+        overrides["l1"] = args.l1
+    if args.learning_rate is not None:
+        overrides["learning_rate"] = args.learning_rate
     for name in ("iterations", "batch"):
         v = getattr(args, name)
         if v is not None and v < 1:
@@ -125,19 +136,8 @@ def run(args) -> int:
         progress=not args.no_progress,
     )
     summary = result.summary()
-    paths = save_policy(
-        args.out,
-        result.policy,
-        column=column,
-        training_config=config.to_json(),
-        seed=args.seed,
-        loss_history=result.history["loss"],
-        loss_summary=summary,
-        extra={
-            "selected_measurements": list(result.selected_names),
-            "region": args.region,
-        },
-        force=args.force,
+    paths = save_training_result(
+        args.out, result, column=column, extra={"region": args.region}, force=args.force
     )
     print(
         json.dumps(
