@@ -79,6 +79,7 @@ __all__ = [
     "elastic_net",
     "evaluate",
     "initial_policy",
+    "learning_rate_at",
     "make_optimizer",
     "make_step",
     "open_loop_states",
@@ -100,7 +101,9 @@ class TrainingConfig:
     ``l1``/``l2_mix``: elastic net λ1, λ2 (``l1 = 0``: no penalty). ``select_threshold``: |H|
     below which a measurement is dropped after a penalised run (then retrained, ``retrain``).
     ``horizon``: t_f in minutes. ``disturbances``: ``"levels"`` (see module doc) or ``"nominal"``.
-    ``replace``: sample initial states with replacement. ``learning_rate``: RMSProp step size.
+    ``replace``: sample initial states with replacement. ``learning_rate``: RMSProp step size;
+    ``final_learning_rate``: if given, the step size decays geometrically from ``learning_rate``
+    to it over the last schedule stage (the paper's variance-reducing stage); None = constant.
     """
 
     preset: str = "all"
@@ -114,6 +117,7 @@ class TrainingConfig:
     schedule: tuple[tuple[int, int], ...] = ((2000, 1), (750, 2))
     horizon: float = 20.0
     learning_rate: float = 1e-3
+    final_learning_rate: float | None = None
     disturbances: str = "levels"
     replace: bool = True
     rtol: float = 1e-6
@@ -142,6 +146,10 @@ class TrainingConfig:
             raise ValueError(f"need λ1 >= 0 and 0 <= λ2 <= 1; got {self.l1}, {self.l2_mix}.")
         if not self.learning_rate > 0:
             raise ValueError(f"the learning rate must be > 0; got {self.learning_rate}.")
+        if self.final_learning_rate is not None and not self.final_learning_rate > 0:
+            raise ValueError(
+                f"the final learning rate must be > 0 or None; got {self.final_learning_rate}."
+            )
         if self.disturbances not in ("levels", "nominal"):
             raise ValueError(
                 f"disturbances must be 'levels' or 'nominal'; got {self.disturbances!r}."
@@ -384,6 +392,22 @@ class TrainState(eqx.Module):
         hyper = dict(opt_state.hyperparams)
         hyper["learning_rate"] = jnp.asarray(learning_rate, jnp.float64)
         return cls(params, opt_state._replace(hyperparams=hyper), zero, zero)
+
+
+def learning_rate_at(config: TrainingConfig, i: int) -> float:
+    """The step size of iteration ``i`` (0-based) of a phase (see ``final_learning_rate``)."""
+    lr0, lr1 = config.learning_rate, config.final_learning_rate
+    start = config.iterations - config.schedule[-1][0]
+    if lr1 is None or i < start:
+        return lr0
+    frac = (i - start) / max(1, config.schedule[-1][0] - 1)
+    return float(lr0 * (lr1 / lr0) ** frac)
+
+
+def _with_learning_rate(state: TrainState, lr: float) -> TrainState:
+    hyper = dict(state.opt_state.hyperparams)
+    hyper["learning_rate"] = jnp.asarray(lr, jnp.float64)
+    return eqx.tree_at(lambda s: s.opt_state, state, state.opt_state._replace(hyperparams=hyper))
 
 
 def make_optimizer(config: TrainingConfig | None = None) -> optax.GradientTransformation:
@@ -725,6 +749,8 @@ def train(
             for i in range(it0, config.iterations):
                 b = config.schedule[int(np.searchsorted(boundaries, i, side="right"))][1]
                 key = jax.random.fold_in(phase_key, i)
+                if config.final_learning_rate is not None:
+                    state = _with_learning_rate(state, learning_rate_at(config, i))
                 state, loss, info = make_step(
                     state,
                     static,

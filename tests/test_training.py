@@ -318,3 +318,18 @@ def test_bad_inputs_raise(column, states):
         tr.TrainingConfig(schedule=((10, 0),))
     with pytest.raises(ValueError, match="resume=True needs a checkpoint_path"):
         tr.train(column, tr.preset("all"), states, resume=True, progress=False)
+
+
+def test_learning_rate_decay_over_the_last_stage():
+    from distil_jax.training import TrainingConfig, learning_rate_at
+
+    cfg = TrainingConfig(schedule=((10, 1), (5, 2)), learning_rate=1e-3, final_learning_rate=1e-5)
+    lrs = [learning_rate_at(cfg, i) for i in range(15)]
+    assert lrs[:10] == [1e-3] * 10
+    np.testing.assert_allclose(lrs[10], 1e-3)
+    np.testing.assert_allclose(lrs[14], 1e-5)
+    assert all(a > b for a, b in zip(lrs[10:], lrs[11:], strict=False))
+    const = TrainingConfig(schedule=((10, 1),))
+    assert {learning_rate_at(const, i) for i in range(10)} == {1e-3}
+    with pytest.raises(ValueError, match="final learning rate must be > 0"):
+        TrainingConfig(final_learning_rate=0.0)
