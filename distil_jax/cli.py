@@ -18,7 +18,7 @@ from .errors import SolverFailure, UserInputError
 
 __all__ = ["main"]
 
-COMMANDS = ("simulate", "train", "region", "reproduce", "bench", "steady-state")
+COMMANDS = ("simulate", "train", "region", "reproduce", "steady-state")
 
 
 def build_parser() -> argparse.ArgumentParser:
