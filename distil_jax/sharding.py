@@ -58,6 +58,7 @@ __all__ = [
     "batch_mesh",
     "batch_sharding",
     "replicated_sharding",
+    "sharded_train_step",
     "shard_batch",
     "replicate",
     "loss_and_grad",
@@ -166,3 +167,31 @@ def loss_and_grad(
     column = replicate(column, mesh)
     l1, l2_mix = (jnp.asarray(v, jnp.float64) for v in (l1, l2_mix))  # traced, as in training
     return _value_and_grad(params, static, column, batch, float(horizon), l1, l2_mix, opts)
+
+
+def sharded_train_step(
+    state,
+    static,
+    column,
+    batch,
+    horizon: float,
+    l1: float,
+    l2_mix: float,
+    optim,
+    opts=None,
+    *,
+    mesh: Mesh | None = None,
+):
+    """One whole training step (:func:`distil_jax.training.train_step`: loss, gradient, guarded
+    RMSProp update) with the minibatch ``(z0s, noises, ds)`` sharded over ``mesh`` and the
+    training state and column replicated. Returns ``(new_state, loss, info)``."""
+    from .closed_loop import SolverOptions
+    from .training import train_step
+
+    mesh = batch_mesh() if mesh is None else mesh
+    opts = SolverOptions() if opts is None else opts
+    batch = shard_batch(tuple(batch), mesh)
+    state = replicate(state, mesh)
+    column = replicate(column, mesh)
+    l1, l2_mix = (jnp.asarray(v, jnp.float64) for v in (l1, l2_mix))
+    return train_step(state, static, column, batch, float(horizon), l1, l2_mix, optim, opts)

@@ -86,6 +86,7 @@ __all__ = [
     "preset",
     "sample_batch",
     "train",
+    "train_step",
 ]
 
 CHECKPOINT_MAGIC = b"DISTIL-JAX-CHECKPOINT v1\n"
@@ -487,6 +488,10 @@ def _make_step(
 ):
     _TRACE_COUNT["make_step"] += 1
     batch = sample_batch(key, data, batch_size, replace)
+    return _train_step(state, static, column, batch, horizon, l1, l2_mix, optim, opts)
+
+
+def _train_step(state, static, column, batch, horizon, l1, l2_mix, optim, opts):
     (loss, (J, ok)), grads = eqx.filter_value_and_grad(_loss, has_aux=True)(
         state.params, static, column, batch, horizon, l1, l2_mix, opts
     )
@@ -509,6 +514,13 @@ def _make_step(
         n_failed_trajectories=state.n_failed_trajectories + jnp.sum(~ok),
     )
     return new_state, loss, {"J": J, "ok": ok, "skipped": ~good}
+
+
+#: The update for a given minibatch ``(z0s, noises, ds)``, jitted: the guarded RMSProp step of
+#: :func:`make_step` without the sampling, so that the batch can be placed (e.g. sharded over
+#: devices, :mod:`distil_jax.sharding`) by the caller. Arguments: ``(state, static, column,
+#: batch, horizon, l1, l2_mix, optim, opts)``; returns ``(new_state, loss, info)``.
+train_step = eqx.filter_jit(_train_step)
 
 
 def evaluate(
