@@ -16,8 +16,11 @@ def test_there_are_notebooks():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
-def test_notebook_executes(path, tmp_path, monkeypatch):
+def test_notebook_executes(path, tmp_path, monkeypatch, request):
     monkeypatch.setenv("MPLBACKEND", "Agg")
+    if "results" in path.stem:  # reads a study directory: the session's quick study
+        study, _ = request.getfixturevalue("quick_study")
+        monkeypatch.setenv("DISTIL_JAX_RESULTS", str(study))
     monkeypatch.setenv("DISTIL_JAX_NOTEBOOK_OUT", str(tmp_path))
     nb = nbformat.read(path, as_version=4)
     client = nbclient.NotebookClient(
