@@ -189,23 +189,6 @@ def test_bad_gain_error_and_t_end(tmp_path, seq_csv, capsys):
 
 
 def test_mpc_controller(tmp_path, seq_csv, capsys):
-    try:
-        from distil_jax.nmpc import NMPC  # noqa: F401
-    except ImportError:
-        rc, _, err = _run(
-            capsys,
-            [
-                "simulate",
-                "--controller",
-                "mpc",
-                "--disturbances",
-                str(seq_csv),
-                "--out",
-                str(tmp_path / "o.csv"),
-            ],
-        )
-        _one_line_error(rc, err, "NMPC")
-        return
     out = tmp_path / "o.csv"
     rc, stdout, _ = _run(
         capsys,
@@ -221,7 +204,9 @@ def test_mpc_controller(tmp_path, seq_csv, capsys):
             str(out),
         ],
     )
-    assert rc == 0 and "cumulative_objective" in json.loads(stdout.strip().splitlines()[-1])
+    res = json.loads(stdout.strip().splitlines()[-1])
+    assert rc == 0 and "cumulative_objective" in res
+    assert res["nmpc"]["n_solves"] == 3 and res["nmpc"]["n_failures"] == 0
     assert np.loadtxt(out, delimiter=",", skiprows=1).shape == (3, 56)
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import tempfile
 
 __all__ = ["register", "run", "parse_controller"]
@@ -169,18 +170,23 @@ def run(args) -> int:
     buf = io.StringIO()
     np.savetxt(buf, table, delimiter=",", fmt="%.10g", header=",".join(header), comments="")
     _atomic_write_text(args.out, buf.getvalue())
-    print(
-        json.dumps(
-            {
-                "controller": args.controller,
-                "out": args.out,
-                "t_end": t_end,
-                "rows": int(table.shape[0]),
-                "noise": args.noise,
-                "gain_error": gain,
-                "cumulative_objective": cumulative,
-                "total_objective": total,
-            }
-        )
-    )
+    report = {
+        "controller": args.controller,
+        "out": args.out,
+        "t_end": t_end,
+        "rows": int(table.shape[0]),
+        "noise": args.noise,
+        "gain_error": gain,
+        "cumulative_objective": cumulative,
+        "total_objective": total,
+    }
+    if kind == "mpc":
+        report["nmpc"] = controller.summary()
+        if controller.n_failures:
+            print(
+                f"distil-jax simulate: warning: {controller.n_failures} NMPC solves failed "
+                "(the previous input was held); see the 'nmpc' entry.",
+                file=sys.stderr,
+            )
+    print(json.dumps(report, default=float))
     return 0
