@@ -23,8 +23,6 @@ from __future__ import annotations
 import csv
 import io
 import math
-import os
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -33,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._io import atomic_write
 from ._numerics import is_concrete
 from .errors import UserInputError
 
@@ -267,25 +266,10 @@ def write_disturbances(path, seq: DisturbanceSequence, *, force: bool = True) ->
         raise FileExistsError(f"{path} exists; pass force=True to overwrite it.")
     text = disturbances_to_csv(seq)
     _parse_csv(text, str(path))  # never write a file read_disturbances would reject
-    _atomic_write_text(path, text)
+    atomic_write(path, text)
     return path
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-# Physical ranges checked on every file: a flow is non-negative, a mole fraction and a liquid
-# fraction lie in [0, 1]. Tighter operating ranges are optional (d_min/d_max).
 _PHYSICAL = {"F": (0.0, math.inf), "zF": (0.0, 1.0), "qF": (0.0, 1.0)}
 
 

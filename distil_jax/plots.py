@@ -10,7 +10,6 @@ inputs as rows ``[L_T, V_B]``), draws on a given ``ax`` (or a new figure) and re
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 
 import matplotlib
@@ -20,6 +19,7 @@ matplotlib.use(os.environ.get("MPLBACKEND", "Agg"))
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ._io import atomic_file  # noqa: E402
 from .column import Column  # noqa: E402
 
 __all__ = [
@@ -204,15 +204,9 @@ def plot_selected_measurements(
 def save(fig, path: str | os.PathLike) -> str:
     """Write ``fig`` as PNG to ``path`` atomically (temp file + rename) and close it."""
     path = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=directory)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=120)
-        os.replace(tmp, path)
+        with atomic_file(path) as f:
+            fig.savefig(f, format="png", dpi=120)
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
         plt.close(fig)
     return path

@@ -21,7 +21,6 @@ import hashlib
 import io
 import json
 import os
-import tempfile
 from typing import Any
 
 import equinox as eqx
@@ -29,6 +28,7 @@ import jax
 import numpy as np
 
 from . import _numerics  # noqa: F401  (float64)
+from ._io import atomic_write
 from ._version import __version__
 from .column import Column
 from .errors import UserInputError
@@ -52,22 +52,6 @@ def policy_paths(path: str | os.PathLike) -> tuple[str, str]:
     p = os.fspath(path)
     stem = p[:-4] if p.endswith(".eqx") else (p[:-5] if p.endswith(".json") else p)
     return stem + ".eqx", stem + ".json"
-
-
-def _atomic_write(path: str, payload: bytes) -> None:
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(payload)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _jsonable(x: Any) -> Any:
@@ -134,8 +118,8 @@ def save_policy(
     }
     if extra:
         meta["extra"] = extra
-    _atomic_write(leaves_path, payload)
-    _atomic_write(meta_path, json.dumps(_jsonable(meta), indent=1).encode())
+    atomic_write(leaves_path, payload)
+    atomic_write(meta_path, json.dumps(_jsonable(meta), indent=1).encode())
     return leaves_path, meta_path
 
 

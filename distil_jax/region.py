@@ -30,8 +30,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -41,6 +39,7 @@ import numpy as np
 from scipy import stats
 from scipy.stats import qmc
 
+from ._io import atomic_write
 from ._version import __version__
 from .column import Column
 from .disturbances import (
@@ -590,16 +589,7 @@ def save_region(path, region: OperatingRegion, *, force: bool = False) -> Path:
     arrays = _to_arrays(region)
     buf = io.BytesIO()
     np.savez(buf, metadata=np.array(json.dumps(meta)), **arrays)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(buf.getvalue())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, buf.getvalue())
     return path
 
 

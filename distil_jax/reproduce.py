@@ -44,12 +44,12 @@ import json
 import os
 import platform
 import shutil
-import tempfile
 import time
 from typing import Any
 
 import numpy as np
 
+from ._io import atomic_file, atomic_write
 from ._version import __version__
 from .column import Column
 from .errors import UserInputError
@@ -90,32 +90,6 @@ PRESETS = {
         n_extreme=20,
     ),
 }
-
-
-def _atomic_text(path: str, text: str) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=os.path.basename(path))
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def _atomic_npz(path: str, **arrays) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=".npz")
-    os.close(fd)
-    try:
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def _log(msg: str) -> None:
@@ -171,7 +145,7 @@ def _prepare_dir(out: str, preset: ReproducePreset, seed: int, force: bool) -> d
             "started": datetime.datetime.now().isoformat(timespec="seconds"),
             "elapsed_seconds": 0.0,
         }
-        _atomic_text(state_path, json.dumps(state, indent=2))
+        atomic_write(state_path, json.dumps(state, indent=2))
     elif same:
         _log(f"resuming the unfinished run in {out}")
     return state
@@ -277,11 +251,12 @@ def _cached_eval(out: str, name: str, compute):
             }
         return PolicyEvaluation(metrics, traces)
     ev = compute()
-    _atomic_npz(
-        path,
-        metrics_json=np.asarray(json.dumps(ev.metrics)),
-        **{f"trace_{k}": v for k, v in ev.traces.items()},
-    )
+    with atomic_file(path) as f:
+        np.savez(
+            f,
+            metrics_json=np.asarray(json.dumps(ev.metrics)),
+            **{f"trace_{k}": v for k, v in ev.traces.items()},
+        )
     return ev
 
 
@@ -427,9 +402,9 @@ def reproduce(
             "finished": datetime.datetime.now().isoformat(timespec="seconds"),
         },
     }
-    _atomic_text(os.path.join(out, "results.md"), results_markdown(results))
-    _atomic_text(os.path.join(out, "results.json"), json.dumps(results, indent=2, default=float))
+    atomic_write(os.path.join(out, "results.md"), results_markdown(results))
+    atomic_write(os.path.join(out, "results.json"), json.dumps(results, indent=2, default=float))
     state["elapsed_seconds"] = elapsed
-    _atomic_text(os.path.join(out, "reproduce.json"), json.dumps(state, indent=2))
+    atomic_write(os.path.join(out, "reproduce.json"), json.dumps(state, indent=2))
     _log(f"done in {elapsed / 60:.1f} min: {os.path.join(out, 'results.md')}")
     return results

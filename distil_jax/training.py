@@ -50,7 +50,6 @@ import io
 import json
 import math
 import os
-import tempfile
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -62,6 +61,7 @@ import optax
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from . import _numerics  # noqa: F401  (float64)
+from ._io import atomic_write
 from ._version import __version__
 from .closed_loop import SolverOptions, trajectory_objective
 from .column import Column
@@ -554,22 +554,6 @@ def evaluate(
 
 
 # --------------------------------------------------------------------------- checkpoints
-def _atomic_write(path: str, payload: bytes) -> None:
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(payload)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _serialise(tree) -> bytes:
     buf = io.BytesIO()
     eqx.tree_serialise_leaves(buf, tree)
@@ -578,9 +562,7 @@ def _serialise(tree) -> bytes:
 
 def _save_checkpoint(path: str, header: dict, tree) -> None:
     head = json.dumps(header).encode()
-    _atomic_write(
-        path, CHECKPOINT_MAGIC + len(head).to_bytes(8, "little") + head + _serialise(tree)
-    )
+    atomic_write(path, CHECKPOINT_MAGIC + len(head).to_bytes(8, "little") + head + _serialise(tree))
 
 
 def _read_checkpoint_header(path: str) -> tuple[dict, bytes]:

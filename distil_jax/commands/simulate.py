@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-import tempfile
 
 __all__ = ["register", "run", "parse_controller"]
 
@@ -92,21 +91,6 @@ def parse_controller(spec: str, column):
     return "policy", policy
 
 
-def _atomic_write_text(path: str, text: str) -> None:
-    directory = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(directory):
-        raise FileNotFoundError(f"output directory {directory} does not exist.")
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=".csv")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def run(args) -> int:
     import io
 
@@ -114,6 +98,7 @@ def run(args) -> int:
     import jax.numpy as jnp
     import numpy as np
 
+    from .._io import atomic_write
     from ..closed_loop import sample_times, simulate, simulate_sampled
     from ..column import Column
     from ..disturbances import read_disturbances
@@ -169,7 +154,7 @@ def run(args) -> int:
     table = np.column_stack([t, z, u, d])
     buf = io.StringIO()
     np.savetxt(buf, table, delimiter=",", fmt="%.10g", header=",".join(header), comments="")
-    _atomic_write_text(args.out, buf.getvalue())
+    atomic_write(args.out, buf.getvalue(), make_dirs=False)
     report = {
         "controller": args.controller,
         "out": args.out,
