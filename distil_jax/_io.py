@@ -26,6 +26,7 @@ def atomic_file(path: str | os.PathLike, *, make_dirs: bool = True) -> Iterator[
         raise FileNotFoundError(f"output directory {directory} does not exist.")
     fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{os.path.basename(path)}.", suffix=".tmp")
     try:
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the usual mode
         with os.fdopen(fd, "wb") as f:
             yield f
             f.flush()
@@ -35,6 +36,12 @@ def atomic_file(path: str | os.PathLike, *, make_dirs: bool = True) -> Iterator[
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def atomic_write(path: str | os.PathLike, data: bytes | str, *, make_dirs: bool = True) -> None:

@@ -52,3 +52,27 @@ def test_cli_steady_state_and_one_line_error():
     assert out.returncode == 2
     assert "--u must be 2 comma-separated numbers" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+def test_atomic_write_leaves_no_partial_file_and_usual_mode(tmp_path):
+    import os
+    import stat
+
+    import pytest
+
+    from distil_jax._io import atomic_file, atomic_write
+
+    target = tmp_path / "sub" / "out.txt"
+    atomic_write(target, "first")
+    assert target.read_text() == "first"
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE(target.stat().st_mode) == 0o666 & ~mask
+    with pytest.raises(RuntimeError, match="boom"):
+        with atomic_file(target) as f:
+            f.write(b"half")
+            raise RuntimeError("boom")
+    assert target.read_text() == "first"  # untouched
+    assert sorted(p.name for p in target.parent.iterdir()) == ["out.txt"]  # no temp file left
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        atomic_write(tmp_path / "missing" / "x.txt", "x", make_dirs=False)
