@@ -47,11 +47,16 @@ def findings(controllers: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
         s_nn = controllers["all_nonoise"]["noise_band_spread"]
         mean_all = float(np.mean(list(s_all.values())))
         mean_nn = float(np.mean(list(s_nn.values())))
+        ratio = mean_nn / mean_all if mean_all > 0 else float("inf")
         out["all_nonoise_more_noise_sensitive"] = {
-            "holds": bool(mean_nn > mean_all),
+            # "holds" needs a clear margin (10 %): equal spreads are no finding.
+            "holds": bool(ratio > 1.1),
+            "verdict": "holds"
+            if ratio > 1.1
+            else ("no clear difference (within 10 %)" if ratio >= 1 / 1.1 else "does not hold"),
             "spread_all_nonoise": s_nn,
             "spread_all": s_all,
-            "ratio": mean_nn / mean_all if mean_all > 0 else float("inf"),
+            "ratio": ratio,
         }
     return out
 
@@ -168,7 +173,7 @@ def results_markdown(results: Mapping[str, Any]) -> str:
             lines.append(
                 "- κ_all^no-noise's outputs more sensitive to noise than κ_all's (time-mean "
                 "range of the outputs over the noise realisations, fraction of the input span): "
-                f"**{'holds' if s['holds'] else 'does not hold'}** — κ_all^no-noise L_T "
+                f"**{s['verdict']}** — κ_all^no-noise L_T "
                 f"{s['spread_all_nonoise']['LT']:.4f}, V_B {s['spread_all_nonoise']['VB']:.4f}; "
                 f"κ_all L_T {s['spread_all']['LT']:.4f}, V_B {s['spread_all']['VB']:.4f} "
                 f"(ratio {s['ratio']:.2f})."
