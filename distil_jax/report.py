@@ -213,39 +213,35 @@ def draw_policy_figures(
         column, tr["t"], tr["z_nominal"], used=used, title=f"{label}: test sequence, no noise"
     )
     paths.append(plots.save(fig, os.path.join(fig_dir, f"temperature_{name}.png")))
-    if "z_one_noise" in tr:
+    if "z_one_noise" not in tr:  # κ_mpc: exact state, no noise studies
+        return paths
+    n_noise, n_ext = ev.metrics["n_noise"], ev.metrics["n_extreme"]
+    for kind, z_key, band, profile_title, band_title in (
+        (
+            "noise",
+            "z_one_noise",
+            "noise",
+            "constant noise bias (one realisation)",
+            f"band over {n_noise} noise realisations",
+        ),
+        (
+            "extreme",
+            "z_extreme_worst",
+            "extreme",
+            f"extreme noise (worst of {n_ext})",
+            f"band over {n_ext} extreme realisations",
+        ),
+    ):
         fig = plots.plot_temperature_profile(
-            column,
-            tr["t"],
-            tr["z_one_noise"],
-            used=used,
-            title=f"{label}: constant noise bias (one realisation)",
+            column, tr["t"], tr[z_key], used=used, title=f"{label}: {profile_title}"
         )
-        paths.append(plots.save(fig, os.path.join(fig_dir, f"noise_temperature_{name}.png")))
+        paths.append(plots.save(fig, os.path.join(fig_dir, f"{kind}_temperature_{name}.png")))
         fig = plots.plot_control_band(
             tr["t"],
             tr["u_nominal"],
-            tr["u_noise_lo"],
-            tr["u_noise_hi"],
-            title=f"{label}: controller output, band over {ev.metrics['n_noise']} noise "
-            "realisations",
+            tr[f"u_{band}_lo"],
+            tr[f"u_{band}_hi"],
+            title=f"{label}: controller output, {band_title}",
         )
-        paths.append(plots.save(fig, os.path.join(fig_dir, f"noise_output_{name}.png")))
-        fig = plots.plot_temperature_profile(
-            column,
-            tr["t"],
-            tr["z_extreme_worst"],
-            used=used,
-            title=f"{label}: extreme noise (worst of {ev.metrics['n_extreme']})",
-        )
-        paths.append(plots.save(fig, os.path.join(fig_dir, f"extreme_temperature_{name}.png")))
-        fig = plots.plot_control_band(
-            tr["t"],
-            tr["u_nominal"],
-            tr["u_extreme_lo"],
-            tr["u_extreme_hi"],
-            title=f"{label}: controller output, band over {ev.metrics['n_extreme']} extreme "
-            "realisations",
-        )
-        paths.append(plots.save(fig, os.path.join(fig_dir, f"extreme_output_{name}.png")))
+        paths.append(plots.save(fig, os.path.join(fig_dir, f"{kind}_output_{name}.png")))
     return paths
