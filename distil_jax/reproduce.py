@@ -27,13 +27,15 @@ behaviour the paper describes; with λ1 = 1e-4, 21 survive. The study therefore 
 λ1 = 0.001 (``ReproducePreset.reg_l1``) and says so in results.md; ``distil-jax train --preset
 reg`` keeps SPEC's 0.01 (``--l1`` overrides it).
 
-**Presets.** ``full`` is the paper's study: 100-change sequences, the paper's 2000 + 750
-iterations with larger minibatches (n_s = 4, then 8: one vmapped solve each; in trial runs on
-the test sequence, ratios to κ_mpc were 1.48 for κ_all^no-noise with the paper's n_s = 1, 2
-and 1.13 for κ_all at n_s = 4, 8), the step size decaying from 1e-3 to 1e-4 over the last 750
-iterations (the paper's variance-reducing stage), κ_reg run twice, ≥ 100 noise and 20
-extreme-noise realisations. ``quick`` (for CI and a first look, labelled as such in every
-output) uses 8-change sequences, a 300-point region and 40 + 10 training iterations.
+**Presets.** ``full`` is the paper's study: 100-change sequences, 5000 + 1000 iterations with
+minibatches of 4, then 8 (one vmapped solve each) and the step size decaying from 1e-3 to 1e-4
+over the last 1000 iterations (the paper's variance-reducing stage), κ_reg run twice, ≥ 100
+noise and 20 extreme-noise realisations. The paper stopped "where the objective stopped
+improving" (2000 + 750 at n_s = 1, 2); with that schedule our losses were still falling (see
+``figures/training_loss.png`` of such a run), and in trial runs on the test sequence the ratio
+to κ_mpc was 1.48 for κ_all^no-noise at n_s = 1, 2 and 1.13–1.20 for κ_all at n_s = 4, 8.
+``quick`` (for CI and a first look, labelled as such in every output) uses 8-change sequences,
+a 300-point region and 40 + 10 training iterations.
 """
 
 from __future__ import annotations
@@ -66,7 +68,7 @@ class ReproducePreset:
     name: str
     n_changes: int = 100
     region_points: int = 1000
-    schedule: tuple[tuple[int, int], ...] = ((2000, 4), (750, 8))
+    schedule: tuple[tuple[int, int], ...] = ((5000, 4), (1000, 8))
     final_learning_rate: float | None = 1e-4
     n_noise: int = 100
     n_extreme: int = 20
