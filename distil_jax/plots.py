@@ -184,17 +184,18 @@ def plot_selected_measurements(
         others = [m for m in ("F", "TF", "qF", "M1", f"M{n}") if m in names]
         ax.text(x0 + 0.5, n + 0.6, label, ha="center", fontsize=9)
         ax.text(x0 + 0.5, -1.2, ", ".join(others) or "—", ha="center", fontsize=8)
+    x_end = sets[-1][3] + 1.0  # the feed arrow points at the right-most column
     ax.annotate(
         "feed",
-        (0.0, nf - 0.55),
-        xytext=(-0.9, nf - 0.55),
+        (x_end, nf - 0.55),
+        xytext=(x_end + 0.5, nf - 0.55),
         va="center",
         fontsize=8,
         arrowprops=dict(arrowstyle="->"),
     )
     for i in range(1, n + 1, 4):
         ax.text(-0.15, i - 0.55, str(i), ha="right", va="center", fontsize=7)
-    ax.set_xlim(-1.2, 2.6 if reference is not None else 1.2)
+    ax.set_xlim(-0.8, x_end + 1.1)
     ax.set_ylim(-2, n + 1.5)
     ax.axis("off")
     ax.set_title(title or "selected measurements (stage 1 = reboiler)", fontsize=9)
