@@ -62,13 +62,35 @@ def test_jitted_step_does_not_retrace(column, states):
     config = tr.preset("all", horizon=0.5)
     data, state, static, optim = _step_args(column, config, states)
     before = tr._TRACE_COUNT["make_step"]
-    for i in range(3):
+    state, loss, info = _step(state, static, column, data, jax.random.PRNGKey(0), optim)
+    first = tr._TRACE_COUNT["make_step"]
+    # At most one trace (none if an earlier test in this session compiled the same step).
+    assert first - before <= 1
+    for i in range(1, 3):
         state, loss, info = _step(state, static, column, data, jax.random.PRNGKey(i), optim)
         assert np.isfinite(float(loss)) and not bool(info["skipped"])
-    assert tr._TRACE_COUNT["make_step"] - before == 1
+    assert tr._TRACE_COUNT["make_step"] == first
     # A new but equal optimiser (another run with the same config) hits the same cache.
     _step(state, static, column, data, jax.random.PRNGKey(9), tr.make_optimizer(config))
-    assert tr._TRACE_COUNT["make_step"] - before == 1
+    assert tr._TRACE_COUNT["make_step"] == first
+    # The counter does see a retrace: a new static horizon compiles once, then is cached too.
+    l1, l2 = jnp.asarray(0.0, jnp.float64), jnp.asarray(0.99, jnp.float64)
+    for i in range(2):
+        tr.make_step(
+            state,
+            static,
+            column,
+            data,
+            jax.random.PRNGKey(i),
+            2,
+            0.375,
+            l1,
+            l2,
+            True,
+            optim,
+            SolverOptions(),
+        )
+    assert tr._TRACE_COUNT["make_step"] == first + 1
 
 
 @pytest.mark.parametrize("name", ["all", "all_nonoise", "sel", "reg"])
