@@ -24,8 +24,10 @@ RMSProp's noise floor (largest 0.000994 < 0.001, W0 ≈ 5e-4: a constant control
 is selected, for either output-bias initialisation. With λ1 = 0.001 five measurements stand
 clear of the floor (|H| 0.1–0.6 against < 0.001) and the rest collapse, which is the
 behaviour the paper describes; with λ1 = 1e-4, 21 survive. The study therefore runs κ_reg with
-λ1 = 0.001 (``ReproducePreset.reg_l1``) and says so in results.md; ``distil-jax train --preset
-reg`` keeps SPEC's 0.01 (``--l1`` overrides it).
+λ1 = 0.001 (``ReproducePreset.reg_l1``) at the 2000 + 750 iterations it was calibrated
+with (``reg_schedule``: with 5000 + 1000 penalised iterations the penalty pruned all but one
+measurement, T9, and the ratio to κ_mpc rose from 3.1 to 15) and says so in results.md;
+``distil-jax train --preset reg`` keeps SPEC's 0.01 (``--l1`` overrides it).
 
 **Presets.** ``full`` is the paper's study: 100-change sequences, 5000 + 1000 iterations with
 minibatches of 4, then 8 (one vmapped solve each) and the step size decaying from 1e-3 to 1e-4
@@ -74,10 +76,15 @@ class ReproducePreset:
     n_extreme: int = 20
     horizon: float | None = None  # None: the training preset's default
     reg_l1: float = 1e-3  # κ_reg's λ1 (SPEC: 0.01; see the module doc)
+    # κ_reg's schedule (both phases); None = ``schedule``. λ1 and the length of the penalised
+    # phase set the sparsity together; λ1 = 1e-3 was calibrated at 2000 + 750 iterations.
+    reg_schedule: tuple[tuple[int, int], ...] | None = ((2000, 4), (750, 8))
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
         d["schedule"] = [list(s) for s in self.schedule]
+        if self.reg_schedule is not None:
+            d["reg_schedule"] = [list(s) for s in self.reg_schedule]
         return d
 
 
@@ -90,6 +97,7 @@ PRESETS = {
         schedule=((40, 1), (10, 2)),
         n_noise=100,
         n_extreme=20,
+        reg_schedule=None,
     ),
 }
 
@@ -212,6 +220,8 @@ def _train_policy(out, column, name, preset, region, seed, progress):
         overrides["final_learning_rate"] = preset.final_learning_rate
     if name == "reg":
         overrides["l1"] = preset.reg_l1
+        if preset.reg_schedule is not None:
+            overrides["schedule"] = preset.reg_schedule
     config = training_preset(name, **overrides)
     ckpt = path + ".ckpt"
     _log(f"training {name} ({config.iterations} iterations per phase)")
