@@ -20,6 +20,8 @@ def section(r: dict, md: str) -> str:
     schedule = " then ".join(
         f"{it} iterations at minibatch {b}" for it, b in r["preset_settings"]["schedule"]
     )
+    reg_sched = r["preset_settings"].get("reg_schedule") or r["preset_settings"]["schedule"]
+    reg_schedule = " then ".join(f"{it} at minibatch {b}" for it, b in reg_sched)
     pairs = [
         ("disturbances_test", "region_violin"),
         ("temperature_mpc", "temperature_all"),
@@ -54,7 +56,8 @@ study and the findings: [`results/paper/results.md`](results/paper/results.md).
   realisations, fraction of the input span, ratio {noise["ratio"]:.2f}): **{noise["verdict"]}**.
 * **Training runs tried** (ratios on the same test sequence): the paper's 2000 + 750 iterations
   at minibatch 1 → 2 gave 1.48 (κ_all^no-noise); at 4 → 8, 1.13–1.20 (κ_all), 1.38–1.59 (κ_sel),
-  3.06 (κ_reg) with the losses still falling; this run: {schedule}.
+  3.06 (κ_reg) with the losses still falling; this run: {schedule} (κ_reg: {reg_schedule},
+  see above).
 
 {figures}
 
