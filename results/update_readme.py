@@ -20,6 +20,7 @@ def section(r: dict, md: str) -> str:
     schedule = " then ".join(
         f"{it} iterations at minibatch {b}" for it, b in r["preset_settings"]["schedule"]
     )
+    note = f"Note: {r['run_note']}." if r.get("run_note") else ""
     reg_sched = r["preset_settings"].get("reg_schedule") or r["preset_settings"]["schedule"]
     reg_schedule = " then ".join(f"{it} at minibatch {b}" for it, b in reg_sched)
     pairs = [
@@ -38,7 +39,7 @@ def section(r: dict, md: str) -> str:
 project's machine ({r["run"]["machine"]}; shared with other work during the run), wall time
 {r["run"]["wall_seconds"] / 60:.1f} min, distil_jax {r["run"]["version"]}, jax {r["run"]["jax"]}.
 Our test sequence (seed 2, 100 changes, {r["sequences"]["test_t_end"]:.0f} min) differs from
-the paper's, so compare the **ratios to κ_mpc** on the same sequence. The full table, every
+the paper's, so compare the **ratios to κ_mpc** on the same sequence. {note} The full table, every
 study and the findings: [`results/paper/results.md`](results/paper/results.md).
 
 {table}
@@ -70,6 +71,8 @@ results/paper/policies/sel --disturbances results/paper/sequences/test.csv --noi
 def main() -> None:
     paper = ROOT / "results" / "paper"
     r = json.loads((paper / "results.json").read_text())
+    state = json.loads((paper / "reproduce.json").read_text())
+    r["run_note"] = state.get("note", "")
     md = (paper / "results.md").read_text()
     readme = ROOT / "README.md"
     text = readme.read_text()
