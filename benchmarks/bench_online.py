@@ -1,11 +1,19 @@
 """Item 3 — online cost: one NN policy evaluation vs one warm-started NMPC solve.
 
-The NN side is :class:`distil_jax.policy.MLPPolicy` (κ_all's architecture: 30 inputs, width 30)
-evaluated on one measurement vector, jitted, result ready on the host. Three ways of calling it
-are timed: ``jax.jit`` with the weights as constants of the compiled function (a deployed,
-trained controller: one input buffer), ``jax.jit`` with the weights as arguments (six buffers to
-dispatch) and the ahead-of-time compiled executable of the latter
-(``jit(...).lower(...).compile()``); a NumPy copy of the network is timed for context.
+The NN side is a :class:`distil_jax.policy.MLPPolicy` (κ_all's architecture: 30 inputs, width 30,
+weights perturbed like a trained policy's) evaluated on one measurement vector per call. Online
+use is timed as it happens in operation: a *fresh* float64 NumPy vector arrives each call and the
+two inputs must be back on the host before the next call. Forms timed:
+
+* ``jax.jit`` with the weights as constants of the compiled function (the target figure of
+  issue 6: "jitted, one measurement vector"), NumPy in, ``np.asarray`` out;
+* the same with the input already a device array and the output left on the device (JAX's
+  dispatch alone: the floor of any jitted call);
+* :class:`distil_jax.online.NumpyPolicy` (NumPy only, weights folded);
+* :func:`distil_jax.online.to_casadi` evaluated through a CasADi ``FunctionBuffer``; and, if a C
+  compiler is found, the C code CasADi generates from it, compiled and loaded with
+  ``casadi.external`` (the deployment path to a PLC or embedded target).
+
 The NMPC side is :class:`distil_jax.nmpc.controller.NMPC` (CasADi + IPOPT, SPEC §6) driven by the
 project's sampled-data closed loop (:func:`distil_jax.closed_loop.simulate_sampled`) from the
 nominal steady state through a feed-flow step, so every solve after the first is warm-started from
@@ -15,7 +23,11 @@ call); the first (cold) solve is excluded.
 
 from __future__ import annotations
 
+import os
+import shutil
 import statistics
+import subprocess
+import tempfile
 import time
 
 import jax
@@ -27,36 +39,92 @@ ITEM = 3
 TITLE = "Online cost: policy evaluation vs warm-started NMPC solve"
 
 
-def _policy_timings(policy, y, repeats: int) -> dict[str, float]:
-    f = jax.jit(lambda p, v: p(v))
-    jax.block_until_ready(f(policy, y))
-    compiled = jax.jit(lambda p, v: p(v)).lower(policy, y).compile()
-    jax.block_until_ready(compiled(policy, y))
-    # A deployed (trained, fixed) policy: the weights are constants of the compiled function, so
-    # a call passes one buffer (the measurements) instead of six.
+def _per_call(fn, inputs, repeats: int) -> float:
+    """Median over ``repeats`` of the mean time of one call over ``inputs`` (fresh vectors)."""
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for y in inputs:
+            fn(y)
+        times.append((time.perf_counter() - start) / len(inputs))
+    return statistics.median(times)
+
+
+def _compiled_casadi(fc, workdir: str):
+    """``fc`` as generated C, compiled and loaded (None without a C compiler or on failure)."""
+    import casadi as ca
+
+    cc = shutil.which("gcc") or shutil.which("cc")
+    if cc is None:
+        return None, "no C compiler found"
+    src = os.path.join(workdir, "policy_fn.c")
+    lib = os.path.join(workdir, "policy_fn.so")
+    cwd = os.getcwd()
+    try:
+        os.chdir(workdir)
+        fc.generate("policy_fn.c")
+    finally:
+        os.chdir(cwd)
+    done = subprocess.run(
+        [cc, "-O3", "-fPIC", "-shared", src, "-o", lib], capture_output=True, text=True
+    )
+    if done.returncode != 0:
+        return None, f"C compile failed: {done.stderr.strip()[:200]}"
+    return ca.external(fc.name(), lib), os.path.basename(cc)
+
+
+def _buffered(fn, n_in: int):
+    """A CasADi Function called through a FunctionBuffer: copy y in, evaluate, copy u out."""
+    buf, evaluate = fn.buffer()
+    y_buf, u_buf = np.zeros(n_in), np.zeros(2)
+    buf.set_arg(0, memoryview(y_buf))
+    buf.set_res(0, memoryview(u_buf))
+
+    def call(y, _keep=(buf, fn)):  # the buffer (and its Function) must outlive every call
+        y_buf[:] = y
+        evaluate()
+        return u_buf.copy()
+
+    return call
+
+
+def _policy_timings(policy, y0, repeats: int) -> tuple[dict[str, float], dict[str, str]]:
+    import jax.numpy as jnp
+
+    from distil_jax.online import NumpyPolicy, to_casadi
+
+    rng = np.random.default_rng(0)
+    inputs = [y0 + 0.01 * rng.standard_normal(y0.size) for _ in range(200)]
+    reference = np.asarray(jax.vmap(policy)(jnp.asarray(np.stack(inputs))))
+
     baked = jax.jit(lambda v: policy(v))
-    jax.block_until_ready(baked(y))
-
-    def per_call(fn, n_inner: int = 200) -> float:
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            for _ in range(n_inner):
-                out = fn(policy, y)
-            jax.block_until_ready(out)
-            times.append((time.perf_counter() - start) / n_inner)
-        return statistics.median(times)
-
-    from benchmarks._numpy_baseline import NumpyPolicy
-
-    np_policy = NumpyPolicy(policy)
-    y_np = np.asarray(y)
-    return {
-        "jit": per_call(f),
-        "baked": per_call(lambda _p, v: baked(v)),
-        "aot": per_call(compiled),
-        "numpy": per_call(lambda _p, _v: np_policy(y_np)),
+    online_jit = lambda y: np.asarray(baked(y))  # NumPy in, NumPy out
+    y_dev = jnp.asarray(inputs[0])
+    forms = {
+        "jit": online_jit,
+        "jit_dispatch": lambda _y: baked(y_dev),
+        "numpy": NumpyPolicy(policy),
     }
+    notes = {}
+    fc = to_casadi(policy)
+    forms["casadi"] = _buffered(fc, y0.size)
+    with tempfile.TemporaryDirectory() as tmp:
+        ext, how = _compiled_casadi(fc, tmp)
+        notes["c"] = how
+        if ext is not None:
+            forms["c"] = _buffered(ext, y0.size)
+        out = {}
+        for name, fn in forms.items():
+            if name != "jit_dispatch":
+                got = np.stack([np.asarray(fn(y)) for y in inputs])
+                err = float(np.max(np.abs(got - reference)))
+                if not err < 1e-12:
+                    raise RuntimeError(f"online form {name!r} differs from the policy by {err:.1e}")
+            else:
+                jax.block_until_ready(fn(None))
+            out[name] = _per_call(fn, inputs, repeats)
+        jax.block_until_ready(baked(y_dev))
+    return out, notes
 
 
 def run(quick: bool = False) -> Result:
@@ -68,9 +136,14 @@ def run(quick: bool = False) -> Result:
 
     col = dj.Column()
     policy = MLPPolicy(col, jax.random.PRNGKey(0))
+    # Perturb the weights like training does (H ≠ 1, biases away from their start).
+    leaves, tree = jax.tree_util.tree_flatten(policy)
+    keys = jax.random.split(jax.random.PRNGKey(1), len(leaves))
+    leaves = [x + 0.2 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys, strict=True)]
+    policy = jax.tree_util.tree_unflatten(tree, leaves)
     z_ss = col.steady_state()
-    y = col.measurements(z_ss, col.d_nominal)
-    pol = _policy_timings(policy, y, repeats=5 if quick else 20)
+    y = np.asarray(col.measurements(z_ss, col.d_nominal))
+    pol, pol_notes = _policy_timings(policy, y, repeats=3 if quick else 30)
 
     # NMPC in closed loop: nominal steady state, F steps 1.0 → 1.2 at t = 1 min.
     n_solves = 4 if quick else 25
@@ -90,51 +163,63 @@ def run(quick: bool = False) -> Result:
     cold = records[0].wall_time
     median, p95 = float(np.median(walls)), float(np.percentile(walls, 95))
 
-    ratio_jit = median / pol["jit"]
-    ratio_aot = median / pol["aot"]
-    ratio_baked = median / pol["baked"]
-    rows = [
-        ["NN policy, jax.jit, weights as constants", f"{pol['baked'] * 1e6:.1f} µs", "", ""],
-        ["NN policy, jax.jit, weights as arguments", f"{pol['jit'] * 1e6:.1f} µs", "", ""],
-        ["NN policy, AOT-compiled call", f"{pol['aot'] * 1e6:.1f} µs", "", ""],
-        ["NN policy, NumPy copy (context)", f"{pol['numpy'] * 1e6:.1f} µs", "", ""],
+    ratios = {k: median / v for k, v in pol.items()}
+    labels = {
+        "jit": "NN policy, jax.jit (weights constant), NumPy in → NumPy out",
+        "jit_dispatch": "NN policy, jax.jit, device array in, result not fetched (dispatch)",
+        "numpy": "NN policy, distil_jax.online.NumpyPolicy",
+        "casadi": "NN policy, to_casadi, CasADi FunctionBuffer",
+        "c": f"NN policy, to_casadi → generated C ({pol_notes['c']} -O3), casadi.external",
+    }
+    rows = [[labels[k], f"{v * 1e6:.2f} µs", "", ""] for k, v in pol.items()]
+    if "c" not in pol:
+        rows.append([f"NN policy, generated C: not timed ({pol_notes['c']})", "", "", ""])
+    rows += [
         ["NMPC solve, warm (median)", f"{median * 1e3:.1f} ms", f"{np.median(iters):.0f}", ""],
         ["NMPC solve, warm (p95)", f"{p95 * 1e3:.1f} ms", f"{iters.max()}", ""],
         ["NMPC solve, cold (first)", f"{cold * 1e3:.1f} ms", f"{records[0].iterations}", ""],
-        ["ratio NMPC median / NN (jit, constants)", f"{ratio_baked:.3g}", "", ">= 1e4"],
-        ["ratio NMPC median / NN (jit, arguments)", f"{ratio_jit:.3g}", "", ">= 1e4"],
-        ["ratio NMPC median / NN (AOT)", f"{ratio_aot:.3g}", "", ">= 1e4"],
+    ]
+    rows += [
+        [
+            f"ratio NMPC median / {labels[k].removeprefix('NN policy, ')}",
+            f"{r:.3g}",
+            "",
+            ">= 1e4" if k == "jit" else "",
+        ]
+        for k, r in ratios.items()
     ]
     notes = [
         f"{len(warm)} warm-started NMPC solves ({len(records) - 1 - len(warm)} failed) in a "
         f"sampled closed loop (dt = {dt} min, F step 1.0 → 1.2 at t = 1 min); "
         f"loop wall time {loop_s:.1f} s.",
-        "NN per-call time is the median over repeats of the mean of 200 back-to-back calls; the "
-        "policy's arithmetic is ≈ 2 kflop, so the jitted call is JAX's per-call dispatch cost.",
+        "NN per-call time: median over repeats of the mean over 200 calls, each with a fresh "
+        "NumPy measurement vector and the result on the host (except the 'dispatch' row); every "
+        "form is checked against the JAX policy (max difference < 1e-12). The policy's "
+        "arithmetic is ≈ 2 kflop: the jitted call's time is JAX's per-call dispatch.",
+    ]
+    figures = [
+        Figure("NMPC solve / NN eval (jit, NumPy in/out)", ratios["jit"], ">= 1e4"),
+        Figure("NMPC solve / NN eval (NumpyPolicy)", ratios["numpy"], ""),
+    ]
+    if "c" in ratios:
+        figures.append(Figure("NMPC solve / NN eval (generated C)", ratios["c"], ""))
+    figures += [
+        Figure("NMPC solve median", median * 1e3, "", "ms"),
+        Figure("NMPC solve p95", p95 * 1e3, "", "ms"),
     ]
     return Result(
         name="online",
         title=TITLE,
-        figures=[
-            Figure("NMPC solve / NN eval (jit, weights constant)", ratio_baked, ">= 1e4"),
-            Figure("NMPC solve / NN eval (jit, weights as args)", ratio_jit, ">= 1e4"),
-            Figure("NMPC solve median", median * 1e3, "", "ms"),
-            Figure("NMPC solve p95", p95 * 1e3, "", "ms"),
-        ],
+        figures=figures,
         columns=["quantity", "time", "IPOPT iterations", "target"],
         rows=rows,
         notes=notes,
         data={
-            "policy_jit_s": pol["jit"],
-            "policy_aot_s": pol["aot"],
-            "policy_numpy_s": pol["numpy"],
+            **{f"policy_{k}_s": v for k, v in pol.items()},
+            **{f"ratio_{k}": v for k, v in ratios.items()},
             "nmpc_median_s": median,
             "nmpc_p95_s": p95,
             "nmpc_cold_s": cold,
             "n_warm_solves": len(warm),
-            "ratio_jit": ratio_jit,
-            "ratio_baked": ratio_baked,
-            "policy_baked_s": pol["baked"],
-            "ratio_aot": ratio_aot,
         },
     )

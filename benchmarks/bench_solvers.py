@@ -13,6 +13,12 @@ The gradient error is relative (2-norm over all parameters) to the reference run
 horizon (Tsit5 at 1e-8/1e-10 for the training horizon; the default for the long one). Two
 horizons: the training horizon (20 min) and a long one (200 min), where the fast liquid mode holds
 explicit solvers to small steps and implicit ones may win.
+
+A second part compares, on one minibatch of 64 at the training horizon, the two ways of solving a
+batch (``SolverOptions.batching``: one joint ODE or ``jax.vmap`` over solves) and the number of
+checkpoints of ``RecursiveCheckpointAdjoint``: forward = :func:`~distil_jax.closed_loop.
+simulate_batch` of the 64, gradient = the mean of :func:`~distil_jax.closed_loop.batch_objective`
+(the training loss), its error relative to vmap at 1e-8/1e-10.
 """
 
 from __future__ import annotations
@@ -62,6 +68,99 @@ def _configs(quick: bool, horizon_long: float):
         (horizon_long, "Tsit5 1e-6/1e-8 (default)", SolverOptions(), True),
         (horizon_long, "Kvaerno3 1e-6/1e-8", SolverOptions(solver=diffrax.Kvaerno3()), False),
     ]
+
+
+def _batch_configs(quick: bool):
+    from distil_jax.closed_loop import SolverOptions, default_max_steps
+
+    short = 2.0 if quick else 20.0
+    ckpt = lambda k: diffrax.RecursiveCheckpointAdjoint(checkpoints=k)
+    ref = ("vmap, Tsit5 1e-8/1e-10", SolverOptions(rtol=1e-8, atol=1e-10, batching="vmap"))
+    if quick:
+        return short, [(ref[0], ref[1], True), ("joint (default)", SolverOptions(), False)]
+    return short, [
+        (ref[0], ref[1], True),
+        ("joint (default)", SolverOptions(), False),
+        ("vmap", SolverOptions(batching="vmap"), False),
+        ("joint, checkpoints √(2·max_steps) (diffrax's)", SolverOptions(adjoint=ckpt(None)), False),
+        ("joint, checkpoints 64", SolverOptions(adjoint=ckpt(64)), False),
+        (
+            "joint, checkpoint every step",
+            SolverOptions(adjoint=ckpt(default_max_steps(short))),
+            False,
+        ),
+        (
+            "vmap, checkpoints √(2·max_steps)",
+            SolverOptions(batching="vmap", adjoint=ckpt(None)),
+            False,
+        ),
+    ]
+
+
+def _run_batch(quick: bool, repeats: int):
+    from distil_jax.closed_loop import batch_objective, simulate_batch
+
+    batch = 4 if quick else 64
+    horizon, configs = _batch_configs(quick)
+    setup = training_setup(n_states=batch)
+    col, policy = setup.column, setup.policy
+    z0s, noises, ds = setup.samples(jax.random.PRNGKey(12), batch)
+    params, static = eqx.partition(policy, eqx.is_inexact_array)
+    rows, data, ref = [], {}, None
+    for label, opts, is_ref in configs:
+        out = {}
+
+        def forward(o=opts, out=out):
+            sol = simulate_batch(
+                col, policy, z0s, ds, np.array([horizon]), noise=noises, cost_start=None, options=o
+            )
+            out["fwd"] = jax.block_until_ready(sol)
+
+        grad_fn = eqx.filter_jit(
+            eqx.filter_value_and_grad(
+                lambda p, o: jnp.mean(
+                    batch_objective(
+                        col, eqx.combine(p, static), z0s, noises, ds, horizon, options=o
+                    )[0]
+                )
+            )
+        )
+
+        def gradient(o=opts, out=out, grad_fn=grad_fn):
+            out["grad"] = jax.block_until_ready(grad_fn(params, o))
+
+        tf = time_calls(forward, repeats)
+        tg = time_calls(gradient, repeats)
+        sol = out["fwd"]
+        loss, g = out["grad"]
+        flat = jnp.concatenate([jnp.ravel(x) for x in jax.tree_util.tree_leaves(g)])
+        if is_ref:
+            ref, err = flat, 0.0
+        else:
+            err = float(jnp.linalg.norm(flat - ref) / jnp.linalg.norm(ref))
+        ok = bool(np.all(np.asarray(sol.ok))) and bool(jnp.all(jnp.isfinite(flat)))
+        steps = np.asarray(sol.num_steps)
+        rows.append(
+            [
+                f"{horizon:g}",
+                f"batch {batch}: {label}",
+                f"{int(steps.max())}",
+                f"{tf.median * 1e3:.1f}",
+                f"{tg.median * 1e3:.1f}",
+                f"{tf.compile + tg.compile:.1f}",
+                "reference" if is_ref else f"{err:.1e}",
+                "yes" if ok else "NO",
+            ]
+        )
+        data[f"batch {batch} {label}"] = {
+            "steps": int(steps.max()),
+            "J": float(loss),
+            "forward": tf.as_dict(),
+            "gradient": tg.as_dict(),
+            "grad_rel_err": err,
+            "ok": ok,
+        }
+    return rows, data
 
 
 def run(quick: bool = False) -> Result:
@@ -127,7 +226,10 @@ def run(quick: bool = False) -> Result:
             "J": float(J),
             "ok": ok,
         }
-    default = {k: v for k, v in data.items() if "(default)" in k}
+    batch_rows, batch_data = _run_batch(quick, repeats)
+    rows += batch_rows
+    data.update(batch_data)
+    default = {k: v for k, v in data.items() if "(default)" in k and not k.startswith("batch")}
     for key, v in default.items():
         figures.append(
             Figure(
@@ -144,6 +246,9 @@ def run(quick: bool = False) -> Result:
         "grad. rel. error: ‖g − g_ref‖ / ‖g_ref‖ with g_ref the 'reference' row of the same "
         "horizon (Tsit5 1e-8/1e-10 at the short one, the default at the long one). "
         "BacksolveAdjoint solves the adjoint ODE backwards (approximate gradient).",
+        "batch rows: 'steps' is the largest member's (joint: the shared count); forward = "
+        "simulate_batch of the whole minibatch, gradient = of the mean of batch_objective; "
+        "error relative to the batch reference row.",
     ]
     return Result(
         name="solvers",

@@ -10,6 +10,7 @@ from .closed_loop import (
     ClosedLoopSolution,
     SampledResult,
     SolverOptions,
+    batch_objective,
     simulate,
     simulate_batch,
     simulate_sampled,
@@ -29,6 +30,7 @@ from .disturbances import (
 )
 from .errors import SolverFailure, UserInputError
 from .measurements import MeasurementSelection, NoiseModel, select_measurements
+from .online import NumpyPolicy, to_casadi
 from .policy import AbstractPolicy, MLPPolicy
 from .policy_io import load_policy, save_policy
 from .region import (
@@ -53,6 +55,7 @@ __all__ = [
     "MeasurementSelection",
     "NMPC",
     "NoiseModel",
+    "NumpyPolicy",
     "OperatingRegion",
     "PRESETS",
     "RegionSettings",
@@ -75,12 +78,14 @@ __all__ = [
     "plot_region_violin",
     "preset",
     "read_disturbances",
+    "batch_objective",
     "save_policy",
     "save_region",
     "select_measurements",
     "simulate",
     "simulate_batch",
     "simulate_sampled",
+    "to_casadi",
     "train",
     "trajectory_objective",
     "write_disturbances",

@@ -37,6 +37,19 @@ solve; BacksolveAdjoint's are approximate) is the default adjoint.
 ``max_steps`` defaults to ``64 + 40·(t1 − t0)`` (≈ 4× the explicit step count), tight because the
 reverse-mode cost of ``RecursiveCheckpointAdjoint`` grows with it.
 
+Batching (:class:`SolverOptions` ``batching``). A batch — the training minibatch,
+:func:`simulate_batch`'s members — is by default ONE ODE whose state stacks the members,
+``(B, 2n+2)``, with the vector field ``jax.vmap``-ed over them and one step size for all, accepted
+only when every member meets the tolerances (error norm = the largest member RMS norm). The
+alternative, ``"vmap"``, vmaps whole solves, each member with its own steps. Measured on one
+gradient of a minibatch-64 training loss (20 min, 2 cores; ``benchmarks/bench_solvers.py``):
+joint ≈ 1.5× faster than vmap, because a vmapped adaptive loop runs
+all members' bookkeeping (step-size control, checkpoint writes at per-member indices) masked until
+the slowest member finishes, whereas the members here take nearly the same steps anyway (the
+fastest liquid mode sets them). The price: member results equal their single solves to the
+tolerance, not to round-off, and one failing member fails the batch. A batch of one is a plain
+solve in both modes.
+
 Failures are never silent: every solve runs with ``throw=False`` and the result is read; a
 trajectory is ``ok`` only if diffrax reports success *and* every saved value is finite. The
 Python entry points raise :class:`~distil_jax.errors.SolverFailure` naming the failed batch
@@ -67,6 +80,7 @@ from .policy import AbstractPolicy
 __all__ = [
     "ClosedLoopSolution",
     "SampledResult",
+    "batch_objective",
     "SolverOptions",
     "plant_vector_field",
     "simulate",
@@ -79,23 +93,60 @@ __all__ = [
 
 
 # --------------------------------------------------------------------------- solver options
+#: Checkpoints of the default ``RecursiveCheckpointAdjoint``: enough to store every step of a
+#: 20-minute training trajectory (≈ 250 explicit steps), so reverse mode recomputes (almost)
+#: nothing there; longer solves recompute from the checkpoints. Memory ≈ 256 copies of the solver
+#: state, ≈ 3 × B × (2n + 2) float64 (15 MB at B = 64 for the 25-stage column). diffrax's own
+#: default, ≈ √(2·max_steps) checkpoints, was measured 10-20 % slower
+#: (``benchmarks/bench_solvers.py``).
+DEFAULT_CHECKPOINTS = 256
+
+
 class SolverOptions(eqx.Module):
     """How the closed loop is integrated (all static: changing them recompiles).
 
     ``solver``: any diffrax ODE solver (default Tsit5); ``rtol``/``atol``: PID tolerances;
+    ``pcoeff``/``icoeff``: the step-size controller's proportional and integral coefficients
+    (default 0.4/0.3, a PI controller for mildly stiff problems; diffrax's default I
+    controller, 0/1, rejected 20 % of the steps on the test sequence against 5 %);
     ``max_steps``: None → :func:`default_max_steps` of the horizon; ``adjoint``: diffrax adjoint
-    used when differentiating (default ``RecursiveCheckpointAdjoint``).
+    used when differentiating (default ``RecursiveCheckpointAdjoint`` with
+    :data:`DEFAULT_CHECKPOINTS` checkpoints).
+
+    ``batching`` — how a batch of trajectories is solved (module doc, "Batching"):
+
+    * ``"joint"`` (default): the batch is ONE ODE of state (B, 2n+2), the vector field
+      ``jax.vmap``-ed over the members, one step size for all of them, accepted only if *every*
+      member meets the tolerances (the error norm is the largest of the members' RMS norms).
+      Each member is therefore integrated at least as accurately as on its own, but its result
+      equals its single simulation only to the solver tolerance, and one member that cannot be
+      integrated (non-finite values, too many steps) fails the solve of the whole batch.
+    * ``"vmap"``: ``jax.vmap`` over whole solves, every member with its own steps; member b's
+      result equals ``simulate`` of member b to round-off, and failures stay per member. Slower
+      (the batched loop runs every member's bookkeeping with masks until the slowest finishes).
     """
 
     solver: Any = eqx.field(static=True, default_factory=diffrax.Tsit5)
     rtol: float = eqx.field(static=True, default=1e-6)
     atol: float = eqx.field(static=True, default=1e-8)
+    pcoeff: float = eqx.field(static=True, default=0.4)
+    icoeff: float = eqx.field(static=True, default=0.3)
     max_steps: int | None = eqx.field(static=True, default=None)
-    adjoint: Any = eqx.field(static=True, default_factory=diffrax.RecursiveCheckpointAdjoint)
+    adjoint: Any = eqx.field(
+        static=True,
+        default_factory=lambda: diffrax.RecursiveCheckpointAdjoint(checkpoints=DEFAULT_CHECKPOINTS),
+    )
+    batching: str = eqx.field(static=True, default="joint")
 
     def __check_init__(self):
+        if self.batching not in ("joint", "vmap"):
+            raise ValueError(f"batching must be 'joint' or 'vmap'; got {self.batching!r}.")
         if not (self.rtol > 0 and self.atol > 0):
             raise ValueError(f"rtol and atol must be > 0; got {self.rtol}, {self.atol}.")
+        if not (self.pcoeff >= 0 and self.icoeff > 0):
+            raise ValueError(
+                f"pcoeff must be >= 0 and icoeff > 0; got {self.pcoeff}, {self.icoeff}."
+            )
         if self.max_steps is not None and (
             not isinstance(self.max_steps, int) or self.max_steps <= 0
         ):
@@ -140,14 +191,14 @@ def _as_sequence(disturbances, t0, t1) -> DisturbanceSequence:
     return DisturbanceSequence(jnp.array([0.0, 1.0]), jnp.stack([d, d]))
 
 
-def _controller(dist: DisturbanceSequence, cost_start, opts: SolverOptions):
+def _controller(dist: DisturbanceSequence, cost_start, opts: SolverOptions, joint: bool = False):
     jumps = [dist.jump_times]
     if cost_start is not None and not (
         isinstance(cost_start, float) and not math.isfinite(cost_start)
     ):
         jumps.append(jnp.reshape(jnp.asarray(cost_start, jnp.float64), (1,)))
     jump_ts = jnp.concatenate(jumps)
-    pid = diffrax.PIDController(rtol=opts.rtol, atol=opts.atol)
+    pid = _pid(opts, joint)
     if jump_ts.shape[0] == 0:
         return pid
     return diffrax.ClipStepSizeController(pid, jump_ts=jump_ts)
@@ -158,15 +209,53 @@ def _cost_start(cost_start):
     return -math.inf if cost_start is None else float(cost_start)
 
 
-def _policy_term(column: Column):
-    def vf(t, y, args):
-        policy, noise, dist, gain, cost_start = args
+def _member_vf(column: Column):
+    """d/dt of one member's ``[z, J, J_c]`` with the policy inside the vector field."""
+
+    def vf(t, y, policy, noise, gain, d, cost_start):
         z = y[: column.n_states]
-        d = dist(t)
         u = gain * policy(column.measurements(z, d) + noise)
         return plant_vector_field(column, y, u, d, t, cost_start)
 
+    return vf
+
+
+def _policy_term(column: Column):
+    member = _member_vf(column)
+
+    def vf(t, y, args):
+        policy, noise, dist, gain, cost_start = args
+        return member(t, y, policy, noise, gain, dist(t), cost_start)
+
     return diffrax.ODETerm(vf)
+
+
+def _joint_policy_term(column: Column, d_shared: bool):
+    """The batch as one ODE: state (B, 2n+2); ``args[2]`` is a shared DisturbanceSequence
+    (``d_shared``) or constant per-member disturbances (B, 3)."""
+    member = _member_vf(column)
+
+    def vf(t, Y, args):
+        policy, noises, dist, gains, cost_start = args
+        d = dist(t) if d_shared else dist
+        one = lambda y, eta, g, dd: member(t, y, policy, eta, g, dd, cost_start)
+        return jax.vmap(one, in_axes=(0, 0, 0, None if d_shared else 0))(Y, noises, gains, d)
+
+    return diffrax.ODETerm(vf)
+
+
+def _joint_norm(scaled_error: Float[Array, "B k"]) -> Float[Array, ""]:
+    """Error norm of a joint batch: the largest member RMS norm; a non-finite member counts as
+    infinite (the step is rejected and shrunk, as for one trajectory on its own)."""
+    member = jnp.sqrt(jnp.mean(scaled_error**2, axis=-1))
+    return jnp.max(jnp.where(jnp.isfinite(member), member, jnp.inf))
+
+
+def _pid(opts: SolverOptions, joint: bool = False) -> diffrax.PIDController:
+    kw = dict(rtol=opts.rtol, atol=opts.atol, pcoeff=opts.pcoeff, icoeff=opts.icoeff)
+    if joint:
+        kw["norm"] = _joint_norm
+    return diffrax.PIDController(**kw)
 
 
 def _check_common(column, z0, noise, gain):
@@ -255,6 +344,50 @@ def _simulate_one(column, policy, z0, noise, gain, dist, ts, t0, cost_start, opt
     )
 
 
+def _simulate_joint(
+    column, policy, z0s, noises, gains, dist, d_batched, ts, t0, cost_start, opts, max_steps
+):
+    """All members in one ODE (``batching="joint"``); returns the batched ClosedLoopSolution."""
+    B, n = z0s.shape[0], column.n_states
+    shared = not d_batched
+    seq = dist if shared else _as_sequence(dist[0], t0, ts[-1])  # jumps: shared sequence only
+    sol = diffrax.diffeqsolve(
+        _joint_policy_term(column, shared),
+        opts.solver,
+        t0=t0,
+        t1=ts[-1],
+        dt0=None,
+        y0=jnp.concatenate([z0s, jnp.zeros((B, 2))], axis=1),
+        args=(policy, noises, dist, gains, _cost_start(cost_start)),
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=_controller(seq, cost_start, opts, joint=True),
+        max_steps=max_steps,
+        adjoint=opts.adjoint,
+        throw=False,
+    )
+    ys = jnp.swapaxes(sol.ys, 0, 1)  # (B, T, 2n+2)
+    zs = ys[..., :n]
+    if shared:
+        ds = jnp.broadcast_to(jax.vmap(dist)(ts), (B, ts.shape[0], 3))
+    else:
+        ds = jnp.broadcast_to(dist[:, None, :], (B, ts.shape[0], 3))
+    inputs = lambda z, d, eta, g: g * policy(column.measurements(z, d) + eta)
+    us = jax.vmap(jax.vmap(inputs, in_axes=(0, 0, None, None)))(zs, ds, noises, gains)
+    success = sol.result == diffrax.RESULTS.successful
+    ok = success & jnp.all(jnp.isfinite(ys), axis=(1, 2))
+    return ClosedLoopSolution(
+        ts=jnp.broadcast_to(ts, (B, ts.shape[0])),
+        zs=zs,
+        us=us,
+        ds=ds,
+        objective=ys[..., n],
+        cumulative=ys[..., n + 1],
+        result=jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,)), sol.result),
+        ok=ok,
+        num_steps=jnp.broadcast_to(sol.stats["num_steps"], (B,)),
+    )
+
+
 @eqx.filter_jit
 def _simulate_batch_jit(
     column, policy, z0s, noises, gains, dist, d_batched, ts, t0, cost_start, opts, max_steps
@@ -265,6 +398,24 @@ def _simulate_batch_jit(
             column, policy, z0, noise, gain, dseq, ts, t0, cost_start, opts, max_steps
         )
 
+    if z0s.shape[0] == 1:  # one solve, no batching machinery (either mode)
+        d1 = dist[0] if d_batched else None
+        return jax.tree_util.tree_map(lambda a: a[None], one(z0s[0], noises[0], gains[0], d1))
+    if opts.batching == "joint":
+        return _simulate_joint(
+            column,
+            policy,
+            z0s,
+            noises,
+            gains,
+            dist,
+            d_batched,
+            ts,
+            t0,
+            cost_start,
+            opts,
+            max_steps,
+        )
     d_in = dist if d_batched else jnp.zeros((z0s.shape[0],))
     return jax.vmap(one)(z0s, noises, gains, d_in)
 
@@ -283,16 +434,23 @@ def _check_ts(ts, t0):
     return ts
 
 
-def _raise_failures(ok, result, what: str) -> None:
+def _raise_failures(ok, result, what: str, joint: bool = False) -> None:
     ok_np = np.atleast_1d(np.asarray(ok))
     if ok_np.all():
         return
     bad = np.flatnonzero(~ok_np)
     res = np.atleast_1d(np.asarray(result._value if hasattr(result, "_value") else result))
     msgs = sorted({_result_message(int(r)) for r in res[bad]})
+    hint = ""
+    if joint and ok_np.size > 1:
+        hint = (
+            " With batching='joint' the batch is one solve, so one member that cannot be "
+            "integrated fails every member: rerun with SolverOptions(batching='vmap') to see "
+            "which members fail."
+        )
     raise SolverFailure(
         f"{what}: solve failed for {bad.size} of {ok_np.size} trajectories (batch indices "
-        f"{bad[:10].tolist()}{'...' if bad.size > 10 else ''}): {'; '.join(msgs)}. Pass "
+        f"{bad[:10].tolist()}{'...' if bad.size > 10 else ''}): {'; '.join(msgs)}.{hint} Pass "
         "throw=False to get per-trajectory `ok` flags instead."
     )
 
@@ -406,7 +564,12 @@ def simulate_batch(
         column, policy, z0s, noises, gains, dist, d_batched, ts, t0, cost_start, opts, max_steps
     )
     if throw and is_concrete(sol.ok):
-        _raise_failures(sol.ok, sol.result, "simulate" if _single else "simulate_batch")
+        _raise_failures(
+            sol.ok,
+            sol.result,
+            "simulate" if _single else "simulate_batch",
+            joint=opts.batching == "joint",
+        )
     return sol
 
 
@@ -443,7 +606,7 @@ def trajectory_objective(
         y0=jnp.concatenate([jnp.asarray(z0, jnp.float64), jnp.zeros(2)]),
         args=args,
         saveat=diffrax.SaveAt(t1=True),
-        stepsize_controller=diffrax.PIDController(rtol=opts.rtol, atol=opts.atol),
+        stepsize_controller=_pid(opts),
         max_steps=max_steps,
         adjoint=opts.adjoint,
         throw=False,
@@ -451,6 +614,74 @@ def trajectory_objective(
     y1 = sol.ys[-1]
     ok = (sol.result == diffrax.RESULTS.successful) & jnp.all(jnp.isfinite(y1))
     return y1[column.n_states], ok
+
+
+def batch_objective(
+    column: Column,
+    policy: AbstractPolicy,
+    z0s: Float[Array, "B 2n"],
+    noises: Float[Array, "B m"],
+    ds: Float[Array, "B 3"],
+    horizon: float,
+    *,
+    gain_error: Float[Array, " 2"] | None = None,
+    options: SolverOptions | None = None,
+) -> tuple[Float[Array, " B"], Bool[Array, " B"]]:
+    """J of B closed-loop trajectories (member b: ``z0s[b]``, ``noises[b]``, constant
+    ``ds[b]``) over ``horizon`` minutes in one solve; returns ``(J, ok)``, each (B,).
+
+    The training loss's minibatch. ``options.batching`` chooses one joint ODE (default) or a
+    ``jax.vmap`` of :func:`trajectory_objective` (see :class:`SolverOptions`); a batch of one is
+    a plain single solve either way. Pure and jittable.
+    """
+    opts = SolverOptions() if options is None else options
+    if not horizon > 0:
+        raise ValueError(f"the horizon must be > 0 minutes; got {horizon}.")
+    n, m = column.n_states, column.n_measurements
+    B = jnp.shape(z0s)[0] if jnp.ndim(z0s) == 2 else -1
+    if jnp.shape(z0s) != (B, n) or B < 1:
+        raise ValueError(f"z0s must have shape (B, {n}) with B >= 1; got {jnp.shape(z0s)}.")
+    if jnp.shape(noises) != (B, m) or jnp.shape(ds) != (B, 3):
+        raise ValueError(
+            f"noises and ds must have shapes ({B}, {m}) and ({B}, 3); got {jnp.shape(noises)} "
+            f"and {jnp.shape(ds)}."
+        )
+    _check_common(column, z0s[0], noises[0], gain_error)
+
+    def one(z0, eta, d):
+        return trajectory_objective(
+            column, policy, z0, eta, d, horizon, gain_error=gain_error, options=opts
+        )
+
+    if B == 1:
+        J, ok = one(z0s[0], noises[0], ds[0])
+        return J[None], ok[None]
+    if opts.batching == "vmap":
+        return jax.vmap(one)(z0s, noises, ds)
+    _, gain = _defaults(column, None, gain_error)
+    sol = diffrax.diffeqsolve(
+        _joint_policy_term(column, d_shared=False),
+        opts.solver,
+        t0=0.0,
+        t1=float(horizon),
+        dt0=None,
+        y0=jnp.concatenate([jnp.asarray(z0s, jnp.float64), jnp.zeros((B, 2))], axis=1),
+        args=(
+            policy,
+            jnp.asarray(noises, jnp.float64),
+            jnp.asarray(ds, jnp.float64),
+            jnp.broadcast_to(gain, (B, 2)),
+            -jnp.inf,
+        ),
+        saveat=diffrax.SaveAt(t1=True),
+        stepsize_controller=_pid(opts, joint=True),
+        max_steps=opts.max_steps or default_max_steps(horizon),
+        adjoint=opts.adjoint,
+        throw=False,
+    )
+    y1 = sol.ys[-1]
+    ok = (sol.result == diffrax.RESULTS.successful) & jnp.all(jnp.isfinite(y1), axis=1)
+    return y1[:, n], ok
 
 
 # --------------------------------------------------------------------------- sampled-data loop

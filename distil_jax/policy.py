@@ -75,6 +75,13 @@ class AbstractPolicy(eqx.Module):
         return len(self.selection)
 
 
+def sigmoid(x: Float[Array, "..."]) -> Float[Array, "..."]:
+    """The logistic function 1 / (1 + e^−x), evaluated as ½ + ½ tanh(x/2) (the same function:
+    float64 tanh costs about 60 % of exp on this CPU, and the policy's sigmoids are the largest
+    part of the closed-loop vector field at minibatch 64 — ``benchmarks/RESULTS.md``)."""
+    return 0.5 + 0.5 * jnp.tanh(0.5 * x)
+
+
 def _glorot_uniform(key: PRNGKeyArray, fan_out: int, fan_in: int) -> Float[Array, "o i"]:
     limit = math.sqrt(6.0 / (fan_in + fan_out))
     return jax.random.uniform(key, (fan_out, fan_in), jnp.float64, -limit, limit)
@@ -140,8 +147,8 @@ class MLPPolicy(AbstractPolicy):
                 f"({self.n_candidates},); got shape {jnp.shape(y)}. Use jax.vmap for batches."
             )
         zeta = self.selection(y)
-        h = jax.nn.sigmoid(self.W0 @ (self.H * zeta) + self.b0)
-        out = jax.nn.sigmoid(self.W1 @ h + self.b1)
+        h = sigmoid(self.W0 @ (self.H * zeta) + self.b0)
+        out = sigmoid(self.W1 @ h + self.b1)
         return 0.5 * jnp.asarray(self.u_max) * (1.0 + out)
 
 

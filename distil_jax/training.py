@@ -5,9 +5,9 @@ Each iteration samples ``n_s`` trajectories and takes one RMSProp step on
     φ(θ̄) = (1/n_s) Σ_s J(z_s(0), η_s, d_s; θ̄)  +  λ1 (λ2 ‖θ̄‖₁ + ½(1 − λ2) ‖θ̄‖₂²)
 
 (paper eqs. nn-policy-sampled and elastic-reg; the penalty only for κ_reg, on all of θ̄ = (H, θ)),
-J = ∫_0^{t_f} l dt of the continuous closed loop
-(:func:`distil_jax.closed_loop.trajectory_objective`), its gradient by reverse mode through the
-solver.
+J = ∫_0^{t_f} l dt of the continuous closed loop, the minibatch's n_s trajectories in one
+solve (:func:`distil_jax.closed_loop.batch_objective`; by default one joint ODE, see
+:class:`~distil_jax.closed_loop.SolverOptions`), its gradient by reverse mode through the solver.
 
 Choices where the paper and SPEC are silent (a process-control reading of the paper):
 
@@ -63,7 +63,7 @@ from jaxtyping import Array, Float, PRNGKeyArray
 from . import _numerics  # noqa: F401  (float64)
 from ._io import atomic_write
 from ._version import __version__
-from .closed_loop import SolverOptions, trajectory_objective
+from .closed_loop import SolverOptions, batch_objective
 from .column import Column
 from .errors import UserInputError
 from .measurements import NoiseModel
@@ -357,9 +357,7 @@ def elastic_net(params, l1: float, l2_mix: float) -> Float[Array, ""]:
 
 def _batch_objective(params, static, column, z0s, noises, ds, horizon, opts):
     policy = eqx.combine(params, static)
-    return jax.vmap(
-        lambda z0, eta, d: trajectory_objective(column, policy, z0, eta, d, horizon, options=opts)
-    )(z0s, noises, ds)
+    return batch_objective(column, policy, z0s, noises, ds, horizon, options=opts)
 
 
 _batch_objective_jit = eqx.filter_jit(_batch_objective)

@@ -9,6 +9,7 @@ import pytest
 
 from distil_jax.closed_loop import (
     SolverOptions,
+    batch_objective,
     plant_vector_field,
     simulate,
     simulate_batch,
@@ -64,12 +65,21 @@ def test_gradient_matches_central_finite_differences(column, policy):
         np.testing.assert_allclose(float(ad), float(fd), rtol=1e-4)
 
 
-def test_batch_equals_loop(column, policy):
+VMAP = SolverOptions(batching="vmap")
+
+
+def _batch_case(column):
     z0s = jnp.stack([column.equimolar_state(x) for x in (0.5, 0.45, 0.55)])
     noise = NoiseModel(column).sample(jax.random.PRNGKey(2), (3,))
     ds = jnp.array([[1.0, 0.5, 1.0], [0.8, 0.6, 0.8], [1.2, 0.4, 0.95]])
+    return z0s, noise, ds
+
+
+def test_batch_equals_loop(column, policy):
+    """batching="vmap": every member is its own solve, equal to a loop of single ones."""
+    z0s, noise, ds = _batch_case(column)
     ts = jnp.linspace(0.0, 3.0, 7)
-    batch = simulate_batch(column, policy, z0s, ds, ts, noise=noise, cost_start=1.0)
+    batch = simulate_batch(column, policy, z0s, ds, ts, noise=noise, cost_start=1.0, options=VMAP)
     assert batch.zs.shape == (3, 7, 50) and batch.ok.shape == (3,)
     for b in range(3):
         one = simulate(column, policy, z0s[b], ds[b], ts, noise=noise[b], cost_start=1.0)
@@ -79,6 +89,56 @@ def test_batch_equals_loop(column, policy):
             )
     # Members differ (the batch really is over the inputs).
     assert not np.allclose(batch.objective[0], batch.objective[1])
+
+
+def test_joint_batch_is_as_accurate_as_single_solves(column, policy):
+    """batching="joint" (the default): one ODE, one step size that satisfies every member, so
+    each member is within the tolerance of a tight reference, as a single solve is."""
+    z0s, noise, ds = _batch_case(column)
+    ts = jnp.linspace(0.0, 3.0, 7)
+    joint = simulate_batch(column, policy, z0s, ds, ts, noise=noise, cost_start=1.0)
+    assert joint.zs.shape == (3, 7, 50) and joint.ok.shape == (3,) and bool(joint.ok.all())
+    assert len(set(np.asarray(joint.num_steps).tolist())) == 1  # one shared step sequence
+    singles = [
+        int(simulate(column, policy, z0s[b], ds[b], ts, noise=noise[b], cost_start=1.0).num_steps)
+        for b in range(3)
+    ]
+    assert int(joint.num_steps[0]) >= max(singles)  # the most demanding member sets the steps
+    for b in range(3):
+        ref = simulate(
+            column, policy, z0s[b], ds[b], ts, noise=noise[b], cost_start=1.0, options=TIGHT
+        )
+        for name in ("zs", "us", "objective", "cumulative"):
+            np.testing.assert_allclose(
+                getattr(joint, name)[b], getattr(ref, name), rtol=1e-5, atol=1e-9
+            )
+    # The training loss's batch: joint and vmap agree to the tolerance, a batch of one is exact.
+    J, ok = batch_objective(column, policy, z0s, noise, ds, 2.0)
+    Jv, okv = batch_objective(column, policy, z0s, noise, ds, 2.0, options=VMAP)
+    assert bool(ok.all()) and bool(okv.all())
+    np.testing.assert_allclose(J, Jv, rtol=1e-6)
+    for b in range(3):
+        Jb, _ = trajectory_objective(column, policy, z0s[b], noise[b], ds[b], 2.0)
+        np.testing.assert_allclose(Jv[b], Jb, rtol=1e-12)
+        J1, _ = batch_objective(
+            column, policy, z0s[b : b + 1], noise[b : b + 1], ds[b : b + 1], 2.0
+        )
+        np.testing.assert_allclose(J1[0], Jb, rtol=1e-12)
+
+
+def test_joint_gradient_matches_vmap_gradient(column, policy):
+    z0s, noise, ds = _batch_case(column)
+    params, static = eqx.partition(policy, eqx.is_inexact_array)
+
+    def loss(p, opts):
+        J, _ = batch_objective(column, eqx.combine(p, static), z0s, noise, ds, 1.0, options=opts)
+        return jnp.mean(J)
+
+    gj = eqx.filter_jit(jax.grad(loss))(params, SolverOptions())
+    gv = eqx.filter_jit(jax.grad(loss))(params, VMAP)
+    flat = lambda g: np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(g)])
+    assert np.linalg.norm(flat(gv)) > 1e-6
+    np.testing.assert_allclose(flat(gj), flat(gv), rtol=0, atol=1e-6 * np.abs(flat(gv)).max())
 
 
 def test_training_objective_is_the_simulated_objective(column, policy):
@@ -185,10 +245,20 @@ def test_failures_are_reported_per_member(column, policy):
     z0s = jnp.stack([column.equimolar_state()] * 3)
     noise = jnp.zeros((3, 30)).at[1, 0].set(jnp.nan)
     ts = jnp.array([0.0, 1.0])
-    sol = simulate_batch(column, policy, z0s, column.d_nominal, ts, noise=noise, throw=False)
+    sol = simulate_batch(
+        column, policy, z0s, column.d_nominal, ts, noise=noise, throw=False, options=VMAP
+    )
     np.testing.assert_array_equal(sol.ok, [True, False, True])
     with pytest.raises(SolverFailure, match=r"1 of 3 trajectories \(batch indices \[1\]\)"):
+        simulate_batch(column, policy, z0s, column.d_nominal, ts, noise=noise, options=VMAP)
+    # Joint batching: the batch is one solve, so the bad member fails it for all, and the error
+    # says so and how to find the member.
+    sol = simulate_batch(column, policy, z0s, column.d_nominal, ts, noise=noise, throw=False)
+    np.testing.assert_array_equal(sol.ok, [False, False, False])
+    with pytest.raises(SolverFailure, match=r"3 of 3 .*batching='joint'.*batching='vmap'"):
         simulate_batch(column, policy, z0s, column.d_nominal, ts, noise=noise)
+    J, ok = batch_objective(column, policy, z0s, noise, jnp.tile(column.d_nominal, (3, 1)), 1.0)
+    np.testing.assert_array_equal(ok, [False, False, False])
     with pytest.raises(SolverFailure, match="maximum number of solver steps"):
         simulate(
             column,

@@ -1,0 +1,114 @@
+"""Trained policies for online use: evaluation outside JAX, and export to CasADi.
+
+In operation a controller is called once per sample with one fresh measurement vector (a NumPy
+array from the plant's data system) and must return two numbers. A jitted JAX call costs its
+dispatch there, ≈ 4 µs for an identity function on this 2-core CPU and ≈ 9–35 µs for the policy
+with NumPy in and out (``benchmarks/bench_online.py``) — far more than the ≈ 2 kflop of the
+network. This module gives two deployable forms of a trained :class:`~distil_jax.policy.MLPPolicy`
+that compute the very same function:
+
+* :class:`NumpyPolicy` — NumPy only, ≈ 2–3 µs per call: the diagonal gain H and the sigmoids'
+  affine parts are folded into the weights once, so a call is two matrix–vector products and two
+  ``tanh`` (σ(x) = ½ + ½ tanh(x/2)), and the input transform ``½ u_max (1 + σ)`` becomes one
+  multiply–add.
+* :func:`to_casadi` — a ``casadi.Function`` ``y ↦ u`` with the weights as constants, to embed the
+  policy in CasADi models (e.g. to simulate or verify it next to the NMPC) or to generate
+  self-contained C code for a PLC or embedded target with ``Function.generate()``.
+
+Both agree with the JAX policy to round-off (≈ 1e-15; tested). A NaN in a measurement the policy
+reads propagates to ``u``; unread measurements are ignored, as in the JAX policy. Only the
+paper's architecture (:class:`MLPPolicy`) is supported; any other
+:class:`~distil_jax.policy.AbstractPolicy` is evaluated with ``jax.jit``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .policy import MLPPolicy
+
+__all__ = ["NumpyPolicy", "to_casadi"]
+
+
+def _folded(policy: MLPPolicy) -> dict[str, np.ndarray]:
+    """The policy's weights with H, the sigmoids' ½ factors and the output transform folded in.
+
+    h = σ(W0 (H ∘ ζ) + b0) = ½ + ½ tanh(A ζ + a),          A = ½ W0 diag(H), a = ½ b0
+    o = σ(W1 h + b1)       = ½ + ½ tanh(C t + c),          t = tanh(A ζ + a),
+                                                           C = ¼ W1, c = ¼ W1 1 + ½ b1
+    u = ½ u_max (1 + o)    = ¾ u_max + ¼ u_max tanh(C t + c)
+    """
+    if not isinstance(policy, MLPPolicy):
+        raise TypeError(
+            "online evaluation supports the paper's MLPPolicy; got "
+            f"{type(policy).__name__}. Evaluate other policies with jax.jit(policy)."
+        )
+    W0, b0 = np.asarray(policy.W0, float), np.asarray(policy.b0, float)
+    W1, b1 = np.asarray(policy.W1, float), np.asarray(policy.b1, float)
+    H = np.asarray(policy.H, float)
+    u_max = np.asarray(policy.u_max, float)
+    return {
+        "index": np.asarray(policy.selection.indices, dtype=np.intp),
+        "A": np.ascontiguousarray(0.5 * W0 * H[None, :]),
+        "a": 0.5 * b0,
+        "C": np.ascontiguousarray(0.25 * W1),
+        "c": 0.25 * W1.sum(axis=1) + 0.5 * b1,
+        "u0": 0.75 * u_max,
+        "u1": 0.25 * u_max,
+    }
+
+
+class NumpyPolicy:
+    """A trained :class:`MLPPolicy` evaluated with NumPy: ``NumpyPolicy(policy)(y) -> u``.
+
+    ``y`` is the full candidate-measurement vector (m,) as the JAX policy takes it (the policy's
+    own measurements are picked from it); the result is a new float64 array ``[L_T, V_B]``.
+    The weights are copied at construction: later changes to ``policy`` do not reach it.
+    """
+
+    def __init__(self, policy: MLPPolicy):
+        w = _folded(policy)
+        self.n_candidates = int(policy.n_candidates)
+        self.measurement_names = tuple(policy.measurement_names)
+        index = w["index"]
+        # All candidates in their own order: no gather needed.
+        identity = index.shape[0] == self.n_candidates and np.array_equal(
+            index, np.arange(self.n_candidates)
+        )
+        self._index = None if identity else index
+        self._A, self._a, self._C, self._c = w["A"], w["a"], w["C"], w["c"]
+        self._u0, self._u1 = w["u0"], w["u1"]
+
+    def __call__(self, y: Any) -> np.ndarray:
+        y = np.asarray(y, dtype=float)
+        if y.shape != (self.n_candidates,):
+            raise ValueError(
+                f"the policy takes the full candidate-measurement vector of shape "
+                f"({self.n_candidates},); got shape {y.shape}."
+            )
+        zeta = y if self._index is None else y[self._index]
+        t = np.tanh(self._A @ zeta + self._a)
+        return self._u0 + self._u1 * np.tanh(self._C @ t + self._c)
+
+    def __repr__(self) -> str:
+        names = self.measurement_names
+        shown = ", ".join(names[:6]) + (", ..." if len(names) > 6 else "")
+        return f"NumpyPolicy({len(names)} inputs, width {self._A.shape[0]}: {shown})"
+
+
+def to_casadi(policy: MLPPolicy, name: str = "policy"):
+    """The policy as a ``casadi.Function`` ``name(y) -> u`` (SX, weights as constants).
+
+    ``y``: the full candidate-measurement vector (m,); ``u``: ``[L_T, V_B]``. Generate C code for a
+    deployment target with ``to_casadi(policy).generate("policy.c")``.
+    """
+    import casadi as ca  # only here: importing distil_jax must not load CasADi
+
+    w = _folded(policy)
+    y = ca.SX.sym("y", int(policy.n_candidates))
+    zeta = ca.vertcat(*[y[int(i)] for i in w["index"]])
+    t = ca.tanh(ca.mtimes(ca.DM(w["A"]), zeta) + ca.DM(w["a"]))
+    u = ca.DM(w["u0"]) + ca.DM(w["u1"]) * ca.tanh(ca.mtimes(ca.DM(w["C"]), t) + ca.DM(w["c"]))
+    return ca.Function(name, [y], [u], ["y"], ["u"])
