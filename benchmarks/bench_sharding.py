@@ -35,6 +35,7 @@ def _child(quick: bool) -> dict:
 
     from benchmarks import time_calls, training_setup
     from distil_jax import sharding
+    from distil_jax.closed_loop import SolverOptions
 
     if jax.device_count() < 2:
         raise RuntimeError(f"expected 2 forced CPU devices, got {jax.devices()}")
@@ -48,52 +49,55 @@ def _child(quick: bool) -> dict:
     samples = setup.samples(jax.random.PRNGKey(9), batch)
     one = jax.devices()[0]
     l1, l2 = jax.device_put((np.float64(0.0), np.float64(0.99)), one)
-    out = {}
-
-    def single():
-        b, p, c = jax.device_put((samples, params, setup.column), one)
-        out["single"] = jax.block_until_ready(
-            sharding._value_and_grad(p, setup.static, c, b, horizon, l1, l2, setup.options)
-        )
-
     mesh = sharding.batch_mesh()
-
-    def sharded():
-        out["sharded"] = jax.block_until_ready(
-            sharding.loss_and_grad(
-                params, setup.static, setup.column, samples, horizon, opts=setup.options, mesh=mesh
-            )
-        )
-
     try:  # an odd minibatch cannot be split over 2 devices: the helper must say so
         sharding.shard_batch(setup.samples(jax.random.PRNGKey(9), 3), mesh)
         indivisible_rejected = False
     except ValueError as err:
         indivisible_rejected = "multiple of the number of devices" in str(err)
-
-    t_single = time_calls(single, repeats)
-    t_sharded = time_calls(sharded, repeats)
-    (l1, (J1, _)), g1 = out["single"]
-    (l2, (J2, _)), g2 = out["sharded"]
-    # Compare on the host: the two results live on different device sets.
-    leaves1 = [np.asarray(a) for a in jax.tree_util.tree_leaves(g1)]
-    leaves2 = [np.asarray(a) for a in jax.tree_util.tree_leaves(g2)]
-    grad_diff = max(float(np.max(np.abs(a - b))) for a, b in zip(leaves1, leaves2, strict=True))
-    grad_scale = max(float(np.max(np.abs(a))) for a in leaves1)
-    return {
+    modes = {"joint": SolverOptions(), "vmap": SolverOptions(batching="vmap")}
+    result = {
         "devices": [str(d) for d in jax.devices()],
         "batch": batch,
         "horizon": horizon,
-        "single": t_single.as_dict(),
-        "sharded": t_sharded.as_dict(),
-        "loss_single": float(l1),
-        "loss_sharded": float(l2),
-        "J_max_abs_diff": float(np.max(np.abs(np.asarray(J1) - np.asarray(J2)))),
-        "grad_max_abs_diff": grad_diff,
-        "grad_max_abs": grad_scale,
-        "J_sharding": str(J2.sharding),
         "indivisible_rejected": indivisible_rejected,
+        "modes": {},
     }
+    for mode, opts in modes.items():
+        out = {}
+
+        def single(opts=opts, out=out):
+            b, p, c = jax.device_put((samples, params, setup.column), one)
+            out["single"] = jax.block_until_ready(
+                sharding._value_and_grad(p, setup.static, c, b, horizon, l1, l2, opts)
+            )
+
+        def sharded(opts=opts, out=out):
+            out["sharded"] = jax.block_until_ready(
+                sharding.loss_and_grad(
+                    params, setup.static, setup.column, samples, horizon, opts=opts, mesh=mesh
+                )
+            )
+
+        t_single = time_calls(single, repeats)
+        t_sharded = time_calls(sharded, repeats)
+        (loss1, (J1, _)), g1 = out["single"]
+        (loss2, (J2, _)), g2 = out["sharded"]
+        # Compare on the host: the two results live on different device sets.
+        leaves1 = [np.asarray(a) for a in jax.tree_util.tree_leaves(g1)]
+        leaves2 = [np.asarray(a) for a in jax.tree_util.tree_leaves(g2)]
+        grad_diff = max(float(np.max(np.abs(a - b))) for a, b in zip(leaves1, leaves2, strict=True))
+        result["modes"][mode] = {
+            "single": t_single.as_dict(),
+            "sharded": t_sharded.as_dict(),
+            "loss_single": float(loss1),
+            "loss_sharded": float(loss2),
+            "J_max_abs_diff": float(np.max(np.abs(np.asarray(J1) - np.asarray(J2)))),
+            "grad_max_abs_diff": grad_diff,
+            "grad_max_abs": max(float(np.max(np.abs(a))) for a in leaves1),
+            "J_sharding": str(J2.sharding),
+        }
+    return result
 
 
 def run_child(quick: bool) -> dict:
@@ -119,36 +123,44 @@ def run_child(quick: bool) -> dict:
 
 def run(quick: bool = False) -> Result:
     res = run_child(quick)
-    speedup = res["single"]["median_s"] / res["sharded"]["median_s"]
-    rel_loss = abs(res["loss_sharded"] - res["loss_single"]) / abs(res["loss_single"])
-    rows = [
-        [
-            "1 device",
-            f"{res['single']['median_s'] * 1e3:.1f}",
-            f"{res['single']['compile_s']:.1f}",
-            f"{res['loss_single']:.10g}",
-            "",
-        ],
-        [
-            f"sharded over {len(res['devices'])} devices",
-            f"{res['sharded']['median_s'] * 1e3:.1f}",
-            f"{res['sharded']['compile_s']:.1f}",
-            f"{res['loss_sharded']:.10g}",
-            f"{res['grad_max_abs_diff']:.1e}",
-        ],
-    ]
+    rows, figures = [], []
+    for mode, r in res["modes"].items():
+        speedup = r["single"]["median_s"] / r["sharded"]["median_s"]
+        r["speedup"] = speedup
+        rows += [
+            [
+                f"batching={mode}, 1 device",
+                f"{r['single']['median_s'] * 1e3:.1f}",
+                f"{r['single']['compile_s']:.1f}",
+                f"{r['loss_single']:.10g}",
+                "",
+            ],
+            [
+                f"batching={mode}, sharded over {len(res['devices'])} devices",
+                f"{r['sharded']['median_s'] * 1e3:.1f}",
+                f"{r['sharded']['compile_s']:.1f}",
+                f"{r['loss_sharded']:.10g}",
+                f"{r['grad_max_abs_diff']:.1e}",
+            ],
+        ]
+        figures.append(
+            Figure(f"speed-up, 2 forced CPU devices vs 1 (batching={mode})", speedup, "", "×")
+        )
+    joint = res["modes"]["joint"]
     notes = [
         f"Minibatch {res['batch']}, horizon {res['horizon']} min; loss + gradient "
         "(distil_jax.sharding.loss_and_grad); medians after the first (compile) call.",
-        f"Relative loss difference {rel_loss:.1e}; largest gradient entry "
-        f"{res['grad_max_abs']:.2e}; per-trajectory J stays sharded ({res['J_sharding']}).",
+        f"Largest gradient entry {joint['grad_max_abs']:.2e}; per-trajectory J stays sharded "
+        f"({joint['J_sharding']}).",
         "Both variants in one child process with XLA_FLAGS=" + FLAG + " (2 forced devices on "
-        "the same 2 cores).",
+        "the same 2 cores). A sharded adaptive solve synchronises the devices at every step "
+        "(the loop's stopping test; with batching='joint' also the shared error norm), which "
+        "costs more than it saves when the 'devices' are threads on the same 2 cores.",
     ]
     return Result(
         name="sharding",
         title=TITLE,
-        figures=[Figure("speed-up, 2 forced CPU devices vs 1", speedup, "", "×")],
+        figures=figures,
         columns=["variant", "loss + gradient (ms)", "compile (s)", "loss", "max |Δ grad|"],
         rows=rows,
         notes=notes,

@@ -4,8 +4,8 @@ The closed-loop trajectories of a minibatch are independent, so the batch axis i
 one-axis device :class:`~jax.sharding.Mesh` (axis name ``"batch"``) and everything else — policy
 parameters, optimiser state, column — is replicated. Nothing in the training code changes:
 ``jax.jit`` compiles the same program for sharded inputs (computation follows data), XLA runs each
-device's share of the vmapped solves on that device and inserts the one all-reduce the batch mean
-needs.
+device's share of the batch's solves on that device and inserts the all-reduces the batch mean
+and the solver loop's stopping test need.
 ``shard_map``/``pmap`` around ``diffeqsolve`` with gradients fail on jax 0.10 (diffrax #765), jit
 with sharded inputs works (PERFORMANCE.md) — hence this design.
 
@@ -34,10 +34,16 @@ process passes its *own* slice of the batch (its ``B / N`` rows, e.g. drawn with
 must be identical on every process (same seed). Results of the step are global arrays; the
 loss and the replicated parameters can be read on any process.
 
-**Forcing devices on a CPU** (for tests): ``XLA_FLAGS=--xla_force_host_platform_device_count=2``
-must be set before JAX is imported. On a 2-core CPU this gives the right answer but is slower than
-one device (the single-device program already uses both cores): measured in
-``benchmarks/bench_sharding.py``.
+**Batching mode.** Without ``opts``, the sharded functions solve with
+``SolverOptions(batching="vmap")`` (every member its own steps), not the single-device default
+``"joint"``: a joint batch shares one error norm over all members, which sharded means a
+cross-device reduction inside every solver step. Measured on 2 forced CPU devices, minibatch 64,
+20 min (``benchmarks/bench_sharding.py``): joint 278 ms on one device, 853 ms sharded; vmap 514 ms
+on one device, 215 ms sharded — each device then runs its half of the members on its own core.
+
+**Forcing devices on a CPU**: ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` must be set
+before JAX is imported. It gives the same results to round-off (tested) and, with the vmap
+batching, the fastest minibatch-64 gradient measured on this 2-core machine.
 """
 
 from __future__ import annotations
@@ -161,7 +167,7 @@ def loss_and_grad(
     from .closed_loop import SolverOptions
 
     mesh = batch_mesh() if mesh is None else mesh
-    opts = SolverOptions() if opts is None else opts
+    opts = SolverOptions(batching="vmap") if opts is None else opts
     batch = shard_batch(tuple(batch), mesh)
     params = replicate(params, mesh)
     column = replicate(column, mesh)
@@ -189,7 +195,7 @@ def sharded_train_step(
     from .training import train_step
 
     mesh = batch_mesh() if mesh is None else mesh
-    opts = SolverOptions() if opts is None else opts
+    opts = SolverOptions(batching="vmap") if opts is None else opts
     batch = shard_batch(tuple(batch), mesh)
     state = replicate(state, mesh)
     column = replicate(column, mesh)

@@ -24,11 +24,13 @@ def test_sharded_loss_and_grad_equal_unsharded_on_two_cpu_devices():
 
     res = bench_sharding.run_child(quick=True)
     assert len(res["devices"]) == 2
-    assert "batch" in res["J_sharding"]  # per-trajectory results really are split
-    assert abs(res["loss_sharded"] - res["loss_single"]) <= 1e-12 * abs(res["loss_single"])
-    assert res["J_max_abs_diff"] <= 1e-12
-    assert res["grad_max_abs_diff"] <= 1e-10 * res["grad_max_abs"]
-    assert res["grad_max_abs"] > 0
+    assert set(res["modes"]) == {"joint", "vmap"}
+    for r in res["modes"].values():
+        assert "batch" in r["J_sharding"]  # per-trajectory results really are split
+        assert abs(r["loss_sharded"] - r["loss_single"]) <= 1e-12 * abs(r["loss_single"])
+        assert r["J_max_abs_diff"] <= 1e-12
+        assert r["grad_max_abs_diff"] <= 1e-10 * r["grad_max_abs"]
+        assert r["grad_max_abs"] > 0
     assert res["indivisible_rejected"]  # a batch of 3 on 2 devices raises a clear ValueError
 
 
