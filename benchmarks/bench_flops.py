@@ -3,11 +3,11 @@
 Flops of one trajectory = solver steps × (vector-field evaluations per step × flops of one
 evaluation + flops of the Runge–Kutta update). The vector field is the project's own
 (:func:`distil_jax.closed_loop` policy-in-the-loop term: measurements, policy, balances, stage
-cost); XLA's cost analysis of its compiled evaluation gives the flops (exp counted as one flop,
-added from XLA's ``transcendentals``). The update is counted from the solver's Butcher tableau
-(stage combinations, solution, error estimate and the PID controller's scaled RMS norm, about
-7 flops per state). The steps (accepted + rejected) are the ones diffrax reports for the same
-trajectories.
+cost); XLA's cost analysis of its compiled evaluation gives the flops (a transcendental counted
+as one flop, added from XLA's ``transcendentals``). The update is counted from the solver's
+Butcher tableau (stage combinations, solution, error estimate and the PID controller's scaled
+RMS norm, about 7 flops per state). The steps (accepted + rejected) are the ones diffrax reports
+for the same trajectories.
 
 The machine's limit is measured in the same run: float64 matrix–matrix product throughput in JAX
 (``jnp.dot`` of 1024 × 1024 matrices, 2n³ flops), on all cores — the best this CPU does with
@@ -143,7 +143,8 @@ def run(quick: bool = False) -> Result:
         }
     )
     notes = [
-        f"One vector-field evaluation: {f_vf:.0f} flops + {f_tr:.0f} exp (XLA cost analysis); "
+        f"One vector-field evaluation: {f_vf:.0f} flops + {f_tr:.0f} transcendentals (tanh; XLA "
+        "cost analysis); "
         f"Tsit5: {evals} evaluations per step + {f_rk:.0f} flops of update → {per_step:.0f} flops "
         f"per step for {n_aug} states.",
         f"Peak: {peak / 1e9:.1f} GFLOP/s (float64 1024² matmul, best of 5, all cores, same run).",

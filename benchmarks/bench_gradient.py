@@ -88,8 +88,9 @@ def run(quick: bool = False) -> Result:
     notes = [
         f"Horizon {horizon} min, rtol {rtol}, atol {atol}; medians of {repeats} steps after a "
         "first (compile / warm-up) step; each step draws new samples, the same for both sides.",
-        "torchdiffeq integrates the batch as one ODE (one step size for all members); diffrax's "
-        "vmapped solve keeps one step size per member. 'torch steps' = rhs evaluations / 6.",
+        "Both integrate the batch as one ODE (one step size for all members; distil_jax's default "
+        "batching='joint' accepts a step only if every member meets the tolerances). "
+        "'torch steps' = rhs evaluations / 6.",
         f"torch threads: {__import__('torch').get_num_threads()}.",
     ]
     return Result(

@@ -7,14 +7,15 @@ Run from the repository root::
 Prints: the compile time of :func:`distil_jax.training.make_step` (first call minus a warm call);
 the time of one training step (sampling, loss, reverse-mode gradient through the solver, guarded
 RMSProp update) at minibatch 1 and 64 on a ``--horizon``-minute horizon; the forward time per
-trajectory in one vmapped solve of 64 (:func:`distil_jax.closed_loop.simulate_batch`); and with
+trajectory in one batched solve of 64 (:func:`distil_jax.closed_loop.simulate_batch`); and with
 ``--compare-solvers`` the gradient step at minibatch 8 for Tsit5 / Dopri5 / Kvaerno5 on this
 horizon and on a 10× longer one (the explicit-vs-implicit comparison the issue asks for).
 
 Set-up as training runs it: κ_all (30→30→2, untrained Glorot initial policy, seed 0), SPEC noise,
-disturbance levels, initial states from short open-loop runs around the steady state, Tsit5 + PID
-(rtol 1e-6, atol 1e-8), ``RecursiveCheckpointAdjoint``. Wall-clock medians over ``--repeats``
-calls after a warm-up; every call blocks until its result is ready.
+disturbance levels, initial states from short open-loop runs around the steady state, the default
+:class:`~distil_jax.closed_loop.SolverOptions` (Tsit5, PI control at rtol 1e-6 / atol 1e-8, joint
+batching, ``RecursiveCheckpointAdjoint`` with 256 checkpoints). Wall-clock medians over
+``--repeats`` calls after a warm-up; every call blocks until its result is ready.
 """
 
 from __future__ import annotations

@@ -25,17 +25,20 @@ their change times, and ``cost_start``, are given to the step-size controller as
 (``diffrax.ClipStepSizeController``) so the solver steps up to just before and restarts just after
 each discontinuity instead of rejecting steps to locate it.
 
-Solver defaults (measured with ``benchmarks/bench_training.py --compare-solvers``): Tsit5 with a
-PID controller at rtol 1e-6, atol 1e-8. The fastest liquid mode (≈ −33 min⁻¹) holds an explicit
-solver to ≈ 0.1 min steps (≈ 245 steps for 20 min, ≈ 2400 for 200 min). The implicit Kvaerno5
-takes far fewer steps (58 / 141) but each costs a Newton solve with the policy inside the
-Jacobian; one gradient step at minibatch 8 (untrained κ_all policy, 2 shared cores) took
-Tsit5 135 ms / 2.3 s, Dopri5 116 ms / 1.8 s, Kvaerno5 3.0 s / 7.6 s at 20 / 200 min, so an explicit
-solver is used at both horizons. Any diffrax solver can be passed through
-:class:`SolverOptions`. ``RecursiveCheckpointAdjoint`` (exact gradients of the discretised
-solve; BacksolveAdjoint's are approximate) is the default adjoint.
-``max_steps`` defaults to ``64 + 40·(t1 − t0)`` (≈ 4× the explicit step count), tight because the
-reverse-mode cost of ``RecursiveCheckpointAdjoint`` grows with it.
+Solver defaults (measured with ``benchmarks/bench_solvers.py``, table in
+``benchmarks/RESULTS.md``): Tsit5 with a PI step-size controller (pcoeff 0.4, icoeff 0.3) at
+rtol 1e-6, atol 1e-8. The fastest liquid mode (≈ −33 min⁻¹) holds an explicit solver to
+≈ 0.1 min steps (≈ 210 steps for 20 min, ≈ 2060 for 200 min); the PI controller keeps the
+rejected steps at ≈ 5 % where diffrax's default I controller rejected ≈ 20 %. Implicit solvers
+take fewer steps but each costs Newton iterations with the policy inside the Jacobian: one
+gradient of one trajectory took Tsit5 19 ms (212 steps), Dopri5 14 ms (224), Kvaerno5 45 ms
+(56), Kvaerno3 115 ms (200) at 20 min, and Tsit5 196 ms (2062) vs Kvaerno3 291 ms (364) at
+200 min; so an explicit solver is used at both horizons (Tsit5 and Dopri5 are equal within the
+measurement noise of a shared machine). Any diffrax solver can be passed through
+:class:`SolverOptions`. ``RecursiveCheckpointAdjoint`` (exact gradients of the discretised solve;
+BacksolveAdjoint's differed from them by 100 % here) with :data:`DEFAULT_CHECKPOINTS` = 256 is
+the default adjoint. ``max_steps`` defaults to ``64 + 40·(t1 − t0)`` (≈ 4× the explicit step
+count).
 
 Batching (:class:`SolverOptions` ``batching``). A batch — the training minibatch,
 :func:`simulate_batch`'s members — is by default ONE ODE whose state stacks the members,
@@ -43,7 +46,7 @@ Batching (:class:`SolverOptions` ``batching``). A batch — the training minibat
 only when every member meets the tolerances (error norm = the largest member RMS norm). The
 alternative, ``"vmap"``, vmaps whole solves, each member with its own steps. Measured on one
 gradient of a minibatch-64 training loss (20 min, 2 cores; ``benchmarks/bench_solvers.py``):
-joint ≈ 1.5× faster than vmap, because a vmapped adaptive loop runs
+joint 264 ms, vmap 586 ms (forward 48 vs 71 ms), because a vmapped adaptive loop runs
 all members' bookkeeping (step-size control, checkpoint writes at per-member indices) masked until
 the slowest member finishes, whereas the members here take nearly the same steps anyway (the
 fastest liquid mode sets them). The price: member results equal their single solves to the
@@ -97,8 +100,8 @@ __all__ = [
 #: 20-minute training trajectory (≈ 250 explicit steps), so reverse mode recomputes (almost)
 #: nothing there; longer solves recompute from the checkpoints. Memory ≈ 256 copies of the solver
 #: state, ≈ 3 × B × (2n + 2) float64 (15 MB at B = 64 for the 25-stage column). diffrax's own
-#: default, ≈ √(2·max_steps) checkpoints, was measured 10-20 % slower
-#: (``benchmarks/bench_solvers.py``).
+#: default, ≈ √(2·max_steps) checkpoints, took 360 ms instead of 264 ms for a minibatch-64
+#: gradient (``benchmarks/bench_solvers.py``).
 DEFAULT_CHECKPOINTS = 256
 
 
@@ -517,7 +520,8 @@ def simulate_batch(
     throw: bool = True,
     _single: bool = False,
 ) -> ClosedLoopSolution:
-    """B closed-loop trajectories in ONE vmapped solve: member b starts at ``z0s[b]`` with noise
+    """B closed-loop trajectories in ONE solve (``options.batching``: one joint ODE by default,
+    or a vmap over per-member solves; module doc): member b starts at ``z0s[b]`` with noise
     ``noise[b]`` and constant disturbances ``disturbances[b]`` (if (B, 3); a (3,) or a
     :class:`DisturbanceSequence` is shared). ``gain_error`` (2,) shared or (B, 2).
 

@@ -30,7 +30,7 @@ measurement, T9, and the ratio to κ_mpc rose from 3.1 to 15) and says so in res
 ``distil-jax train --preset reg`` keeps SPEC's 0.01 (``--l1`` overrides it).
 
 **Presets.** ``full`` is the paper's study: 100-change sequences, 5000 + 1000 iterations with
-minibatches of 4, then 8 (one vmapped solve each) and the step size decaying from 1e-3 to 1e-4
+minibatches of 4, then 8 (one batched solve each) and the step size decaying from 1e-3 to 1e-4
 over the last 1000 iterations (the paper's variance-reducing stage), κ_reg run twice, ≥ 100
 noise and 20 extreme-noise realisations. The paper stopped "where the objective stopped
 improving" (2000 + 750 at n_s = 1, 2); with that schedule our losses were still falling (see

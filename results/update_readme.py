@@ -36,7 +36,7 @@ def section(r: dict, md: str) -> str:
     return f"""## Results of the full study (committed in `results/paper/`)
 
 `distil-jax reproduce --out DIR` (copied here without its `evaluations/` cache) on this
-project's machine ({r["run"]["machine"]}; shared with other work during the run), wall time
+project's machine ({r["run"]["machine"]}), wall time
 {r["run"]["wall_seconds"] / 60:.1f} min, distil_jax {r["run"]["version"]}, jax {r["run"]["jax"]}.
 Our test sequence (seed 2, 100 changes, {r["sequences"]["test_t_end"]:.0f} min) differs from
 the paper's, so compare the **ratios to κ_mpc** on the same sequence. {note} The full table, every

@@ -301,6 +301,17 @@ def test_bad_inputs_raise(column, policy):
         simulate(column, policy, z0, column.d_nominal, jnp.array([0.0]))
     with pytest.raises(ValueError, match="horizon must be > 0"):
         trajectory_objective(column, policy, z0, jnp.zeros(30), column.d_nominal, 0.0)
+    with pytest.raises(ValueError, match="batching must be 'joint' or 'vmap'; got 'pmap'"):
+        SolverOptions(batching="pmap")
+    with pytest.raises(ValueError, match="pcoeff must be >= 0 and icoeff > 0"):
+        SolverOptions(icoeff=0.0)
+    z0s = jnp.stack([z0, z0])
+    with pytest.raises(ValueError, match=r"noises and ds must have shapes \(2, 30\) and \(2, 3\)"):
+        batch_objective(column, policy, z0s, jnp.zeros((2, 30)), jnp.zeros((3, 3)), 1.0)
+    with pytest.raises(ValueError, match=r"z0s must have shape \(B, 50\)"):
+        batch_objective(column, policy, z0, jnp.zeros((1, 30)), jnp.zeros((1, 3)), 1.0)
+    with pytest.raises(ValueError, match="horizon must be > 0"):
+        batch_objective(column, policy, z0s, jnp.zeros((2, 30)), jnp.zeros((2, 3)), -1.0)
     with pytest.raises(ValueError, match=r"noise must have shape \(1, 30\)"):
         simulate(column, policy, z0, column.d_nominal, ts, noise=jnp.zeros(29))
     with pytest.raises(ValueError, match="disturbances must be"):
