@@ -38,12 +38,14 @@ loss and the replicated parameters can be read on any process.
 ``SolverOptions(batching="vmap")`` (every member its own steps), not the single-device default
 ``"joint"``: a joint batch shares one error norm over all members, which sharded means a
 cross-device reduction inside every solver step. Measured on 2 forced CPU devices, minibatch 64,
-20 min (``benchmarks/bench_sharding.py``): joint 278 ms on one device, 853 ms sharded; vmap 514 ms
-on one device, 215 ms sharded — each device then runs its half of the members on its own core.
+20 min (``benchmarks/bench_sharding.py``, four runs on the shared 2-core machine): joint
+236–339 ms on one device but 853–989 ms sharded; vmap 475–629 ms on one device and 215–500 ms
+sharded (each device runs its half of the members on its own core).
 
 **Forcing devices on a CPU**: ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` must be set
-before JAX is imported. It gives the same results to round-off (tested) and, with the vmap
-batching, the fastest minibatch-64 gradient measured on this 2-core machine.
+before JAX is imported. It gives the same results to round-off (tested); on this 2-core machine
+it is no faster than the single-device joint batching (the single-device program already uses
+both cores), so it is for testing the multi-device path, not for speed.
 """
 
 from __future__ import annotations
