@@ -30,8 +30,8 @@ Solver defaults (measured with ``benchmarks/bench_solvers.py``, table in
 rtol 1e-6, atol 1e-8. The fastest liquid mode (≈ −33 min⁻¹) holds an explicit solver to
 ≈ 0.1 min steps (≈ 210 steps for 20 min, ≈ 2060 for 200 min); the PI controller keeps the
 rejected steps at ≈ 5 % where diffrax's default I controller rejected ≈ 20 %. Implicit solvers
-take fewer steps but each costs Newton iterations with the policy inside the Jacobian: one
-gradient of one trajectory took Tsit5 19 ms (212 steps), Dopri5 14 ms (224), Kvaerno5 45 ms
+take fewer steps but each costs Newton iterations with the policy inside the Jacobian: in one
+run, one gradient of one trajectory took Tsit5 19 ms (212 steps), Dopri5 14 ms (224), Kvaerno5 45 ms
 (56), Kvaerno3 115 ms (200) at 20 min, and Tsit5 196 ms (2062) vs Kvaerno3 291 ms (364) at
 200 min; so an explicit solver is used at both horizons (Tsit5 and Dopri5 are equal within the
 measurement noise of a shared machine). Any diffrax solver can be passed through
