@@ -45,7 +45,10 @@ def _per_call(fn, inputs, repeats: int) -> float:
     for _ in range(repeats):
         start = time.perf_counter()
         for y in inputs:
-            fn(y)
+            out = fn(y)
+        # Wait for dispatched work (the 'dispatch' form returns before computing), so that it
+        # is counted here and does not slow the next form's timing.
+        jax.block_until_ready(out)
         times.append((time.perf_counter() - start) / len(inputs))
     return statistics.median(times)
 
@@ -123,7 +126,6 @@ def _policy_timings(policy, y0, repeats: int) -> tuple[dict[str, float], dict[st
             else:
                 jax.block_until_ready(fn(None))
             out[name] = _per_call(fn, inputs, repeats)
-        jax.block_until_ready(baked(y_dev))
     return out, notes
 
 

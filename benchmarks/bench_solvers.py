@@ -97,6 +97,29 @@ def _batch_configs(quick: bool):
     ]
 
 
+def _row(horizon, label, steps, tf, tg, err, is_ref, ok, J):
+    """One table row and its RESULTS.json entry (both parts of the comparison)."""
+    row = [
+        f"{horizon:g}",
+        label,
+        steps,
+        f"{tf.median * 1e3:.1f}",
+        f"{tg.median * 1e3:.1f}",
+        f"{tf.compile + tg.compile:.1f}",
+        "reference" if is_ref else f"{err:.1e}",
+        "yes" if ok else "NO",
+    ]
+    entry = {
+        "steps": steps,
+        "forward": tf.as_dict(),
+        "gradient": tg.as_dict(),
+        "grad_rel_err": err,
+        "J": float(J),
+        "ok": ok,
+    }
+    return row, entry
+
+
 def _run_batch(quick: bool, repeats: int):
     from distil_jax.closed_loop import batch_objective, simulate_batch
 
@@ -139,27 +162,10 @@ def _run_batch(quick: bool, repeats: int):
         else:
             err = float(jnp.linalg.norm(flat - ref) / jnp.linalg.norm(ref))
         ok = bool(np.all(np.asarray(sol.ok))) and bool(jnp.all(jnp.isfinite(flat)))
-        steps = np.asarray(sol.num_steps)
-        rows.append(
-            [
-                f"{horizon:g}",
-                f"batch {batch}: {label}",
-                f"{int(steps.max())}",
-                f"{tf.median * 1e3:.1f}",
-                f"{tg.median * 1e3:.1f}",
-                f"{tf.compile + tg.compile:.1f}",
-                "reference" if is_ref else f"{err:.1e}",
-                "yes" if ok else "NO",
-            ]
-        )
-        data[f"batch {batch} {label}"] = {
-            "steps": int(steps.max()),
-            "J": float(loss),
-            "forward": tf.as_dict(),
-            "gradient": tg.as_dict(),
-            "grad_rel_err": err,
-            "ok": ok,
-        }
+        steps = int(np.asarray(sol.num_steps).max())
+        row, entry = _row(horizon, f"batch {batch}: {label}", steps, tf, tg, err, is_ref, ok, loss)
+        rows.append(row)
+        data[f"batch {batch} {label}"] = entry
     return rows, data
 
 
@@ -206,26 +212,10 @@ def run(quick: bool = False) -> Result:
         else:
             err = float(jnp.linalg.norm(flat - refs[horizon]) / jnp.linalg.norm(refs[horizon]))
         ok = bool(np.asarray(sol.ok)[0]) and bool(jnp.all(jnp.isfinite(flat)))
-        rows.append(
-            [
-                f"{horizon:g}",
-                label,
-                int(np.asarray(sol.num_steps)[0]),
-                f"{tf.median * 1e3:.1f}",
-                f"{tg.median * 1e3:.1f}",
-                f"{tf.compile + tg.compile:.1f}",
-                "reference" if is_ref else f"{err:.1e}",
-                "yes" if ok else "NO",
-            ]
-        )
-        data[f"{horizon:g} {label}"] = {
-            "steps": int(np.asarray(sol.num_steps)[0]),
-            "forward": tf.as_dict(),
-            "gradient": tg.as_dict(),
-            "grad_rel_err": err,
-            "J": float(J),
-            "ok": ok,
-        }
+        steps = int(np.asarray(sol.num_steps)[0])
+        row, entry = _row(horizon, label, steps, tf, tg, err, is_ref, ok, J)
+        rows.append(row)
+        data[f"{horizon:g} {label}"] = entry
     batch_rows, batch_data = _run_batch(quick, repeats)
     rows += batch_rows
     data.update(batch_data)

@@ -261,6 +261,25 @@ def _pid(opts: SolverOptions, joint: bool = False) -> diffrax.PIDController:
     return diffrax.PIDController(**kw)
 
 
+def _solve(term, y0, args, t0, t1, saveat, controller, opts: SolverOptions, max_steps):
+    """The one ``diffeqsolve`` call of every closed-loop form: the options' solver and adjoint,
+    step size chosen by the controller, never raising (callers read ``sol.result``)."""
+    return diffrax.diffeqsolve(
+        term,
+        opts.solver,
+        t0=t0,
+        t1=t1,
+        dt0=None,
+        y0=y0,
+        args=args,
+        saveat=saveat,
+        stepsize_controller=controller,
+        max_steps=max_steps,
+        adjoint=opts.adjoint,
+        throw=False,
+    )
+
+
 def _check_common(column, z0, noise, gain):
     n, m = column.n_states, column.n_measurements
     if jnp.shape(z0) != (n,):
@@ -314,19 +333,16 @@ class ClosedLoopSolution(eqx.Module):
 def _simulate_one(column, policy, z0, noise, gain, dist, ts, t0, cost_start, opts, max_steps):
     args = (policy, noise, dist, gain, _cost_start(cost_start))
     y0 = jnp.concatenate([z0, jnp.zeros(2)])
-    sol = diffrax.diffeqsolve(
+    sol = _solve(
         _policy_term(column),
-        opts.solver,
-        t0=t0,
-        t1=ts[-1],
-        dt0=None,
-        y0=y0,
-        args=args,
-        saveat=diffrax.SaveAt(ts=ts),
-        stepsize_controller=_controller(dist, cost_start, opts),
-        max_steps=max_steps,
-        adjoint=opts.adjoint,
-        throw=False,
+        y0,
+        args,
+        t0,
+        ts[-1],
+        diffrax.SaveAt(ts=ts),
+        _controller(dist, cost_start, opts),
+        opts,
+        max_steps,
     )
     n = column.n_states
     ys = sol.ys
@@ -354,19 +370,16 @@ def _simulate_joint(
     B, n = z0s.shape[0], column.n_states
     shared = not d_batched
     seq = dist if shared else _as_sequence(dist[0], t0, ts[-1])  # jumps: shared sequence only
-    sol = diffrax.diffeqsolve(
+    sol = _solve(
         _joint_policy_term(column, shared),
-        opts.solver,
-        t0=t0,
-        t1=ts[-1],
-        dt0=None,
-        y0=jnp.concatenate([z0s, jnp.zeros((B, 2))], axis=1),
-        args=(policy, noises, dist, gains, _cost_start(cost_start)),
-        saveat=diffrax.SaveAt(ts=ts),
-        stepsize_controller=_controller(seq, cost_start, opts, joint=True),
-        max_steps=max_steps,
-        adjoint=opts.adjoint,
-        throw=False,
+        jnp.concatenate([z0s, jnp.zeros((B, 2))], axis=1),
+        (policy, noises, dist, gains, _cost_start(cost_start)),
+        t0,
+        ts[-1],
+        diffrax.SaveAt(ts=ts),
+        _controller(seq, cost_start, opts, joint=True),
+        opts,
+        max_steps,
     )
     ys = jnp.swapaxes(sol.ys, 0, 1)  # (B, T, 2n+2)
     zs = ys[..., :n]
@@ -601,19 +614,16 @@ def trajectory_objective(
     max_steps = opts.max_steps or default_max_steps(horizon)
     dist = _as_sequence(d, 0.0, horizon)
     args = (policy, noise, dist, gain, -jnp.inf)
-    sol = diffrax.diffeqsolve(
+    sol = _solve(
         _policy_term(column),
-        opts.solver,
-        t0=0.0,
-        t1=float(horizon),
-        dt0=None,
-        y0=jnp.concatenate([jnp.asarray(z0, jnp.float64), jnp.zeros(2)]),
-        args=args,
-        saveat=diffrax.SaveAt(t1=True),
-        stepsize_controller=_pid(opts),
-        max_steps=max_steps,
-        adjoint=opts.adjoint,
-        throw=False,
+        jnp.concatenate([jnp.asarray(z0, jnp.float64), jnp.zeros(2)]),
+        args,
+        0.0,
+        float(horizon),
+        diffrax.SaveAt(t1=True),
+        _pid(opts),
+        opts,
+        max_steps,
     )
     y1 = sol.ys[-1]
     ok = (sol.result == diffrax.RESULTS.successful) & jnp.all(jnp.isfinite(y1))
@@ -663,25 +673,22 @@ def batch_objective(
     if opts.batching == "vmap":
         return jax.vmap(one)(z0s, noises, ds)
     _, gain = _defaults(column, None, gain_error)
-    sol = diffrax.diffeqsolve(
+    sol = _solve(
         _joint_policy_term(column, d_shared=False),
-        opts.solver,
-        t0=0.0,
-        t1=float(horizon),
-        dt0=None,
-        y0=jnp.concatenate([jnp.asarray(z0s, jnp.float64), jnp.zeros((B, 2))], axis=1),
-        args=(
+        jnp.concatenate([jnp.asarray(z0s, jnp.float64), jnp.zeros((B, 2))], axis=1),
+        (
             policy,
             jnp.asarray(noises, jnp.float64),
             jnp.asarray(ds, jnp.float64),
             jnp.broadcast_to(gain, (B, 2)),
             -jnp.inf,
         ),
-        saveat=diffrax.SaveAt(t1=True),
-        stepsize_controller=_pid(opts, joint=True),
-        max_steps=opts.max_steps or default_max_steps(horizon),
-        adjoint=opts.adjoint,
-        throw=False,
+        0.0,
+        float(horizon),
+        diffrax.SaveAt(t1=True),
+        _pid(opts, joint=True),
+        opts,
+        opts.max_steps or default_max_steps(horizon),
     )
     y1 = sol.ys[-1]
     ok = (sol.result == diffrax.RESULTS.successful) & jnp.all(jnp.isfinite(y1), axis=1)
@@ -727,19 +734,16 @@ def _interval_solve(column, y, u, dist, ta, tb, cost_start, opts, max_steps):
         tc = jnp.clip(t, ta, t_last)
         return plant_vector_field(column, y, u, dist(tc), tc, cost_start)
 
-    sol = diffrax.diffeqsolve(
+    sol = _solve(
         diffrax.ODETerm(vf),
-        opts.solver,
-        t0=ta,
-        t1=tb,
-        dt0=None,
-        y0=y,
-        args=(u, dist, cost_start),
-        saveat=diffrax.SaveAt(t1=True),
-        stepsize_controller=_controller(dist, cost_start, opts),
-        max_steps=max_steps,
-        adjoint=opts.adjoint,
-        throw=False,
+        y,
+        (u, dist, cost_start),
+        ta,
+        tb,
+        diffrax.SaveAt(t1=True),
+        _controller(dist, cost_start, opts),
+        opts,
+        max_steps,
     )
     y1 = sol.ys[-1]
     ok = (sol.result == diffrax.RESULTS.successful) & jnp.all(jnp.isfinite(y1))

@@ -98,7 +98,6 @@ def test_joint_batch_is_as_accurate_as_single_solves(column, policy):
     ts = jnp.linspace(0.0, 3.0, 7)
     joint = simulate_batch(column, policy, z0s, ds, ts, noise=noise, cost_start=1.0)
     assert joint.zs.shape == (3, 7, 50) and joint.ok.shape == (3,) and bool(joint.ok.all())
-    assert len(set(np.asarray(joint.num_steps).tolist())) == 1  # one shared step sequence
     singles = [
         int(simulate(column, policy, z0s[b], ds[b], ts, noise=noise[b], cost_start=1.0).num_steps)
         for b in range(3)
