@@ -76,9 +76,10 @@ class AbstractPolicy(eqx.Module):
 
 
 def sigmoid(x: Float[Array, "..."]) -> Float[Array, "..."]:
-    """The logistic function 1 / (1 + e^−x), evaluated as ½ + ½ tanh(x/2) (the same function:
-    float64 tanh costs about 60 % of exp on this CPU, and the policy's sigmoids are the largest
-    part of the closed-loop vector field at minibatch 64 — ``benchmarks/RESULTS.md``)."""
+    """The logistic function 1 / (1 + e^−x), evaluated as ½ + ½ tanh(x/2): the same function (to
+    4.4e-16 absolute), and on a (64, 32) float64 array 3.7 µs against 5.7 µs for
+    ``jax.nn.sigmoid`` in a micro-benchmark on this CPU. In a whole minibatch-64 vector field the
+    gain is small (the 30×30 matrix product dominates)."""
     return 0.5 + 0.5 * jnp.tanh(0.5 * x)
 
 
