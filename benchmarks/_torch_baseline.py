@@ -3,15 +3,17 @@
 Same column equations (``distil_jax._equations.column_rhs`` evaluated on torch tensors through
 :data:`TORCH_OPS`), same policy architecture and weights (copied from a
 :class:`distil_jax.policy.MLPPolicy`), same measurement map and noise, same stage cost integrated
-as an extra state, same solver family (``dopri5``, an explicit 5(4) Runge–Kutta pair like diffrax's
-Tsit5/Dopri5) and the same tolerances. The gradient is direct backpropagation through the solver's
-operations (torchdiffeq's ``odeint``, discretise-then-optimise, the counterpart of diffrax's
+as an extra state, torchdiffeq's ``dopri5`` (an explicit 5(4) Runge–Kutta pair, the baseline
+issue 6 names; ``method="bosh3"`` gives the 3(2) pair that distil_jax uses by default) and the
+same tolerances. The gradient is direct backpropagation through the solver's operations
+(torchdiffeq's ``odeint``, discretise-then-optimise, the counterpart of diffrax's
 ``RecursiveCheckpointAdjoint``), followed by an RMSProp update.
 
-Batches are integrated as one ODE of shape ``(n_states + 1, batch)`` — the batch is the *last*
-axis so that the balances' slicing along the stage axis works unchanged. torchdiffeq then takes one
-step size for the whole batch (its error norm is the RMS over every element); diffrax's vmapped
-solve keeps one step size per member. Both are what each library does by default.
+Batches are integrated as one ODE of shape ``(n_states + 2, batch)`` — the batch is the *last*
+axis so that the balances' slicing along the stage axis works unchanged (distil_jax's joint batch
+solve uses the same layout). torchdiffeq then takes one step size for the whole batch (its error
+norm is the RMS over every element); distil_jax's joint batching also takes one step size, its
+error norm being the largest member RMS.
 
 Only ``benchmarks/`` imports torch; the package never does.
 """
@@ -152,22 +154,21 @@ class TorchClosedLoop(torch.nn.Module):
         cost = cost.reshape(1, -1)
         return torch.cat([dz, cost, cost], dim=0)
 
-    def solve(self, z0, d, noise, t_end, *, rtol, atol, jump_t=None):
-        """Integrate from ``z0`` ``(n_states, batch)``; returns the final ``[z, J, J]``."""
+    def solve(self, z0, d, noise, t_end, *, rtol, atol, jump_t=None, method="dopri5"):
+        """Integrate from ``z0`` ``(n_states, batch)`` with torchdiffeq's ``method``; returns the
+        final ``[z, J, J]``."""
         self.d = _tensor(d)
         self.noise = _tensor(noise)
         z0 = _tensor(z0)
         s0 = torch.cat([z0, torch.zeros((2, z0.shape[1]), dtype=DTYPE)], dim=0)
         t = torch.tensor([0.0, float(t_end)], dtype=DTYPE)
         options = {} if jump_t is None else {"jump_t": _tensor(jump_t)}
-        sol = torchdiffeq.odeint(
-            self, s0, t, rtol=rtol, atol=atol, method="dopri5", options=options
-        )
+        sol = torchdiffeq.odeint(self, s0, t, rtol=rtol, atol=atol, method=method, options=options)
         return sol[-1]
 
-    def loss(self, z0, d, noise, t_end, *, rtol, atol, weights=None):
+    def loss(self, z0, d, noise, t_end, *, rtol, atol, weights=None, method="dopri5"):
         """Weighted sum over the batch of ∫ l dt (SPEC §2); mean when ``weights`` is None."""
-        final = self.solve(z0, d, noise, t_end, rtol=rtol, atol=atol)
+        final = self.solve(z0, d, noise, t_end, rtol=rtol, atol=atol, method=method)
         cost = final[2 * self.n]
         if weights is None:
             return cost.mean()
@@ -182,9 +183,9 @@ def make_step(loop: TorchClosedLoop, *, learning_rate: float, decay: float, eps:
     """
     optim = torch.optim.RMSprop(loop.policy.parameters(), lr=learning_rate, alpha=decay, eps=eps)
 
-    def step(z0, d, noise, t_end, *, rtol, atol, weights=None):
+    def step(z0, d, noise, t_end, *, rtol, atol, weights=None, method="dopri5"):
         optim.zero_grad()
-        loss = loop.loss(z0, d, noise, t_end, rtol=rtol, atol=atol, weights=weights)
+        loss = loop.loss(z0, d, noise, t_end, rtol=rtol, atol=atol, weights=weights, method=method)
         loss.backward()
         optim.step()
         return float(loss.detach())

@@ -74,8 +74,6 @@ def rk_update_flops(tableau, n: int) -> tuple[int, float]:
 
 
 def run(quick: bool = False) -> Result:
-    import diffrax
-
     from distil_jax.closed_loop import simulate_batch
 
     horizon = 2.0 if quick else 20.0
@@ -87,7 +85,8 @@ def run(quick: bool = False) -> Result:
     n_aug = col.n_states + 2
 
     f_vf, f_tr = vector_field_flops(col, policy, jnp.asarray(noises[0]), jnp.asarray(ds[0]))
-    evals, f_rk = rk_update_flops(diffrax.Tsit5.tableau, n_aug)
+    solver = setup.options.solver  # the default solver (an explicit RK pair)
+    evals, f_rk = rk_update_flops(solver.tableau, n_aug)
     per_step = evals * (f_vf + f_tr) + f_rk
     peak = statistics.median(matmul_peak() for _ in range(1 if quick else 3))
 
@@ -145,8 +144,8 @@ def run(quick: bool = False) -> Result:
     notes = [
         f"One vector-field evaluation: {f_vf:.0f} flops + {f_tr:.0f} transcendentals (tanh; XLA "
         "cost analysis); "
-        f"Tsit5: {evals} evaluations per step + {f_rk:.0f} flops of update → {per_step:.0f} flops "
-        f"per step for {n_aug} states.",
+        f"{type(solver).__name__}: {evals} evaluations per step + {f_rk:.0f} flops of update "
+        f"→ {per_step:.0f} flops per step for {n_aug} states.",
         f"Peak: {peak / 1e9:.1f} GFLOP/s (float64 1024² matmul, best of 5, all cores, same run).",
         f"Horizon {horizon} min; per-trajectory time = batch time / batch; in a vmapped batch "
         "every member pays for the slowest member's steps (the flop count uses each member's own).",

@@ -3,8 +3,8 @@
 distil_jax: :func:`distil_jax.closed_loop.simulate_batch` — the whole test sequence
 (:func:`distil_jax.disturbances.generate_sequence` with ``TEST_SEED``; SPEC §7: 100 disturbance
 changes from t = 15 min) from the equimolar start, 64 noise realisations (SPEC §3, each
-held along its trajectory) in ONE vmapped diffrax solve (Tsit5, PID rtol 1e-6 / atol 1e-8, the
-changes as ``jump_ts``), saved every 30 s. Reported per trajectory (batch time / 64).
+held along its trajectory) in ONE joint diffrax solve (the default Bosh3, PID rtol 1e-6 /
+atol 1e-8, the changes as ``jump_ts``), saved every 30 s. Reported per trajectory (batch time / 64).
 
 Baseline: the same closed loop (same equations, a NumPy copy of the same policy, the same noise
 vectors) with ``solve_ivp`` (LSODA and RK45, same tolerances), one trajectory at a time, restarted

@@ -1,16 +1,18 @@
 """Item 1 — one closed-loop training step: distil_jax vs PyTorch + torchdiffeq.
 
 distil_jax: :func:`distil_jax.training.make_step` as training runs it (κ_all: 30→30→2 policy,
-noise, disturbance levels; 20-minute horizon; Tsit5 + PID rtol 1e-6 / atol 1e-8;
-``RecursiveCheckpointAdjoint``; sampling, loss, gradient and guarded RMSProp update in one jitted
-call), minibatch 1 and 64.
+noise, disturbance levels; 20-minute horizon; the default solver, Bosh3 + PID rtol 1e-6 / atol
+1e-8; ``RecursiveCheckpointAdjoint``; sampling, loss, gradient and guarded RMSProp update in one
+jitted call), minibatch 1 and 64.
 
 Baseline: :mod:`benchmarks._torch_baseline` — the same closed loop (same equations through a torch
 ops adapter, same policy and initial weights, same noise, same stage cost) integrated with
-torchdiffeq's ``dopri5`` at the same tolerances, backpropagation through the solver, RMSProp with
-the same hyper-parameters, on *the very samples* the distil_jax step draws. The two are run
-alternately, step for step from the same initial policy, so the per-step losses can be compared
-(they agree to the solvers' tolerance).
+torchdiffeq's ``dopri5`` (the baseline the issue names) at the same tolerances, backpropagation
+through the solver, RMSProp with the same hyper-parameters, on *the very samples* the distil_jax
+step draws. The two are run alternately, step for step from the same initial policy, so the
+per-step losses can be compared (they agree to the solvers' tolerance). For reference the same
+torch loop is also timed with torchdiffeq's ``bosh3``, the 3(2) pair distil_jax uses, so the ratio
+can be read apart from the solver choice (no target on that one).
 """
 
 from __future__ import annotations
@@ -41,12 +43,15 @@ def run(quick: bool = False) -> Result:
             n_states=8 if quick else 64,
             initial_states="equimolar" if quick else "open_loop",
         )
-        loop = tb.TorchClosedLoop(setup.column, setup.policy)
-        step_torch = tb.make_step(
-            loop, learning_rate=setup.config.learning_rate, decay=0.9, eps=1e-8
-        )
+        loops = {m: tb.TorchClosedLoop(setup.column, setup.policy) for m in ("dopri5", "bosh3")}
+        steps_torch = {
+            m: tb.make_step(loop, learning_rate=setup.config.learning_rate, decay=0.9, eps=1e-8)
+            for m, loop in loops.items()
+        }
+        loop = loops["dopri5"]
         rtol, atol = setup.config.rtol, setup.config.atol
         jax_times, torch_times, diffs, evals = [], [], [], []
+        b3_times, b3_diffs = [], []
         for i in range(repeats + 1):
             key = jax.random.fold_in(jax.random.PRNGKey(100 + batch), i)
             z0s, noises, ds = (np.asarray(a) for a in setup.samples(key, batch))
@@ -55,13 +60,20 @@ def run(quick: bool = False) -> Result:
             jax_times.append(time.perf_counter() - start)
             loop.n_evals = 0
             start = time.perf_counter()
-            loss_torch = step_torch(z0s.T, ds.T, noises.T, horizon, rtol=rtol, atol=atol)
+            loss_torch = steps_torch["dopri5"](z0s.T, ds.T, noises.T, horizon, rtol=rtol, atol=atol)
             torch_times.append(time.perf_counter() - start)
             evals.append(loop.n_evals)
             diffs.append(abs(loss_torch - loss_jax) / abs(loss_jax))
+            start = time.perf_counter()
+            loss_b3 = steps_torch["bosh3"](
+                z0s.T, ds.T, noises.T, horizon, rtol=rtol, atol=atol, method="bosh3"
+            )
+            b3_times.append(time.perf_counter() - start)
+            b3_diffs.append(abs(loss_b3 - loss_jax) / abs(loss_jax))
             if bool(info["skipped"]):
                 raise RuntimeError(f"distil_jax training step {i} at batch {batch} was skipped")
         tj, tt = Timing(jax_times[0], jax_times[1:]), Timing(torch_times[0], torch_times[1:])
+        tb3 = Timing(b3_times[0], b3_times[1:])
         ratio = tt.median / tj.median
         rows.append(
             [
@@ -73,6 +85,8 @@ def run(quick: bool = False) -> Result:
                 f"{ratio:.1f}",
                 TARGETS.get(batch, ""),
                 f"{max(diffs):.1e}",
+                f"{tb3.median * 1e3:.0f}",
+                f"{tb3.median / tj.median:.1f}",
             ]
         )
         figures.append(
@@ -82,6 +96,9 @@ def run(quick: bool = False) -> Result:
             "distil_jax": tj.as_dict(),
             "torch": tt.as_dict(),
             "ratio": ratio,
+            "torch_bosh3": tb3.as_dict(),
+            "ratio_bosh3": tb3.median / tj.median,
+            "loss_rel_diff_bosh3": b3_diffs,
             "loss_rel_diff": diffs,
             "torch_rhs_evals": evals,
         }
@@ -106,6 +123,8 @@ def run(quick: bool = False) -> Result:
             "ratio",
             "target",
             "loss rel. diff",
+            "torch bosh3 (ms)",
+            "ratio vs bosh3",
         ],
         rows=rows,
         notes=notes,

@@ -3,11 +3,11 @@
 The same column family at three sizes — ``Column(n_stages=n, feed_stage=(n + 1) // 2)`` with every
 other parameter at its SPEC §1 default — and the same policy shape (all n + 5 candidate
 measurements → 30 → 2). Each size runs the project's training step
-(:func:`distil_jax.training.make_step`, minibatch 1, 20-minute horizon, Tsit5 + PID 1e-6/1e-8)
-from the SPEC §7 start-up state (equimolar; no steady state is needed, so every size uses the same
-initial condition) with one fixed sample of noise and disturbances per size. The fitted exponent
-is the least-squares slope of log(time) against log(number of states); the per-step exponent
-(time / solver steps) separates the cost of one step from the number of steps.
+(:func:`distil_jax.training.make_step`, minibatch 1, 20-minute horizon, default Bosh3 + PID
+1e-6/1e-8) from the SPEC §7 start-up state (equimolar; no steady state is needed, so every size
+uses the same initial condition) with one fixed sample of noise and disturbances per size. The
+fitted exponent is the least-squares slope of log(time) against log(number of states); the
+per-step exponent (time / solver steps) separates the cost of one step from the number of steps.
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ def run(quick: bool = False) -> Result:
     data.update({"exponent": exponent, "per_step_exponent": per_step})
     notes = [
         f"Horizon {horizon} min; median of {repeats} steps after the first (compile) call; "
-        "steps = accepted + rejected Tsit5 steps of the forward solve of the same sample.",
+        "steps = accepted + rejected solver steps of the forward solve of the same sample.",
         f"Fitted exponent of time ∝ n_states^p: p = {exponent:.2f} (per solver step "
         f"{per_step:.2f}).",
     ]

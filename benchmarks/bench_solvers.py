@@ -36,59 +36,64 @@ TITLE = "Solver comparison (forward and gradient of one closed-loop trajectory)"
 
 
 def _configs(quick: bool, horizon_long: float):
-    from distil_jax.closed_loop import SolverOptions, default_max_steps
+    from distil_jax.closed_loop import SolverOptions
 
     short = 2.0 if quick else 20.0
-    ref = ("Tsit5 1e-8/1e-10", SolverOptions(rtol=1e-8, atol=1e-10))
+    # The reference is a 5th-order pair at tight tolerances (the default 3rd-order one would need
+    # thousands of steps there).
+    ref = ("Tsit5 1e-8/1e-10", SolverOptions(solver=diffrax.Tsit5(), rtol=1e-8, atol=1e-10))
     if quick:  # a tight reference and the default: checks the machinery, not the figures
         return [
             (short, ref[0], ref[1], True),
-            (short, "Tsit5 1e-6/1e-8 (default)", SolverOptions(), False),
+            (short, "Bosh3 1e-6/1e-8 (default)", SolverOptions(), False),
         ]
-    all_ckpt = diffrax.RecursiveCheckpointAdjoint(checkpoints=default_max_steps(short))
+    ckpt256 = diffrax.RecursiveCheckpointAdjoint(checkpoints=256)
+    tsit5 = diffrax.Tsit5()
     return [
         (short, ref[0], ref[1], True),
-        (short, "Tsit5 1e-6/1e-8 (default)", SolverOptions(), False),
+        (short, "Bosh3 1e-6/1e-8 (default)", SolverOptions(), False),
+        (short, "Tsit5 1e-6/1e-8", SolverOptions(solver=tsit5), False),
         (short, "Dopri5 1e-6/1e-8", SolverOptions(solver=diffrax.Dopri5()), False),
-        (short, "Tsit5 1e-4/1e-6", SolverOptions(rtol=1e-4, atol=1e-6), False),
+        (short, "Bosh3 1e-4/1e-6", SolverOptions(rtol=1e-4, atol=1e-6), False),
         (short, "Kvaerno3 1e-6/1e-8", SolverOptions(solver=diffrax.Kvaerno3()), False),
         (short, "Kvaerno5 1e-6/1e-8", SolverOptions(solver=diffrax.Kvaerno5()), False),
         (
             short,
-            "Tsit5 default, checkpoint every step",
-            SolverOptions(adjoint=all_ckpt),
+            "Bosh3 default, 256 checkpoints",
+            SolverOptions(adjoint=ckpt256),
             False,
         ),
         (
             short,
-            "Tsit5 default, BacksolveAdjoint",
+            "Bosh3 default, BacksolveAdjoint",
             SolverOptions(adjoint=diffrax.BacksolveAdjoint()),
             False,
         ),
-        (horizon_long, "Tsit5 1e-6/1e-8 (default)", SolverOptions(), True),
+        (horizon_long, "Bosh3 1e-6/1e-8 (default)", SolverOptions(), True),
+        (horizon_long, "Tsit5 1e-6/1e-8", SolverOptions(solver=tsit5), False),
         (horizon_long, "Kvaerno3 1e-6/1e-8", SolverOptions(solver=diffrax.Kvaerno3()), False),
     ]
 
 
 def _batch_configs(quick: bool):
-    from distil_jax.closed_loop import SolverOptions, default_max_steps
+    from distil_jax.closed_loop import SolverOptions
 
     short = 2.0 if quick else 20.0
     ckpt = lambda k: diffrax.RecursiveCheckpointAdjoint(checkpoints=k)
-    ref = ("vmap, Tsit5 1e-8/1e-10", SolverOptions(rtol=1e-8, atol=1e-10, batching="vmap"))
+    ref = (
+        "vmap, Tsit5 1e-8/1e-10",
+        SolverOptions(solver=diffrax.Tsit5(), rtol=1e-8, atol=1e-10, batching="vmap"),
+    )
     if quick:
         return short, [(ref[0], ref[1], True), ("joint (default)", SolverOptions(), False)]
     return short, [
         (ref[0], ref[1], True),
         ("joint (default)", SolverOptions(), False),
+        ("joint, Tsit5", SolverOptions(solver=diffrax.Tsit5()), False),
         ("vmap", SolverOptions(batching="vmap"), False),
         ("joint, checkpoints √(2·max_steps) (diffrax's)", SolverOptions(adjoint=ckpt(None)), False),
         ("joint, checkpoints 64", SolverOptions(adjoint=ckpt(64)), False),
-        (
-            "joint, checkpoint every step",
-            SolverOptions(adjoint=ckpt(default_max_steps(short))),
-            False,
-        ),
+        ("joint, checkpoints 256", SolverOptions(adjoint=ckpt(256)), False),
         (
             "vmap, checkpoints √(2·max_steps)",
             SolverOptions(batching="vmap", adjoint=ckpt(None)),
@@ -239,6 +244,8 @@ def run(quick: bool = False) -> Result:
         "batch rows: 'steps' is the largest member's (joint: the shared count); forward = "
         "simulate_batch of the whole minibatch, gradient = of the mean of batch_objective; "
         "error relative to the batch reference row.",
+        "Second-order explicit methods (diffrax Heun, Midpoint, Ralston) are not listed: at "
+        "1e-6/1e-8 they are accuracy-limited and reached max_steps on this problem.",
     ]
     return Result(
         name="solvers",

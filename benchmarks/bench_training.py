@@ -8,13 +8,13 @@ Prints: the compile time of :func:`distil_jax.training.make_step` (first call mi
 the time of one training step (sampling, loss, reverse-mode gradient through the solver, guarded
 RMSProp update) at minibatch 1 and 64 on a ``--horizon``-minute horizon; the forward time per
 trajectory in one batched solve of 64 (:func:`distil_jax.closed_loop.simulate_batch`); and with
-``--compare-solvers`` the gradient step at minibatch 8 for Tsit5 / Dopri5 / Kvaerno5 on this
+``--compare-solvers`` the gradient step at minibatch 8 for Bosh3 / Tsit5 / Dopri5 / Kvaerno5 on this
 horizon and on a 10× longer one (the explicit-vs-implicit comparison the issue asks for).
 
 Set-up as training runs it: κ_all (30→30→2, untrained Glorot initial policy, seed 0), SPEC noise,
 disturbance levels, initial states from short open-loop runs around the steady state, the default
-:class:`~distil_jax.closed_loop.SolverOptions` (Tsit5, PI control at rtol 1e-6 / atol 1e-8, joint
-batching, ``RecursiveCheckpointAdjoint`` with 256 checkpoints). Wall-clock medians over
+:class:`~distil_jax.closed_loop.SolverOptions` (Bosh3, PI control at rtol 1e-6 / atol 1e-8, joint
+batching, ``RecursiveCheckpointAdjoint`` with a checkpoint at every step). Wall-clock medians over
 ``--repeats`` calls after a warm-up; every call blocks until its result is ready.
 """
 
@@ -109,7 +109,7 @@ def main(argv=None) -> None:
     data = make_training_data(column, config, states)
     opts = SolverOptions()
     print(f"jax {jax.__version__}, diffrax {diffrax.__version__}, devices {jax.devices()}")
-    print(f"horizon {args.horizon:g} min, Tsit5 + PID(rtol 1e-6, atol 1e-8), recursive checkpoints")
+    print(f"horizon {args.horizon:g} min, default SolverOptions: {opts}")
 
     # Compile alone (ahead of time: trace + lower, then XLA compile) of the batch-1 step.
     pol = initial_policy(column, config, 0)
@@ -165,6 +165,7 @@ def main(argv=None) -> None:
 
     if args.compare_solvers:
         solvers = {
+            "Bosh3": diffrax.Bosh3(),
             "Tsit5": diffrax.Tsit5(),
             "Dopri5": diffrax.Dopri5(),
             "Kvaerno5": diffrax.Kvaerno5(),

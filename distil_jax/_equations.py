@@ -112,22 +112,41 @@ def stage_cost(
 
 
 class _JaxOps:
-    """``jax.numpy`` flavour of :class:`ArrayOps` (imported lazily)."""
+    """``jax.numpy`` flavour of :class:`ArrayOps` (imported lazily).
+
+    ``batch=None``: the balances of one column (stage vectors of shape (k,)). ``batch=B``: of B
+    columns at once, members along the last axis — stage quantities are (k, B), per-member
+    scalars (B,); the parameters' stage vectors must then carry a trailing unit axis
+    (``Column.params(batched=True)``). Member b of the result is exactly the single-column
+    result of member b: the same operations, broadcast.
+    """
+
+    def __init__(self, batch: int | None = None):
+        self.batch = batch
+
+    def _shape(self, n: int) -> tuple[int, ...]:
+        return (n,) if self.batch is None else (n, self.batch)
 
     def concat(self, parts: list[Any]) -> Any:
         import jax.numpy as jnp
 
-        return jnp.concatenate([jnp.reshape(q, (-1,)) for q in parts])
+        return jnp.concatenate([jnp.reshape(q, self._shape(-1)) for q in parts])
 
     def const(self, value: np.ndarray) -> Any:
         import jax.numpy as jnp
 
-        return jnp.asarray(value)
+        a = jnp.asarray(value)
+        return a if self.batch is None else a[:, None]
 
     def zeros(self, n: int) -> Any:
         import jax.numpy as jnp
 
-        return jnp.zeros((n,))
+        return jnp.zeros(self._shape(n))
 
 
 JAX_OPS = _JaxOps()
+
+
+def jax_batch_ops(batch: int) -> _JaxOps:
+    """:class:`ArrayOps` for ``batch`` columns at once, members along the last axis."""
+    return _JaxOps(batch)

@@ -26,24 +26,35 @@ their change times, and ``cost_start``, are given to the step-size controller as
 each discontinuity instead of rejecting steps to locate it.
 
 Solver defaults (measured with ``benchmarks/bench_solvers.py``, table in
-``benchmarks/RESULTS.md``): Tsit5 with a PI step-size controller (pcoeff 0.4, icoeff 0.3) at
-rtol 1e-6, atol 1e-8. The fastest liquid mode (≈ −33 min⁻¹) holds an explicit solver to
-≈ 0.1 min steps (≈ 210 steps for 20 min, ≈ 2060 for 200 min); the PI controller keeps the
-rejected steps at ≈ 5 % where diffrax's default I controller rejected ≈ 20 %. Implicit solvers
-take fewer steps but each costs Newton iterations with the policy inside the Jacobian: in one
-run, one gradient of one trajectory took Tsit5 19 ms (212 steps), Dopri5 14 ms (224), Kvaerno5 45 ms
-(56), Kvaerno3 115 ms (200) at 20 min, and Tsit5 196 ms (2062) vs Kvaerno3 291 ms (364) at
-200 min; so an explicit solver is used at both horizons (Tsit5 and Dopri5 are equal within the
-measurement noise of a shared machine). Any diffrax solver can be passed through
+``benchmarks/RESULTS.md``): Bosh3 (the 3(2) Bogacki–Shampine pair) with a PI step-size controller
+(pcoeff 0.4, icoeff 0.3) at rtol 1e-6, atol 1e-8. The fastest liquid mode (≈ −33 min⁻¹) holds every
+explicit solver to steps of ≈ 0.06–0.1 min almost whatever the tolerance, so the cheapest
+evaluations per unit of time win: Bosh3 takes ≈ 310 steps of 3 evaluations for 20 min where Tsit5
+takes ≈ 210 of 6 (Tsit5's larger steps do not make up for twice the evaluations). In one run (one
+trajectory, 20 min) the gradient took Bosh3 13.7 ms, Tsit5 20.1, Dopri5 16.2, Kvaerno5 46.0,
+Kvaerno3 100.3; at 200 min Bosh3 190 ms, Tsit5 204, Kvaerno3 176–242 over two runs (implicit
+solvers take far fewer steps but each costs Newton iterations with the policy inside the Jacobian:
+they break even only at long horizons); a minibatch of 64 took 205 ms (Bosh3) vs 256 ms (Tsit5),
+and the 64 trajectories of the 557-minute test sequence (the set-up of
+``benchmarks/bench_forward.py``) 0.78 s vs 0.97 s in one side-by-side run. Bosh3's gradients agree
+with a Tsit5 1e-8/1e-10 reference to 5e-8 (Tsit5's to 6e-9) and the objective to ≈ 1e-7, well
+inside the tolerance; second-order pairs (Heun, Midpoint, Ralston) are accuracy-limited and ran out
+of steps. The PI controller kept the rejected steps at ≈ 5 % where diffrax's default I controller
+rejected ≈ 20 % (measured with Tsit5). Any diffrax solver can be passed through
 :class:`SolverOptions`. ``RecursiveCheckpointAdjoint`` (exact gradients of the discretised solve;
-BacksolveAdjoint's differed from them by 100 % here) with :data:`DEFAULT_CHECKPOINTS` = 256 is
-the default adjoint. ``max_steps`` defaults to ``64 + 40·(t1 − t0)`` (≈ 4× the explicit step
-count).
+BacksolveAdjoint's differed from them by 100 % here) with a checkpoint at every step (up to
+:data:`MAX_DEFAULT_CHECKPOINTS`) is the default adjoint. ``max_steps`` defaults to
+``64 + 40·(t1 − t0)`` (≈ 2.7× the default solver's step count).
 
 Batching (:class:`SolverOptions` ``batching``). A batch — the training minibatch,
-:func:`simulate_batch`'s members — is by default ONE ODE whose state stacks the members,
-``(B, 2n+2)``, with the vector field ``jax.vmap``-ed over them and one step size for all, accepted
-only when every member meets the tolerances (error norm = the largest member RMS norm). The
+:func:`simulate_batch`'s members — is by default ONE ODE whose state holds the members as
+columns, ``(2n+2, B)``, with one step size for all, accepted only when every member meets the
+tolerances (error norm = the largest member RMS norm). Its vector field evaluates all members in
+one pass with the members along the last axis (:meth:`Column.rhs_batch`,
+:meth:`~distil_jax.policy.AbstractPolicy.batch`): the balances' stage shifts then move whole rows
+of B values and the policy's layers are plain matrix products; the same vector field as a
+``jax.vmap`` over member rows took about twice the time (forward 41 → 25 ms, gradient 240 → 176 ms
+for a minibatch of 64 over 20 min in one run). The
 alternative, ``"vmap"``, vmaps whole solves, each member with its own steps. Measured on one
 gradient of a minibatch-64 training loss (20 min, 2 cores; ``benchmarks/bench_solvers.py``):
 joint 264 ms, vmap 586 ms (forward 48 vs 71 ms), because a vmapped adaptive loop runs
@@ -96,30 +107,33 @@ __all__ = [
 
 
 # --------------------------------------------------------------------------- solver options
-#: Checkpoints of the default ``RecursiveCheckpointAdjoint``: enough to store every step of a
-#: 20-minute training trajectory (≈ 250 explicit steps), so reverse mode recomputes (almost)
-#: nothing there; longer solves recompute from the checkpoints. Memory ≈ 256 copies of the solver
-#: state, ≈ 3 × B × (2n + 2) float64 (15 MB at B = 64 for the 25-stage column). diffrax's own
-#: default, ≈ √(2·max_steps) checkpoints, took 360 ms instead of 264 ms for a minibatch-64
-#: gradient (``benchmarks/bench_solvers.py``).
-DEFAULT_CHECKPOINTS = 256
+#: Largest number of checkpoints of the default adjoint. By default (``SolverOptions(adjoint=
+#: None)``) a solve is differentiated with ``RecursiveCheckpointAdjoint(checkpoints=min(max_steps,
+#: MAX_DEFAULT_CHECKPOINTS))``: every step of a 20-minute training trajectory is a checkpoint
+#: (``max_steps`` = 864 there), so reverse mode recomputes nothing; longer solves recompute from
+#: the checkpoints. Memory ≈ 3 × B × (2n + 2) float64 per checkpoint (≈ 70 MB at B = 64 and
+#: 864 checkpoints for the 25-stage column). Measured on one minibatch-64 gradient (Bosh3, 20 min,
+#: ≈ 320 steps; ``benchmarks/bench_solvers.py``): checkpoint at every step 149 ms, 256 checkpoints
+#: 219 ms, diffrax's default √(2·max_steps) ≈ 42 checkpoints 219 ms.
+MAX_DEFAULT_CHECKPOINTS = 1024
 
 
 class SolverOptions(eqx.Module):
     """How the closed loop is integrated (all static: changing them recompiles).
 
-    ``solver``: any diffrax ODE solver (default Tsit5); ``rtol``/``atol``: PID tolerances;
+    ``solver``: any diffrax ODE solver (default Bosh3, module doc); ``rtol``/``atol``: PID
+    tolerances;
     ``pcoeff``/``icoeff``: the step-size controller's proportional and integral coefficients
     (default 0.4/0.3, a PI controller for mildly stiff problems; diffrax's default I
-    controller, 0/1, rejected 20 % of the steps on the test sequence against 5 %);
+    controller, 0/1, rejected 20 % of Tsit5's steps on the test sequence against 5 %);
     ``max_steps``: None → :func:`default_max_steps` of the horizon; ``adjoint``: diffrax adjoint
-    used when differentiating (default ``RecursiveCheckpointAdjoint`` with
-    :data:`DEFAULT_CHECKPOINTS` checkpoints).
+    used when differentiating (None → ``RecursiveCheckpointAdjoint`` with a checkpoint at every
+    step up to :data:`MAX_DEFAULT_CHECKPOINTS`).
 
     ``batching`` — how a batch of trajectories is solved (module doc, "Batching"):
 
-    * ``"joint"`` (default): the batch is ONE ODE of state (B, 2n+2), the vector field
-      ``jax.vmap``-ed over the members, one step size for all of them, accepted only if *every*
+    * ``"joint"`` (default): the batch is ONE ODE of state (2n+2, B) (one member per column,
+      evaluated together), one step size for all of them, accepted only if *every*
       member meets the tolerances (the error norm is the largest of the members' RMS norms).
       Each member is therefore integrated at least as accurately as on its own, but its result
       equals its single simulation only to the solver tolerance, and one member that cannot be
@@ -129,16 +143,13 @@ class SolverOptions(eqx.Module):
       (the batched loop runs every member's bookkeeping with masks until the slowest finishes).
     """
 
-    solver: Any = eqx.field(static=True, default_factory=diffrax.Tsit5)
+    solver: Any = eqx.field(static=True, default_factory=diffrax.Bosh3)
     rtol: float = eqx.field(static=True, default=1e-6)
     atol: float = eqx.field(static=True, default=1e-8)
     pcoeff: float = eqx.field(static=True, default=0.4)
     icoeff: float = eqx.field(static=True, default=0.3)
     max_steps: int | None = eqx.field(static=True, default=None)
-    adjoint: Any = eqx.field(
-        static=True,
-        default_factory=lambda: diffrax.RecursiveCheckpointAdjoint(checkpoints=DEFAULT_CHECKPOINTS),
-    )
+    adjoint: Any = eqx.field(static=True, default=None)
     batching: str = eqx.field(static=True, default="joint")
 
     def __check_init__(self):
@@ -164,21 +175,26 @@ def default_max_steps(duration: float) -> int:
 # --------------------------------------------------------------------------- plant vector field
 def plant_vector_field(
     column: Column,
-    y: Float[Array, " 2n+2"],
-    u: Float[Array, " 2"],
-    d: Float[Array, " 3"],
+    y: Float[Array, "2n+2 ..."],
+    u: Float[Array, "2 ..."],
+    d: Float[Array, "3 ..."],
     t,
     cost_start,
-) -> Float[Array, " 2n+2"]:
+) -> Float[Array, "2n+2 ..."]:
     """d/dt of the augmented state ``[z, J, J_c]`` at applied inputs ``u`` (module docstring).
 
-    The one plant code path of both the continuous and the sampled-data closed loop.
+    The one plant code path of both the continuous and the sampled-data closed loop. One member:
+    ``y`` (2n+2,), ``u`` (2,), ``d`` (3,); B members at once (the joint batch solve): one member
+    per column, ``y`` (2n+2, B), ``u`` (2, B), ``d`` (3, B).
     """
     n = column.n_states
     z = y[:n]
-    cost = column.stage_cost(z, u)
+    if jnp.ndim(y) == 1:
+        cost, dz = column.stage_cost(z, u), column.rhs(z, u, d)
+    else:
+        cost, dz = column.stage_cost_batch(z, u), column.rhs_batch(z, u, d)
     counted = jnp.where(t >= cost_start, cost, 0.0)
-    return jnp.concatenate([column.rhs(z, u, d), jnp.stack([cost, counted])])
+    return jnp.concatenate([dz, jnp.stack([cost, counted])])
 
 
 def _as_sequence(disturbances, t0, t1) -> DisturbanceSequence:
@@ -234,23 +250,25 @@ def _policy_term(column: Column):
 
 
 def _joint_policy_term(column: Column, d_shared: bool):
-    """The batch as one ODE: state (B, 2n+2); ``args[2]`` is a shared DisturbanceSequence
-    (``d_shared``) or constant per-member disturbances (B, 3)."""
-    member = _member_vf(column)
+    """The batch as one ODE, one member per column: state (2n+2, B), ``args`` = (policy,
+    noises (m, B), disturbances, gains (2, B), cost_start); the disturbances are a shared
+    DisturbanceSequence (``d_shared``) or constant per-member values (3, B)."""
 
     def vf(t, Y, args):
         policy, noises, dist, gains, cost_start = args
-        d = dist(t) if d_shared else dist
-        one = lambda y, eta, g, dd: member(t, y, policy, eta, g, dd, cost_start)
-        return jax.vmap(one, in_axes=(0, 0, 0, None if d_shared else 0))(Y, noises, gains, d)
+        z = Y[: column.n_states]
+        d = jnp.broadcast_to(dist(t)[:, None], (3, Y.shape[1])) if d_shared else dist
+        u = gains * policy.batch(column.measurements_batch(z, d) + noises)
+        return plant_vector_field(column, Y, u, d, t, cost_start)
 
     return diffrax.ODETerm(vf)
 
 
-def _joint_norm(scaled_error: Float[Array, "B k"]) -> Float[Array, ""]:
-    """Error norm of a joint batch: the largest member RMS norm; a non-finite member counts as
-    infinite (the step is rejected and shrunk, as for one trajectory on its own)."""
-    member = jnp.sqrt(jnp.mean(scaled_error**2, axis=-1))
+def _joint_norm(scaled_error: Float[Array, "k B"]) -> Float[Array, ""]:
+    """Error norm of a joint batch (members as columns): the largest member RMS norm; a
+    non-finite member counts as infinite (the step is rejected and shrunk, as for one
+    trajectory on its own)."""
+    member = jnp.sqrt(jnp.mean(scaled_error**2, axis=0))
     return jnp.max(jnp.where(jnp.isfinite(member), member, jnp.inf))
 
 
@@ -275,7 +293,11 @@ def _solve(term, y0, args, t0, t1, saveat, controller, opts: SolverOptions, max_
         saveat=saveat,
         stepsize_controller=controller,
         max_steps=max_steps,
-        adjoint=opts.adjoint,
+        adjoint=opts.adjoint
+        if opts.adjoint is not None
+        else diffrax.RecursiveCheckpointAdjoint(
+            checkpoints=min(max_steps, MAX_DEFAULT_CHECKPOINTS)
+        ),
         throw=False,
     )
 
@@ -372,8 +394,8 @@ def _simulate_joint(
     seq = dist if shared else _as_sequence(dist[0], t0, ts[-1])  # jumps: shared sequence only
     sol = _solve(
         _joint_policy_term(column, shared),
-        jnp.concatenate([z0s, jnp.zeros((B, 2))], axis=1),
-        (policy, noises, dist, gains, _cost_start(cost_start)),
+        jnp.concatenate([z0s.T, jnp.zeros((2, B))]),
+        (policy, noises.T, dist if shared else dist.T, gains.T, _cost_start(cost_start)),
         t0,
         ts[-1],
         diffrax.SaveAt(ts=ts),
@@ -381,7 +403,7 @@ def _simulate_joint(
         opts,
         max_steps,
     )
-    ys = jnp.swapaxes(sol.ys, 0, 1)  # (B, T, 2n+2)
+    ys = jnp.transpose(sol.ys, (2, 0, 1))  # (T, 2n+2, B) -> (B, T, 2n+2)
     zs = ys[..., :n]
     if shared:
         ds = jnp.broadcast_to(jax.vmap(dist)(ts), (B, ts.shape[0], 3))
@@ -675,12 +697,12 @@ def batch_objective(
     _, gain = _defaults(column, None, gain_error)
     sol = _solve(
         _joint_policy_term(column, d_shared=False),
-        jnp.concatenate([jnp.asarray(z0s, jnp.float64), jnp.zeros((B, 2))], axis=1),
+        jnp.concatenate([jnp.asarray(z0s, jnp.float64).T, jnp.zeros((2, B))]),
         (
             policy,
-            jnp.asarray(noises, jnp.float64),
-            jnp.asarray(ds, jnp.float64),
-            jnp.broadcast_to(gain, (B, 2)),
+            jnp.asarray(noises, jnp.float64).T,
+            jnp.asarray(ds, jnp.float64).T,
+            jnp.broadcast_to(gain[:, None], (2, B)),
             -jnp.inf,
         ),
         0.0,
@@ -690,9 +712,9 @@ def batch_objective(
         opts,
         opts.max_steps or default_max_steps(horizon),
     )
-    y1 = sol.ys[-1]
-    ok = (sol.result == diffrax.RESULTS.successful) & jnp.all(jnp.isfinite(y1), axis=1)
-    return y1[:, n], ok
+    y1 = sol.ys[-1]  # (2n+2, B)
+    ok = (sol.result == diffrax.RESULTS.successful) & jnp.all(jnp.isfinite(y1), axis=0)
+    return y1[n], ok
 
 
 # --------------------------------------------------------------------------- sampled-data loop

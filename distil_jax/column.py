@@ -206,16 +206,21 @@ class Column(eqx.Module):
     def n_measurements(self) -> int:
         return self.n_stages + 5
 
-    def params(self) -> _equations.ColumnParams:
-        """The model numbers as the record the shared balances take."""
+    def params(self, batched: bool = False) -> _equations.ColumnParams:
+        """The model numbers as the record the shared balances take.
+
+        ``batched=True``: the stage vectors (``M0``, ``L0``) get a trailing unit axis, so that
+        they broadcast against ``(k, B)`` arrays of B members (:meth:`rhs_batch`).
+        """
+        col = (lambda a: a[:, None]) if batched else (lambda a: a)
         return _equations.ColumnParams(
             n_stages=self.n_stages,
             feed_stage=self.feed_stage,
             alpha=self.alpha,
             tau_L=self.tau_L,
             lam=self.lam,
-            M0=self.M0,
-            L0=self.L0,
+            M0=col(self.M0),
+            L0=col(self.L0),
             V0=self.V0,
             D_s=self.D_s,
             B_s=self.B_s,
@@ -258,6 +263,58 @@ class Column(eqx.Module):
             self.input_weight,
         )
 
+    # ------------------------------------------------------------------ many members at once
+    # Members along the LAST axis: z (2n, B), u (2, B), d (3, B). This is the layout of the
+    # closed loop's joint batch solve: the stage shifts of the balances then move whole rows
+    # of B members, and the policy's layers are plain matrix products — about half the time of
+    # a ``jax.vmap`` over members with the members first (``benchmarks/bench_solvers.py``).
+    # Column b of every result equals the single-member method applied to member b.
+    def _check_batch(self, z, u=None, d=None) -> int:
+        B = jnp.shape(z)[-1] if jnp.ndim(z) == 2 else -1
+        for name, v, size in (("z", z, self.n_states), ("u", u, 2), ("d", d, 3)):
+            if v is not None and jnp.shape(v) != (size, B):
+                raise ValueError(
+                    f"{name} must have shape ({size}, B), one column per member, with the same "
+                    f"B >= 1 for z, u and d; got shape {jnp.shape(v)}."
+                )
+        if B < 1:
+            raise ValueError(
+                f"z must have shape ({self.n_states}, B) with B >= 1; got {jnp.shape(z)}."
+            )
+        return B
+
+    def rhs_batch(
+        self, z: Float[Array, "2n B"], u: Float[Array, "2 B"], d: Float[Array, "3 B"]
+    ) -> Float[Array, "2n B"]:
+        """:meth:`rhs` of B members at once, one member per column (the same balances)."""
+        B = self._check_batch(z, u, d)
+        z, u, d = (jnp.asarray(a, dtype=jnp.float64) for a in (z, u, d))
+        return _equations.column_rhs(
+            self.params(batched=True), z, u, d, _equations.jax_batch_ops(B)
+        )
+
+    def stage_cost_batch(
+        self, z: Float[Array, "2n B"], u: Float[Array, "2 B"]
+    ) -> Float[Array, " B"]:
+        """:meth:`stage_cost` of B members at once, one member per column."""
+        self._check_batch(z, u)
+        return _equations.stage_cost(
+            z[0],
+            z[self.n_stages - 1],
+            u,
+            self.u_nominal[:, None],
+            self.x_bottom_ref,
+            self.x_top_ref,
+            self.input_weight,
+        )
+
+    def measurements_batch(
+        self, z: Float[Array, "2n B"], d: Float[Array, "3 B"]
+    ) -> Float[Array, "n+5 B"]:
+        """:meth:`measurements` of B members at once, one member per column."""
+        self._check_batch(z, None, d)
+        return self._measurements(jnp.asarray(z), jnp.asarray(d))
+
     def temperatures(self, z: Float[Array, " 2n"]) -> Float[Array, " n"]:
         """Tray temperatures in K, T_i = x_i T_bL + (1 − x_i) T_bH."""
         x = jnp.asarray(z)[..., : self.n_stages]
@@ -274,9 +331,14 @@ class Column(eqx.Module):
         T̄_F = 1 − z_F.
         """
         self._check_shapes(z, None, d)
+        return self._measurements(jnp.asarray(z), jnp.asarray(d))
+
+    def _measurements(self, z, d):
+        # One definition for one member, z (2n,), or members as columns, z (2n, B).
         n = self.n_stages
-        Tbar = 1.0 - z[:n]
-        return jnp.concatenate([Tbar, jnp.stack([d[0], 1.0 - d[1], d[2], z[n], z[2 * n - 1]])])
+        return jnp.concatenate(
+            [1.0 - z[:n], jnp.stack([d[0], 1.0 - d[1], d[2], z[n], z[2 * n - 1]])]
+        )
 
     def equimolar_state(self, x0: float = 0.5) -> Float[Array, " 2n"]:
         """The start-up state of SPEC §7: x_i = x0 (0.5) and M_i = M⁰_i."""

@@ -27,7 +27,8 @@ static field (a tuple), so it is never trained and never appears among the param
 
 Users can plug in their own policy: subclass :class:`AbstractPolicy` (an Equinox module with a
 ``selection`` field and a ``__call__(y) -> u``) and it works with the closed loop, training and
-saving.
+saving. The joint batch solve calls :meth:`AbstractPolicy.batch` (members as columns), which
+defaults to ``jax.vmap`` of ``__call__``.
 """
 
 from __future__ import annotations
@@ -63,6 +64,17 @@ class AbstractPolicy(eqx.Module):
     @abc.abstractmethod
     def __call__(self, y: Float[Array, " m"]) -> Float[Array, " 2"]:
         """Inputs ``[L_T, V_B]`` from the full (noisy) candidate-measurement vector ``y``."""
+
+    def batch(self, ys: Float[Array, "m B"]) -> Float[Array, "2 B"]:
+        """The policy applied to B measurement vectors at once, one member per COLUMN.
+
+        This is how the closed loop's joint batch solve calls the policy (members along the last
+        axis, see :class:`~distil_jax.closed_loop.SolverOptions`). The default is
+        ``jax.vmap(self)`` over the columns, so a custom policy needs only ``__call__``; override
+        it with a matrix form when that is faster (as :class:`MLPPolicy` does), keeping column b
+        equal to ``self(ys[:, b])``.
+        """
+        return jax.vmap(self, in_axes=1, out_axes=1)(ys)
 
     @property
     def measurement_names(self) -> tuple[str, ...]:
@@ -145,12 +157,29 @@ class MLPPolicy(AbstractPolicy):
         if jnp.shape(y) != (self.n_candidates,):
             raise ValueError(
                 f"the policy takes the full candidate-measurement vector of shape "
-                f"({self.n_candidates},); got shape {jnp.shape(y)}. Use jax.vmap for batches."
+                f"({self.n_candidates},); got shape {jnp.shape(y)}. Use jax.vmap or .batch for "
+                "batches."
             )
-        zeta = self.selection(y)
-        h = sigmoid(self.W0 @ (self.H * zeta) + self.b0)
-        out = sigmoid(self.W1 @ h + self.b1)
-        return 0.5 * jnp.asarray(self.u_max) * (1.0 + out)
+        return self._layers(jnp.asarray(y))
+
+    def batch(self, ys: Float[Array, "m B"]) -> Float[Array, "2 B"]:
+        """B measurement vectors (one per column) at once, as matrix products."""
+        if jnp.ndim(ys) != 2 or jnp.shape(ys)[0] != self.n_candidates:
+            raise ValueError(
+                f"policy.batch takes the candidate measurements of B members as columns, shape "
+                f"({self.n_candidates}, B); got shape {jnp.shape(ys)}."
+            )
+        return self._layers(jnp.asarray(ys))
+
+    def _layers(self, ys: Float[Array, "m ..."]) -> Float[Array, "2 ..."]:
+        # The one definition of the network, for one vector (m,) or members as columns (m, B):
+        # vectors of the parameters broadcast along the trailing member axis, if any.
+        col = lambda v: jnp.reshape(v, jnp.shape(v) + (1,) * (ys.ndim - 1))
+        idx = self.selection.indices
+        zeta = ys if idx == tuple(range(ys.shape[0])) else ys[np.asarray(idx)]
+        h = sigmoid(self.W0 @ (col(self.H) * zeta) + col(self.b0))
+        out = sigmoid(self.W1 @ h + col(self.b1))
+        return 0.5 * col(jnp.asarray(self.u_max)) * (1.0 + out)
 
 
 def trainable_params(policy: AbstractPolicy):

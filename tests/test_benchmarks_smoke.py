@@ -86,7 +86,11 @@ def test_flops_benchmark_tiny():
 
     r = _check(bench_flops.run(quick=True), "flops")
     assert r.data["vf_flops"] > 1000  # policy matvecs + balances of 25 stages
-    assert r.data["evals_per_step"] == 6  # Tsit5 is FSAL: 7 stages, 6 new evaluations
+    assert r.data["evals_per_step"] == 3  # the default Bosh3 is FSAL: 4 stages, 3 new ones
+    import diffrax
+
+    assert bench_flops.rk_update_flops(diffrax.Tsit5.tableau, 52)[0] == 6  # FSAL, 7 stages
+    assert bench_flops.rk_update_flops(diffrax.Heun.tableau, 52)[0] == 2  # not FSAL
     assert r.data["peak_flops"] > 0
 
 

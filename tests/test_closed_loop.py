@@ -22,7 +22,8 @@ from distil_jax.errors import SolverFailure
 from distil_jax.measurements import NoiseModel
 from distil_jax.policy import MLPPolicy, policy_with_params, trainable_params
 
-TIGHT = SolverOptions(rtol=1e-10, atol=1e-12, max_steps=8192)
+# A tight reference: a 5th-order pair (the default Bosh3 is 3rd order) at small tolerances.
+TIGHT = SolverOptions(solver=diffrax.Tsit5(), rtol=1e-10, atol=1e-12, max_steps=8192)
 
 
 @pytest.fixture(scope="module")
@@ -285,6 +286,26 @@ def test_custom_policy_in_the_loop(column):
     p = Const(select_measurements(column, ["T1"]), column.u_nominal)
     sol = simulate(column, p, column.steady_state(), column.d_nominal, jnp.array([0.0, 1.0]))
     np.testing.assert_allclose(sol.zs[-1], column.steady_state(), atol=1e-8)
+
+    # A custom policy has only __call__: the joint batch solve uses the default batch form
+    # (vmap over the members' columns) and agrees with per-member solves.
+    class Proportional(AbstractPolicy):
+        selection: object
+        gain: jax.Array
+
+        def __call__(self, y):
+            t = self.selection(y)
+            return jnp.clip(column.u_nominal + self.gain * (t - 0.5), 0.0, column.u_max)
+
+    q = Proportional(select_measurements(column, ["T5", "T21"]), jnp.array([0.5, -0.5]))
+    z0s = jnp.stack([column.steady_state(), column.equimolar_state()])
+    ts = jnp.linspace(0.0, 3.0, 4)
+    runs = [
+        simulate_batch(column, q, z0s, column.d_nominal, ts, options=SolverOptions(batching=b))
+        for b in ("joint", "vmap")
+    ]
+    np.testing.assert_allclose(runs[0].zs, runs[1].zs, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(runs[0].us, runs[1].us, rtol=0, atol=1e-6)
 
 
 def test_bad_inputs_raise(column, policy):

@@ -227,3 +227,33 @@ def test_bad_construction(kwargs, match):
 def test_bad_shapes(column, z, u, d, match):
     with pytest.raises(ValueError, match=match):
         column.rhs(z, u, d)
+
+
+def test_batch_methods_equal_the_per_member_ones(column, column_a):
+    # Members as columns (the joint batch solve's layout): column b = the one-member method.
+    rng = np.random.default_rng(7)
+    for col in (column, column_a):
+        pts = list(_random_points(col, rng, n=7))
+        Z, U, D = (np.stack(a, axis=1) for a in zip(*pts, strict=True))
+        dz = np.asarray(col.rhs_batch(Z, U, D))
+        y = np.asarray(col.measurements_batch(Z, D))
+        cost = np.asarray(col.stage_cost_batch(Z, U))
+        assert dz.shape == Z.shape and y.shape == (col.n_measurements, 7) and cost.shape == (7,)
+        for b, (z, u, d) in enumerate(pts):
+            np.testing.assert_allclose(dz[:, b], np.asarray(col.rhs(z, u, d)), rtol=0, atol=1e-14)
+            np.testing.assert_array_equal(y[:, b], np.asarray(col.measurements(z, d)))
+            np.testing.assert_allclose(cost[b], float(col.stage_cost(z, u)), rtol=1e-15)
+
+
+@pytest.mark.parametrize(
+    "z, u, d",
+    [
+        (np.zeros((50,)), np.zeros((2, 1)), np.zeros((3, 1))),  # one member as a vector
+        (np.zeros((50, 3)), np.zeros((2, 4)), np.zeros((3, 3))),  # B differs
+        (np.zeros((3, 50)), np.zeros((2, 3)), np.zeros((3, 3))),  # members as rows
+        (np.zeros((50, 0)), np.zeros((2, 0)), np.zeros((3, 0))),  # no member
+    ],
+)
+def test_batch_methods_bad_shapes(column, z, u, d):
+    with pytest.raises(ValueError, match=r"shape \(\d+, B\)"):
+        column.rhs_batch(z, u, d)

@@ -117,3 +117,21 @@ def test_abstract_policy_interface(column, key):
     p = Proportional(select_measurements(column, ["T5", "T21"]), jnp.array([0.1, -0.1]))
     assert p.measurement_names == ("T5", "T21") and p.n_inputs == 2
     assert p(jnp.zeros(30)).shape == (2,)
+    # The default batch form (members as columns) is a vmap of __call__.
+    ys = jax.random.uniform(key, (30, 5))
+    np.testing.assert_array_equal(p.batch(ys), jnp.stack([p(ys[:, b]) for b in range(5)], 1))
+
+
+@pytest.mark.parametrize("names", [None, ["T5", "T10", "T16", "T21"], ["M25", "T3", "F"]])
+def test_mlp_batch_equals_per_column_calls(column, key, names):
+    pol = MLPPolicy(column, key, names=names, width=7)
+    pol = eqx.tree_at(lambda p: p.H, pol, jax.random.uniform(key, pol.H.shape, minval=-2, maxval=2))
+    ys = jax.random.uniform(jax.random.fold_in(key, 1), (30, 9), minval=-1.0, maxval=2.0)
+    us = pol.batch(ys)
+    assert us.shape == (2, 9)
+    for b in range(9):
+        np.testing.assert_allclose(us[:, b], pol(ys[:, b]), rtol=1e-15, atol=0)
+    with pytest.raises(ValueError, match=r"shape \(30, B\)"):
+        pol.batch(ys.T)
+    with pytest.raises(ValueError, match=r"shape \(30, B\)"):
+        pol.batch(ys[:, 0])
