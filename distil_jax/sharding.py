@@ -38,8 +38,8 @@ loss and the replicated parameters can be read on any process.
 ``SolverOptions(batching="vmap")`` (every member its own steps), not the single-device default
 ``"joint"``: a joint batch shares one error norm over all members, which sharded means a
 cross-device reduction inside every solver step. Measured on 2 forced CPU devices, minibatch 64,
-20 min (``benchmarks/bench_sharding.py``, four runs on the shared 2-core machine): joint
-236–339 ms on one device but 853–989 ms sharded; vmap 475–629 ms on one device and 215–500 ms
+20 min (``benchmarks/bench_sharding.py``, two runs on the shared 2-core machine): joint
+180–228 ms on one device but 636–814 ms sharded; vmap 439–491 ms on one device and 338–430 ms
 sharded (each device runs its half of the members on its own core).
 
 **Forcing devices on a CPU**: ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` must be set

@@ -1,24 +1,38 @@
-"""Shared test set-up: float64 on (importing distil_jax does it), seeded keys, tree comparison."""
+"""Shared test set-up: float64 on (importing distil_jax does it), seeded keys, the columns, a
+user-written policy."""
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 import pytest
 
-import distil_jax  # noqa: F401  (turns on jax_enable_x64)
+import distil_jax  # (importing it turns on jax_enable_x64)
 
 
-def tree_allclose(a, b, *, rtol=1e-10, atol=1e-12) -> bool:
-    """True if two PyTrees have the same structure and all array leaves are close."""
-    la, ta = jax.tree_util.tree_flatten(eqx.filter(a, eqx.is_array))
-    lb, tb = jax.tree_util.tree_flatten(eqx.filter(b, eqx.is_array))
-    if ta != tb:
-        return False
-    return all(
-        jnp.shape(x) == jnp.shape(y) and bool(np.allclose(x, y, rtol=rtol, atol=atol))
-        for x, y in zip(la, lb, strict=True)
-    )
+class Proportional(distil_jax.AbstractPolicy):
+    """A policy as a user would write one: only ``selection`` and ``__call__`` (u⁰ plus a
+    proportional term on the selected scaled temperatures, clipped to the input bounds)."""
+
+    selection: object
+    gain: jax.Array
+    u_nominal: jax.Array
+    u_max: jax.Array
+
+    def __call__(self, y):
+        t = self.selection(y)
+        return jnp.clip(self.u_nominal + self.gain * (t - 0.5), 0.0, self.u_max)
+
+
+@pytest.fixture
+def make_proportional(column):
+    """``make_proportional(names, gain)``: a :class:`Proportional` policy on ``names``."""
+    from distil_jax.measurements import select_measurements
+
+    def make(names, gain) -> Proportional:
+        return Proportional(
+            select_measurements(column, names), jnp.asarray(gain), column.u_nominal, column.u_max
+        )
+
+    return make
 
 
 @pytest.fixture

@@ -272,7 +272,7 @@ def test_failures_are_reported_per_member(column, policy):
     assert not bool(ok)
 
 
-def test_custom_policy_in_the_loop(column):
+def test_custom_policy_in_the_loop(column, make_proportional):
     from distil_jax.measurements import select_measurements
     from distil_jax.policy import AbstractPolicy
 
@@ -289,15 +289,7 @@ def test_custom_policy_in_the_loop(column):
 
     # A custom policy has only __call__: the joint batch solve uses the default batch form
     # (vmap over the members' columns) and agrees with per-member solves.
-    class Proportional(AbstractPolicy):
-        selection: object
-        gain: jax.Array
-
-        def __call__(self, y):
-            t = self.selection(y)
-            return jnp.clip(column.u_nominal + self.gain * (t - 0.5), 0.0, column.u_max)
-
-    q = Proportional(select_measurements(column, ["T5", "T21"]), jnp.array([0.5, -0.5]))
+    q = make_proportional(["T5", "T21"], [0.5, -0.5])
     z0s = jnp.stack([column.steady_state(), column.equimolar_state()])
     ts = jnp.linspace(0.0, 3.0, 4)
     runs = [

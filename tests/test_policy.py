@@ -100,21 +100,11 @@ def test_bad_inputs_raise(column, key):
         pol(jnp.zeros(4))
 
 
-def test_abstract_policy_interface(column, key):
+def test_abstract_policy_interface(column, key, make_proportional):
     with pytest.raises(TypeError):
         AbstractPolicy()  # abstract
 
-    class Proportional(AbstractPolicy):
-        selection: object
-        gain: jax.Array
-
-        def __call__(self, y):
-            t = self.selection(y)
-            return jnp.clip(column.u_nominal + self.gain * (t - 0.5), 0.0, column.u_max)
-
-    from distil_jax.measurements import select_measurements
-
-    p = Proportional(select_measurements(column, ["T5", "T21"]), jnp.array([0.1, -0.1]))
+    p = make_proportional(["T5", "T21"], [0.1, -0.1])  # conftest: only __call__
     assert p.measurement_names == ("T5", "T21") and p.n_inputs == 2
     assert p(jnp.zeros(30)).shape == (2,)
     # The default batch form (members as columns) is a vmap of __call__.
