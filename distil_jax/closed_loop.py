@@ -30,19 +30,21 @@ Solver defaults (measured with ``benchmarks/bench_solvers.py``, table in
 (pcoeff 0.4, icoeff 0.3) at rtol 1e-6, atol 1e-8. The fastest liquid mode (≈ −33 min⁻¹) holds every
 explicit solver to steps of ≈ 0.06–0.1 min almost whatever the tolerance, so the cheapest
 evaluations per unit of time win: Bosh3 takes ≈ 310 steps of 3 evaluations for 20 min where Tsit5
-takes ≈ 210 of 6 (Tsit5's larger steps do not make up for twice the evaluations). In one run (one
-trajectory, 20 min) the gradient took Bosh3 13.7 ms, Tsit5 20.1, Dopri5 16.2, Kvaerno5 46.0,
-Kvaerno3 100.3; at 200 min Bosh3 190 ms, Tsit5 204, Kvaerno3 176–242 over two runs (implicit
-solvers take far fewer steps but each costs Newton iterations with the policy inside the Jacobian:
-they break even only at long horizons); a minibatch of 64 took 205 ms (Bosh3) vs 256 ms (Tsit5),
-and the 64 trajectories of the 557-minute test sequence (the set-up of
-``benchmarks/bench_forward.py``) 0.78 s vs 0.97 s in one side-by-side run. Bosh3's gradients agree
-with a Tsit5 1e-8/1e-10 reference to 5e-8 (Tsit5's to 6e-9) and the objective to ≈ 1e-7, well
-inside the tolerance; second-order pairs (Heun, Midpoint, Ralston) are accuracy-limited and ran out
-of steps. The PI controller kept the rejected steps at ≈ 5 % where diffrax's default I controller
-rejected ≈ 20 % (measured with Tsit5). Any diffrax solver can be passed through
-:class:`SolverOptions`. ``RecursiveCheckpointAdjoint`` (exact gradients of the discretised solve;
-BacksolveAdjoint's differed from them by 100 % here) with a checkpoint at every step (up to
+takes ≈ 210 of 6 (Tsit5's larger steps do not make up for twice the evaluations). In the committed
+run (one trajectory, 20 min) the gradient took Bosh3 13.0 ms, Tsit5 18.1, Dopri5 16.0, Kvaerno5
+51.2, Kvaerno3 177; at 200 min Bosh3 173 ms, Tsit5 246, Kvaerno3 260 (implicit solvers take far
+fewer steps but each costs Newton iterations with the policy inside the Jacobian; over three runs
+Kvaerno3 at 200 min ranged 176–260 ms, so they break even at best, and only at long horizons); a
+minibatch of 64 took 163 ms (Bosh3) vs 268 ms (Tsit5), and the 64 trajectories of the 557-minute
+test sequence (the set-up of ``benchmarks/bench_forward.py``) 0.78 s vs 0.97 s in one side-by-side
+run. Bosh3's gradients agree with a Tsit5 1e-8/1e-10 reference to 5e-8 (Tsit5's to 6e-9) and the
+objective to ≈ 1e-7, well inside the tolerance; second-order pairs (Heun, Midpoint, Ralston) are
+accuracy-limited and ran out of steps. For much tighter tolerances pass a higher-order pair
+(``SolverOptions(solver=diffrax.Tsit5(), rtol=1e-10, ...)``, as the tests' references do). The PI
+controller kept the rejected steps at ≈ 5 % where diffrax's default I controller rejected ≈ 20 %
+(measured with Tsit5). Any diffrax solver can be passed through :class:`SolverOptions`.
+``RecursiveCheckpointAdjoint`` (exact gradients of the discretised solve; BacksolveAdjoint's
+differed from them by 100 % here) with a checkpoint at every step (up to
 :data:`MAX_DEFAULT_CHECKPOINTS`) is the default adjoint. ``max_steps`` defaults to
 ``64 + 40·(t1 − t0)`` (≈ 2.7× the default solver's step count).
 
@@ -53,7 +55,7 @@ tolerances (error norm = the largest member RMS norm). Its vector field evaluate
 one pass with the members along the last axis (:meth:`Column.rhs_batch`,
 :meth:`~distil_jax.policy.AbstractPolicy.batch`): the balances' stage shifts then move whole rows
 of B values and the policy's layers are plain matrix products; the same vector field as a
-``jax.vmap`` over member rows took about twice the time (forward 41 → 25 ms, gradient 240 → 176 ms
+``jax.vmap`` over member rows took 1.4–1.6× the time (forward 41 → 25 ms, gradient 240 → 176 ms
 for a minibatch of 64 over 20 min in one run). The
 alternative, ``"vmap"``, vmaps whole solves, each member with its own steps. Measured on one
 gradient of a minibatch-64 training loss (20 min, 2 cores; ``benchmarks/bench_solvers.py``):
@@ -113,8 +115,9 @@ __all__ = [
 #: (``max_steps`` = 864 there), so reverse mode recomputes nothing; longer solves recompute from
 #: the checkpoints. Memory ≈ 3 × B × (2n + 2) float64 per checkpoint (≈ 70 MB at B = 64 and
 #: 864 checkpoints for the 25-stage column). Measured on one minibatch-64 gradient (Bosh3, 20 min,
-#: ≈ 320 steps; ``benchmarks/bench_solvers.py``): checkpoint at every step 149 ms, 256 checkpoints
-#: 219 ms, diffrax's default √(2·max_steps) ≈ 42 checkpoints 219 ms.
+#: ≈ 320 steps; ``benchmarks/bench_solvers.py``, committed run): checkpoint at every step 163 ms,
+#: 256 checkpoints 179 ms, diffrax's default √(2·max_steps) ≈ 42 checkpoints 250 ms; one trajectory
+#: 13.0 ms against 21.5 ms with 256 checkpoints.
 MAX_DEFAULT_CHECKPOINTS = 1024
 
 

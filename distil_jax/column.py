@@ -266,8 +266,9 @@ class Column(eqx.Module):
     # ------------------------------------------------------------------ many members at once
     # Members along the LAST axis: z (2n, B), u (2, B), d (3, B). This is the layout of the
     # closed loop's joint batch solve: the stage shifts of the balances then move whole rows
-    # of B members, and the policy's layers are plain matrix products — about half the time of
-    # a ``jax.vmap`` over members with the members first (``benchmarks/bench_solvers.py``).
+    # of B members, and the policy's layers are plain matrix products: one closed-loop vector
+    # field of 64 members took 11 µs against 20 µs as a ``jax.vmap`` over members-first rows
+    # (micro-benchmark in a fused loop; whole-solve figures in the closed_loop module doc).
     # Column b of every result equals the single-member method applied to member b.
     def _check_batch(self, z, u=None, d=None) -> int:
         B = jnp.shape(z)[-1] if jnp.ndim(z) == 2 else -1
