@@ -102,8 +102,18 @@ def _batch_configs(quick: bool):
     ]
 
 
-def _row(horizon, label, steps, tf, tg, err, is_ref, ok, J):
-    """One table row and its RESULTS.json entry (both parts of the comparison)."""
+def _measure(horizon, label, forward, gradient, out, repeats, ref):
+    """Time ``forward`` and ``gradient`` (which leave their results in ``out``), compare the
+    gradient with ``ref`` (None: this row is the reference) and build the table row and its
+    RESULTS.json entry — for both parts of the comparison. Returns (row, entry, gradient)."""
+    tf = time_calls(forward, repeats)
+    tg = time_calls(gradient, repeats)
+    sol = out["fwd"]
+    J, g = out["grad"]
+    flat = jnp.concatenate([jnp.ravel(x) for x in jax.tree_util.tree_leaves(g)])
+    err = 0.0 if ref is None else float(jnp.linalg.norm(flat - ref) / jnp.linalg.norm(ref))
+    ok = bool(np.all(np.asarray(sol.ok))) and bool(jnp.all(jnp.isfinite(flat)))
+    steps = int(np.asarray(sol.num_steps).max())
     row = [
         f"{horizon:g}",
         label,
@@ -111,7 +121,7 @@ def _row(horizon, label, steps, tf, tg, err, is_ref, ok, J):
         f"{tf.median * 1e3:.1f}",
         f"{tg.median * 1e3:.1f}",
         f"{tf.compile + tg.compile:.1f}",
-        "reference" if is_ref else f"{err:.1e}",
+        "reference" if ref is None else f"{err:.1e}",
         "yes" if ok else "NO",
     ]
     entry = {
@@ -122,7 +132,7 @@ def _row(horizon, label, steps, tf, tg, err, is_ref, ok, J):
         "J": float(J),
         "ok": ok,
     }
-    return row, entry
+    return row, entry, flat
 
 
 def _run_batch(quick: bool, repeats: int):
@@ -157,18 +167,16 @@ def _run_batch(quick: bool, repeats: int):
         def gradient(o=opts, out=out, grad_fn=grad_fn):
             out["grad"] = jax.block_until_ready(grad_fn(params, o))
 
-        tf = time_calls(forward, repeats)
-        tg = time_calls(gradient, repeats)
-        sol = out["fwd"]
-        loss, g = out["grad"]
-        flat = jnp.concatenate([jnp.ravel(x) for x in jax.tree_util.tree_leaves(g)])
-        if is_ref:
-            ref, err = flat, 0.0
-        else:
-            err = float(jnp.linalg.norm(flat - ref) / jnp.linalg.norm(ref))
-        ok = bool(np.all(np.asarray(sol.ok))) and bool(jnp.all(jnp.isfinite(flat)))
-        steps = int(np.asarray(sol.num_steps).max())
-        row, entry = _row(horizon, f"batch {batch}: {label}", steps, tf, tg, err, is_ref, ok, loss)
+        row, entry, flat = _measure(
+            horizon,
+            f"batch {batch}: {label}",
+            forward,
+            gradient,
+            out,
+            repeats,
+            None if is_ref else ref,
+        )
+        ref = flat if is_ref else ref
         rows.append(row)
         data[f"batch {batch} {label}"] = entry
     return rows, data
@@ -206,19 +214,11 @@ def run(quick: bool = False) -> Result:
         def gradient(o=opts, h=horizon, out=out, grad_fn=grad_fn):
             out["grad"] = jax.block_until_ready(grad_fn(params, o, h))
 
-        tf = time_calls(forward, repeats)
-        tg = time_calls(gradient, repeats)
-        sol = out["fwd"]
-        J, g = out["grad"]
-        flat = jnp.concatenate([jnp.ravel(x) for x in jax.tree_util.tree_leaves(g)])
+        row, entry, flat = _measure(
+            horizon, label, forward, gradient, out, repeats, None if is_ref else refs[horizon]
+        )
         if is_ref:
             refs[horizon] = flat
-            err = 0.0
-        else:
-            err = float(jnp.linalg.norm(flat - refs[horizon]) / jnp.linalg.norm(refs[horizon]))
-        ok = bool(np.asarray(sol.ok)[0]) and bool(jnp.all(jnp.isfinite(flat)))
-        steps = int(np.asarray(sol.num_steps)[0])
-        row, entry = _row(horizon, label, steps, tf, tg, err, is_ref, ok, J)
         rows.append(row)
         data[f"{horizon:g} {label}"] = entry
     batch_rows, batch_data = _run_batch(quick, repeats)

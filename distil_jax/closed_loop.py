@@ -231,23 +231,15 @@ def _cost_start(cost_start):
     return -math.inf if cost_start is None else float(cost_start)
 
 
-def _member_vf(column: Column):
-    """d/dt of one member's ``[z, J, J_c]`` with the policy inside the vector field."""
-
-    def vf(t, y, policy, noise, gain, d, cost_start):
-        z = y[: column.n_states]
-        u = gain * policy(column.measurements(z, d) + noise)
-        return plant_vector_field(column, y, u, d, t, cost_start)
-
-    return vf
-
-
 def _policy_term(column: Column):
-    member = _member_vf(column)
+    """One trajectory as an ODE, state (2n+2,), with the policy inside the vector field;
+    ``args`` = (policy, noise (m,), DisturbanceSequence, gain (2,), cost_start)."""
 
     def vf(t, y, args):
         policy, noise, dist, gain, cost_start = args
-        return member(t, y, policy, noise, gain, dist(t), cost_start)
+        d = dist(t)
+        u = gain * policy(column.measurements(y[: column.n_states], d) + noise)
+        return plant_vector_field(column, y, u, d, t, cost_start)
 
     return diffrax.ODETerm(vf)
 
@@ -280,6 +272,14 @@ def _pid(opts: SolverOptions, joint: bool = False) -> diffrax.PIDController:
     if joint:
         kw["norm"] = _joint_norm
     return diffrax.PIDController(**kw)
+
+
+def _objective_at_t1(sol, n: int):
+    """``(J, ok)`` at the end of a ``SaveAt(t1=True)`` solve of one trajectory, state (2n+2,),
+    or of a joint batch, state (2n+2, B) (each member a column)."""
+    y1 = sol.ys[-1]
+    ok = (sol.result == diffrax.RESULTS.successful) & jnp.all(jnp.isfinite(y1), axis=0)
+    return y1[n], ok
 
 
 def _solve(term, y0, args, t0, t1, saveat, controller, opts: SolverOptions, max_steps):
@@ -650,9 +650,7 @@ def trajectory_objective(
         opts,
         max_steps,
     )
-    y1 = sol.ys[-1]
-    ok = (sol.result == diffrax.RESULTS.successful) & jnp.all(jnp.isfinite(y1))
-    return y1[column.n_states], ok
+    return _objective_at_t1(sol, column.n_states)
 
 
 def batch_objective(
@@ -715,9 +713,7 @@ def batch_objective(
         opts,
         opts.max_steps or default_max_steps(horizon),
     )
-    y1 = sol.ys[-1]  # (2n+2, B)
-    ok = (sol.result == diffrax.RESULTS.successful) & jnp.all(jnp.isfinite(y1), axis=0)
-    return y1[n], ok
+    return _objective_at_t1(sol, n)
 
 
 # --------------------------------------------------------------------------- sampled-data loop

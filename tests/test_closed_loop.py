@@ -298,6 +298,7 @@ def test_custom_policy_in_the_loop(column, make_proportional):
     ]
     np.testing.assert_allclose(runs[0].zs, runs[1].zs, rtol=0, atol=1e-6)
     np.testing.assert_allclose(runs[0].us, runs[1].us, rtol=0, atol=1e-6)
+    assert np.ptp(np.asarray(runs[0].us[1]), axis=0).min() > 1e-3  # the measurements act
 
 
 def test_bad_inputs_raise(column, policy):

@@ -1,5 +1,6 @@
 """Online forms of a trained policy: NumPy evaluation and the CasADi export."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -53,8 +54,15 @@ def test_numpy_policy_equals_jax_policy(column, policy):
     np.testing.assert_allclose(f(list(ys[0])), expected[0], rtol=0, atol=1e-13)
     with pytest.raises(ValueError, match=r"shape \(30,\); got shape \(4,\)"):
         f(np.zeros(4))
-    # The weights were copied: the NumPy form does not follow later changes.
-    assert "NumpyPolicy(" in repr(f)
+    # The weights are copied at construction: a policy whose leaves are NumPy arrays, changed in
+    # place afterwards, does not change the NumPy form.
+    leaves = {name: np.array(getattr(policy, name)) for name in ("H", "W0", "b0", "W1", "b1")}
+    held = eqx.tree_at(lambda p: [getattr(p, k) for k in leaves], policy, list(leaves.values()))
+    g = NumpyPolicy(held)
+    for a in leaves.values():
+        a[...] = 0.0
+    np.testing.assert_allclose(g(ys[0]), expected[0], rtol=0, atol=1e-13)
+    assert repr(f).startswith(f"NumpyPolicy({policy.n_inputs} inputs, width {policy.width}:")
 
 
 def test_unread_measurements_are_ignored(column):
