@@ -13,8 +13,12 @@ two competitors are timed alternately (A, B, A, B, …) so that background load 
 
 from __future__ import annotations
 
+import json
 import math
+import os
 import statistics
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -26,6 +30,8 @@ __all__ = [
     "Timing",
     "TrainingSetup",
     "fit_exponent",
+    "process_info",
+    "run_in_child",
     "time_alternating",
     "time_calls",
     "training_setup",
@@ -102,6 +108,65 @@ def fit_exponent(sizes, times) -> float:
     sxx = sum((x - mx) ** 2 for x in lx)
     sxy = sum((x - mx) * (y - my) for x, y in zip(lx, ly, strict=True))
     return sxy / sxx
+
+
+def run_in_child(
+    target: str,
+    kwargs: dict[str, Any],
+    *,
+    env: dict[str, str] | None = None,
+    cores: int | None = None,
+    async_dispatch: bool = True,
+) -> Any:
+    """``target(**kwargs)`` in a fresh interpreter; returns its JSON-able result.
+
+    ``target`` is ``"module:function"`` (e.g. ``"benchmarks.bench_online:_jit_child"``). For what
+    must hold before JAX starts: ``env`` is added to the environment (e.g. ``XLA_FLAGS``);
+    ``cores=k`` restricts the process to its first k allowed CPU cores (Linux
+    ``sched_setaffinity``, as ``taskset`` does: XLA then sizes its thread pool to k);
+    ``async_dispatch=False`` sets ``jax_cpu_enable_async_dispatch`` off (jitted calls then run
+    inline in the calling thread). A failing child raises with the tail of its stderr.
+    """
+    module, func = target.split(":")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    child_env = dict(os.environ)
+    child_env.update(env or {})
+    child_env["PYTHONPATH"] = os.pathsep.join(filter(None, [root, child_env.get("PYTHONPATH")]))
+    lines = ["import json, os"]
+    if cores is not None:
+        lines.append(f"os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[:{int(cores)}])")
+    if not async_dispatch:
+        lines.append("import jax; jax.config.update('jax_cpu_enable_async_dispatch', False)")
+    lines += [
+        f"from {module} import {func}",
+        f"print('RESULT ' + json.dumps({func}(**json.loads({json.dumps(json.dumps(kwargs))}))))",
+    ]
+    proc = subprocess.run(
+        [sys.executable, "-c", "\n".join(lines)],
+        env=child_env,
+        cwd=root,
+        capture_output=True,
+        text=True,
+    )
+    found = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+    if proc.returncode != 0 or not found:
+        raise RuntimeError(
+            f"benchmark child {target} failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}"
+        )
+    return json.loads(found[-1][len("RESULT ") :])
+
+
+def process_info() -> dict[str, Any]:
+    """What this process runs with: usable CPU cores, JAX's CPU dispatch mode, ``XLA_FLAGS``
+    (reported by :func:`run_in_child`'s children, and checked by the tests)."""
+    from jax._src import xla_bridge
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return {
+        "cores": cores,
+        "async_dispatch": bool(xla_bridge._CPU_ENABLE_ASYNC_DISPATCH.value),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    }
 
 
 @dataclass

@@ -13,16 +13,21 @@ step draws. The two are run alternately, step for step from the same initial pol
 per-step losses can be compared (they agree to the solvers' tolerance). For reference the same
 torch loop is also timed with torchdiffeq's ``bosh3``, the 3(2) pair distil_jax uses, so the ratio
 can be read apart from the solver choice (no target on that one).
+
+The whole comparison runs twice: in this process (all cores) and in a child process restricted to
+one core (``run_in_child(..., cores=1)``, what ``taskset -c 0`` does), where XLA's thread pool has
+one thread. The target figures are reported for both.
 """
 
 from __future__ import annotations
 
+import os
 import time
 
 import jax
 import numpy as np
 
-from benchmarks import Figure, Result, Timing, training_setup
+from benchmarks import Figure, Result, Timing, run_in_child, training_setup
 
 ITEM = 1
 TITLE = "Closed-loop gradient step (20-min horizon): distil_jax vs PyTorch + torchdiffeq"
@@ -30,13 +35,18 @@ TITLE = "Closed-loop gradient step (20-min horizon): distil_jax vs PyTorch + tor
 TARGETS = {1: ">= 100", 64: ">= 20"}
 
 
-def run(quick: bool = False) -> Result:
+def _compare(quick: bool) -> dict:
+    """Both sides, alternately, for each minibatch size: table rows, ratios and raw data."""
+    import torch
+
     from benchmarks import _torch_baseline as tb
+    from benchmarks import process_info
 
     horizon = 2.0 if quick else 20.0
     batches = (2,) if quick else (1, 64)
-    repeats = 1 if quick else 3
-    rows, figures, data = [], [], {}
+    repeats = 1 if quick else 5
+    rows, ratios, data = [], {}, {}
+    cores = process_info()["cores"]
     for batch in batches:
         setup = training_setup(
             horizon=horizon,
@@ -78,6 +88,7 @@ def run(quick: bool = False) -> Result:
         rows.append(
             [
                 f"batch {batch}",
+                str(cores),
                 f"{tj.median * 1e3:.1f}",
                 f"{tj.compile:.1f}",
                 f"{tt.median * 1e3:.0f}",
@@ -89,9 +100,7 @@ def run(quick: bool = False) -> Result:
                 f"{tb3.median / tj.median:.1f}",
             ]
         )
-        figures.append(
-            Figure(f"torchdiffeq / distil_jax, batch {batch}", ratio, TARGETS.get(batch, ""))
-        )
+        ratios[batch] = ratio
         data[f"batch_{batch}"] = {
             "distil_jax": tj.as_dict(),
             "torch": tt.as_dict(),
@@ -102,13 +111,51 @@ def run(quick: bool = False) -> Result:
             "loss_rel_diff": diffs,
             "torch_rhs_evals": evals,
         }
+    return {
+        "rows": rows,
+        "ratios": ratios,
+        "data": data,
+        "cores": cores,
+        "torch_threads": torch.get_num_threads(),
+        "horizon": horizon,
+        "rtol": rtol,
+        "atol": atol,
+        "repeats": repeats,
+    }
+
+
+def run(quick: bool = False) -> Result:
+    full = _compare(quick)
+    runs = [full]
+    if hasattr(os, "sched_setaffinity") and full["cores"] > 1:
+        runs.append(run_in_child("benchmarks.bench_gradient:_compare", {"quick": quick}, cores=1))
+    rows, figures = [], []
+    for r in runs:
+        rows += r["rows"]
+        where = "" if r is full else f", process on {r['cores']} core"
+        for batch, ratio in r["ratios"].items():
+            figures.append(
+                Figure(
+                    f"torchdiffeq / distil_jax, batch {batch}{where}",
+                    ratio,
+                    TARGETS.get(int(batch), ""),
+                )
+            )
+    horizon, rtol, atol, repeats = (full[k] for k in ("horizon", "rtol", "atol", "repeats"))
     notes = [
         f"Horizon {horizon} min, rtol {rtol}, atol {atol}; medians of {repeats} steps after a "
         "first (compile / warm-up) step; each step draws new samples, the same for both sides.",
         "Both integrate the batch as one ODE (one step size for all members; distil_jax's default "
         "batching='joint' accepts a step only if every member meets the tolerances). "
         "'torch steps' = rhs evaluations / 6.",
-        f"torch threads: {__import__('torch').get_num_threads()}.",
+        f"torch threads: {full['torch_threads']} (all cores) / "
+        + " / ".join(str(r["torch_threads"]) for r in runs[1:])
+        + " (one core).",
+        "'cores': the CPU cores the process may use. The one-core rows are the same comparison "
+        "re-run in a child process restricted to one core (sched_setaffinity, as `taskset -c 0` "
+        "does), so that XLA sizes its thread pool to 1: on this 2-core machine that runs the "
+        "distil_jax step faster (its many small kernels no longer hand work between threads), "
+        "while torch's time hardly changes.",
     ]
     return Result(
         name="gradient",
@@ -116,6 +163,7 @@ def run(quick: bool = False) -> Result:
         figures=figures,
         columns=[
             "minibatch",
+            "cores",
             "distil_jax (ms)",
             "distil_jax compile (s)",
             "torch (ms)",
@@ -128,5 +176,5 @@ def run(quick: bool = False) -> Result:
         ],
         rows=rows,
         notes=notes,
-        data=data,
+        data={"all_cores": full, **({"one_core": runs[1]} if len(runs) > 1 else {})},
     )

@@ -5,10 +5,14 @@ weights perturbed like a trained policy's) evaluated on one measurement vector p
 use is timed as it happens in operation: a *fresh* float64 NumPy vector arrives each call and the
 two inputs must be back on the host before the next call. Forms timed:
 
-* ``jax.jit`` with the weights as constants of the compiled function (the target figure of
-  issue 6: "jitted, one measurement vector"), NumPy in, ``np.asarray`` out;
+* ``jax.jit`` with the weights as constants of the compiled function ("jitted, one measurement
+  vector", issue 6), NumPy in, ``np.asarray`` out — in this process, with JAX's default
+  asynchronous CPU dispatch, and in a child process with ``jax_cpu_enable_async_dispatch`` off
+  (the configuration :mod:`distil_jax.online` recommends for a controller process: the call then
+  runs inline instead of handing the work to a thread and waiting for it). The synchronous form
+  is the target figure;
 * the same with the input already a device array and the output left on the device (JAX's
-  dispatch alone: the floor of any jitted call);
+  dispatch alone: the floor of any jitted call), in both dispatch modes;
 * :class:`distil_jax.online.NumpyPolicy` (NumPy only, weights folded);
 * :func:`distil_jax.online.to_casadi` evaluated through a CasADi ``FunctionBuffer``; and, if a C
   compiler is found, the C code CasADi generates from it, compiled and loaded with
@@ -33,7 +37,7 @@ import time
 import jax
 import numpy as np
 
-from benchmarks import Figure, Result
+from benchmarks import Figure, Result, run_in_child
 
 ITEM = 3
 TITLE = "Online cost: policy evaluation vs warm-started NMPC solve"
@@ -91,49 +95,12 @@ def _buffered(fn, n_in: int):
     return call
 
 
-def _policy_timings(policy, y0, repeats: int) -> tuple[dict[str, float], dict[str, str]]:
+def _policy_and_inputs():
+    """κ_all's architecture with weights perturbed like a trained policy's, 200 fresh measurement
+    vectors around the steady state, and the policy's outputs on them (parent and child alike)."""
     import jax.numpy as jnp
 
-    from distil_jax.online import NumpyPolicy, to_casadi
-
-    rng = np.random.default_rng(0)
-    inputs = [y0 + 0.01 * rng.standard_normal(y0.size) for _ in range(200)]
-    reference = np.asarray(jax.vmap(policy)(jnp.asarray(np.stack(inputs))))
-
-    baked = jax.jit(lambda v: policy(v))
-    online_jit = lambda y: np.asarray(baked(y))  # NumPy in, NumPy out
-    y_dev = jnp.asarray(inputs[0])
-    forms = {
-        "jit": online_jit,
-        "jit_dispatch": lambda _y: baked(y_dev),
-        "numpy": NumpyPolicy(policy),
-    }
-    notes = {}
-    fc = to_casadi(policy)
-    forms["casadi"] = _buffered(fc, y0.size)
-    with tempfile.TemporaryDirectory() as tmp:
-        ext, how = _compiled_casadi(fc, tmp)
-        notes["c"] = how
-        if ext is not None:
-            forms["c"] = _buffered(ext, y0.size)
-        out = {}
-        for name, fn in forms.items():
-            if name != "jit_dispatch":
-                got = np.stack([np.asarray(fn(y)) for y in inputs])
-                err = float(np.max(np.abs(got - reference)))
-                if not err < 1e-12:
-                    raise RuntimeError(f"online form {name!r} differs from the policy by {err:.1e}")
-            else:
-                jax.block_until_ready(fn(None))
-            out[name] = _per_call(fn, inputs, repeats)
-    return out, notes
-
-
-def run(quick: bool = False) -> Result:
     import distil_jax as dj
-    from distil_jax.closed_loop import simulate_sampled
-    from distil_jax.disturbances import DisturbanceSequence
-    from distil_jax.nmpc.controller import NMPC
     from distil_jax.policy import MLPPolicy
 
     col = dj.Column()
@@ -143,9 +110,82 @@ def run(quick: bool = False) -> Result:
     keys = jax.random.split(jax.random.PRNGKey(1), len(leaves))
     leaves = [x + 0.2 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys, strict=True)]
     policy = jax.tree_util.tree_unflatten(tree, leaves)
+    y0 = np.asarray(col.measurements(col.steady_state(), col.d_nominal))
+    rng = np.random.default_rng(0)
+    inputs = [y0 + 0.01 * rng.standard_normal(y0.size) for _ in range(200)]
+    reference = np.asarray(jax.vmap(policy)(jnp.asarray(np.stack(inputs))))
+    return col, policy, inputs, reference
+
+
+def _check_form(name: str, fn, inputs, reference) -> None:
+    got = np.stack([np.asarray(fn(y)) for y in inputs])
+    err = float(np.max(np.abs(got - reference)))
+    if not err < 1e-12:
+        raise RuntimeError(f"online form {name!r} differs from the policy by {err:.1e}")
+
+
+def _jit_forms(policy, inputs) -> dict:
+    import jax.numpy as jnp
+
+    baked = jax.jit(lambda v: policy(v))
+    y_dev = jnp.asarray(inputs[0])
+    return {
+        "jit": lambda y: np.asarray(baked(y)),  # NumPy in, NumPy out
+        "jit_dispatch": lambda _y: baked(y_dev),
+    }
+
+
+def _time_forms(forms: dict, inputs, reference, repeats: int) -> dict[str, float]:
+    out = {}
+    for name, fn in forms.items():
+        if name.startswith("jit_dispatch"):
+            jax.block_until_ready(fn(None))
+        else:
+            _check_form(name, fn, inputs, reference)
+        out[name] = _per_call(fn, inputs, repeats)
+    return out
+
+
+def _jit_child(repeats: int) -> dict[str, float]:
+    """Run in a child process with asynchronous CPU dispatch off: the jitted forms' times."""
+    from benchmarks import process_info
+
+    if process_info()["async_dispatch"]:
+        raise RuntimeError("the child must run with jax_cpu_enable_async_dispatch off")
+    _, policy, inputs, reference = _policy_and_inputs()
+    times = _time_forms(_jit_forms(policy, inputs), inputs, reference, repeats)
+    return {f"{name}_sync": t for name, t in times.items()}
+
+
+def _policy_timings(policy, inputs, reference, repeats: int):
+    from distil_jax.online import NumpyPolicy, to_casadi
+
+    forms = {**_jit_forms(policy, inputs), "numpy": NumpyPolicy(policy)}
+    notes = {}
+    fc = to_casadi(policy)
+    forms["casadi"] = _buffered(fc, inputs[0].size)
+    with tempfile.TemporaryDirectory() as tmp:
+        ext, how = _compiled_casadi(fc, tmp)
+        notes["c"] = how
+        if ext is not None:
+            forms["c"] = _buffered(ext, inputs[0].size)
+        out = _time_forms(forms, inputs, reference, repeats)
+    return out, notes
+
+
+def run(quick: bool = False) -> Result:
+    from distil_jax.closed_loop import simulate_sampled
+    from distil_jax.disturbances import DisturbanceSequence
+    from distil_jax.nmpc.controller import NMPC
+
+    col, policy, inputs, reference = _policy_and_inputs()
     z_ss = col.steady_state()
-    y = np.asarray(col.measurements(z_ss, col.d_nominal))
-    pol, pol_notes = _policy_timings(policy, y, repeats=3 if quick else 30)
+    repeats = 3 if quick else 30
+    pol, pol_notes = _policy_timings(policy, inputs, reference, repeats)
+    sync = run_in_child(
+        "benchmarks.bench_online:_jit_child", {"repeats": repeats}, async_dispatch=False
+    )
+    pol = {"jit_sync": sync["jit_sync"], "jit_dispatch_sync": sync["jit_dispatch_sync"], **pol}
 
     # NMPC in closed loop: nominal steady state, F steps 1.0 → 1.2 at t = 1 min.
     n_solves = 4 if quick else 25
@@ -167,8 +207,14 @@ def run(quick: bool = False) -> Result:
 
     ratios = {k: median / v for k, v in pol.items()}
     labels = {
-        "jit": "NN policy, jax.jit (weights constant), NumPy in → NumPy out",
-        "jit_dispatch": "NN policy, jax.jit, device array in, result not fetched (dispatch)",
+        "jit_sync": "NN policy, jax.jit (weights constant), synchronous dispatch, NumPy in → "
+        "NumPy out",
+        "jit_dispatch_sync": "NN policy, jax.jit, synchronous dispatch, device array in, "
+        "result left on the device",
+        "jit": "NN policy, jax.jit (weights constant), default async dispatch, NumPy in → "
+        "NumPy out",
+        "jit_dispatch": "NN policy, jax.jit, default async dispatch, device array in, result "
+        "not fetched (dispatch)",
         "numpy": "NN policy, distil_jax.online.NumpyPolicy",
         "casadi": "NN policy, to_casadi, CasADi FunctionBuffer",
         "c": f"NN policy, to_casadi → generated C ({pol_notes['c']} -O3), casadi.external",
@@ -186,7 +232,7 @@ def run(quick: bool = False) -> Result:
             f"ratio NMPC median / {labels[k].removeprefix('NN policy, ')}",
             f"{r:.3g}",
             "",
-            ">= 1e4" if k == "jit" else "",
+            ">= 1e4" if k == "jit_sync" else "",
         ]
         for k, r in ratios.items()
     ]
@@ -195,12 +241,20 @@ def run(quick: bool = False) -> Result:
         f"sampled closed loop (dt = {dt} min, F step 1.0 → 1.2 at t = 1 min); "
         f"loop wall time {loop_s:.1f} s.",
         "NN per-call time: median over repeats of the mean over 200 calls, each with a fresh "
-        "NumPy measurement vector and the result on the host (except the 'dispatch' row); every "
-        "form is checked against the JAX policy (max difference < 1e-12). The policy's "
-        "arithmetic is ≈ 2 kflop: the jitted call's time is JAX's per-call dispatch.",
+        "NumPy measurement vector and the result on the host (except the device-array rows); "
+        "every form is checked against the JAX policy (max difference < 1e-12). The policy's "
+        "arithmetic is ≈ 2 kflop: the jitted call's time is JAX's per-call overhead.",
+        "Synchronous dispatch (jax.config.update('jax_cpu_enable_async_dispatch', False) before "
+        "JAX's first computation, here in a child process): the call runs in the calling thread. "
+        "With the default asynchronous dispatch a computation XLA deems non-trivial (the policy's "
+        "matrix–vector products) is handed to a worker thread, and fetching the result waits for "
+        "that thread to wake up.",
     ]
     figures = [
-        Figure("NMPC solve / NN eval (jit, NumPy in/out)", ratios["jit"], ">= 1e4"),
+        Figure(
+            "NMPC solve / NN eval (jit, sync dispatch, NumPy in/out)", ratios["jit_sync"], ">= 1e4"
+        ),
+        Figure("NMPC solve / NN eval (jit, default async dispatch)", ratios["jit"], ""),
         Figure("NMPC solve / NN eval (NumpyPolicy)", ratios["numpy"], ""),
     ]
     if "c" in ratios:

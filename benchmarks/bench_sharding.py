@@ -13,13 +13,9 @@ or several hosts gets data parallelism by configuration (see :mod:`distil_jax.sh
 
 from __future__ import annotations
 
-import json
 import os
-import subprocess
-import sys
-from pathlib import Path
 
-from benchmarks import Figure, Result
+from benchmarks import Figure, Result, run_in_child
 
 ITEM = 7
 TITLE = "Scaling out: minibatch sharded over 2 forced CPU devices (jax.sharding)"
@@ -102,23 +98,10 @@ def _child(quick: bool) -> dict:
 
 def run_child(quick: bool) -> dict:
     """Run :func:`_child` in a fresh interpreter with 2 forced CPU devices; return its dict."""
-    root = Path(__file__).resolve().parent.parent
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + FLAG).strip()
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(root), env.get("PYTHONPATH", "")]))
-    code = (
-        "import json, sys; from benchmarks.bench_sharding import _child; "
-        f"print('RESULT ' + json.dumps(_child({bool(quick)})))"
+    flags = (os.environ.get("XLA_FLAGS", "") + " " + FLAG).strip()
+    return run_in_child(
+        "benchmarks.bench_sharding:_child", {"quick": bool(quick)}, env={"XLA_FLAGS": flags}
     )
-    proc = subprocess.run(
-        [sys.executable, "-c", code], env=env, cwd=root, capture_output=True, text=True
-    )
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-    if proc.returncode != 0 or not lines:
-        raise RuntimeError(
-            f"sharding child process failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}"
-        )
-    return json.loads(lines[-1][len("RESULT ") :])
 
 
 def run(quick: bool = False) -> Result:

@@ -6,6 +6,7 @@ benchmark (item 7) runs in tests/test_sharding.py, which also checks its equalit
 """
 
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -37,10 +38,44 @@ def test_gradient_benchmark_tiny():
     from benchmarks import bench_gradient
 
     r = _check(bench_gradient.run(quick=True), "gradient")
-    for entry in r.data.values():
-        assert entry["ratio"] > 0 and math.isfinite(entry["ratio"])
-        # Same closed loop on both sides: the per-step losses agree to the solver tolerance.
-        assert max(entry["loss_rel_diff"]) < 1e-4
+    runs = r.data
+    if hasattr(os, "sched_setaffinity") and runs["all_cores"]["cores"] > 1:
+        # The comparison is re-run in a child restricted to one core.
+        assert runs["one_core"]["cores"] == 1
+        assert len(r.rows) == 2 * len(runs["all_cores"]["rows"])
+    for run in runs.values():
+        assert run["data"]
+        for entry in run["data"].values():
+            assert entry["ratio"] > 0 and math.isfinite(entry["ratio"])
+            # Same closed loop on both sides: the per-step losses agree to the solver tolerance.
+            assert max(entry["loss_rel_diff"]) < 1e-4
+
+
+def test_run_in_child_sets_what_must_precede_jax():
+    from benchmarks import process_info, run_in_child
+
+    here = process_info()
+    assert here["async_dispatch"] is True
+    child = run_in_child(
+        "benchmarks:process_info",
+        {},
+        env={"XLA_FLAGS": "--xla_cpu_enable_fast_math=false"},
+        async_dispatch=False,
+    )
+    assert child == {
+        "cores": here["cores"],
+        "async_dispatch": False,
+        "xla_flags": "--xla_cpu_enable_fast_math=false",
+    }
+    if hasattr(os, "sched_setaffinity"):
+        assert run_in_child("benchmarks:process_info", {}, cores=1)["cores"] == 1
+
+
+def test_run_in_child_failure_raises_with_the_childs_error():
+    from benchmarks import run_in_child
+
+    with pytest.raises(RuntimeError, match=r"(?s)benchmarks:no_such_function failed.*ImportError"):
+        run_in_child("benchmarks:no_such_function", {})
 
 
 def test_forward_benchmark_tiny():
@@ -61,6 +96,9 @@ def test_online_benchmark_tiny():
     r = _check(bench_online.run(quick=True), "online")
     assert r.data["n_warm_solves"] >= 1
     assert 0 < r.data["policy_jit_s"] < r.data["nmpc_median_s"]
+    # The target form is timed in a child process with synchronous dispatch.
+    assert 0 < r.data["policy_jit_sync_s"] < r.data["nmpc_median_s"]
+    assert r.data["ratio_jit_sync"] == r.data["nmpc_median_s"] / r.data["policy_jit_sync_s"]
     assert r.data["nmpc_median_s"] <= r.data["nmpc_p95_s"]
 
 
