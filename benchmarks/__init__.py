@@ -116,16 +116,14 @@ def run_in_child(
     *,
     env: dict[str, str] | None = None,
     cores: int | None = None,
-    async_dispatch: bool = True,
 ) -> Any:
     """``target(**kwargs)`` in a fresh interpreter; returns its JSON-able result.
 
     ``target`` is ``"module:function"`` (e.g. ``"benchmarks.bench_online:_jit_child"``). For what
     must hold before JAX starts: ``env`` is added to the environment (e.g. ``XLA_FLAGS``);
     ``cores=k`` restricts the process to its first k allowed CPU cores (Linux
-    ``sched_setaffinity``, as ``taskset`` does: XLA then sizes its thread pool to k);
-    ``async_dispatch=False`` sets ``jax_cpu_enable_async_dispatch`` off (jitted calls then run
-    inline in the calling thread). A failing child raises with the tail of its stderr.
+    ``sched_setaffinity``, as ``taskset`` does: XLA then sizes its thread pool to k). A failing
+    child raises with the tail of its stderr.
     """
     module, func = target.split(":")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -135,8 +133,6 @@ def run_in_child(
     lines = ["import json, os"]
     if cores is not None:
         lines.append(f"os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[:{int(cores)}])")
-    if not async_dispatch:
-        lines.append("import jax; jax.config.update('jax_cpu_enable_async_dispatch', False)")
     lines += [
         f"from {module} import {func}",
         f"print('RESULT ' + json.dumps({func}(**json.loads({json.dumps(json.dumps(kwargs))}))))",

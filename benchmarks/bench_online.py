@@ -5,12 +5,12 @@ weights perturbed like a trained policy's) evaluated on one measurement vector p
 use is timed as it happens in operation: a *fresh* float64 NumPy vector arrives each call and the
 two inputs must be back on the host before the next call. Forms timed:
 
-* ``jax.jit`` with the weights as constants of the compiled function ("jitted, one measurement
-  vector", issue 6), NumPy in, ``np.asarray`` out — in this process, with JAX's default
-  asynchronous CPU dispatch, and in a child process with ``jax_cpu_enable_async_dispatch`` off
-  (the configuration :mod:`distil_jax.online` recommends for a controller process: the call then
-  runs inline instead of handing the work to a thread and waiting for it). The synchronous form
-  is the target figure;
+* :class:`distil_jax.online.JitPolicy` — ``jax.jit`` with the weights as constants of the
+  compiled function ("jitted, one measurement vector", issue 6), NumPy in and out — in this
+  process, with JAX's default asynchronous CPU dispatch, and in a fresh child process after
+  :func:`distil_jax.online.use_synchronous_dispatch` (what that module recommends for a controller
+  process: the call then runs inline instead of handing the work to a thread and waiting for it).
+  The synchronous form is the target figure;
 * the same with the input already a device array and the output left on the device (JAX's
   dispatch alone: the floor of any jitted call), in both dispatch modes;
 * :class:`distil_jax.online.NumpyPolicy` (NumPy only, weights folded);
@@ -127,12 +127,11 @@ def _check_form(name: str, fn, inputs, reference) -> None:
 def _jit_forms(policy, inputs) -> dict:
     import jax.numpy as jnp
 
-    baked = jax.jit(lambda v: policy(v))
+    from distil_jax.online import JitPolicy
+
+    online = JitPolicy(policy)  # NumPy in, NumPy out
     y_dev = jnp.asarray(inputs[0])
-    return {
-        "jit": lambda y: np.asarray(baked(y)),  # NumPy in, NumPy out
-        "jit_dispatch": lambda _y: baked(y_dev),
-    }
+    return {"jit": online, "jit_dispatch": lambda _y: online._fn(y_dev)}
 
 
 def _time_forms(forms: dict, inputs, reference, repeats: int) -> dict[str, float]:
@@ -147,11 +146,10 @@ def _time_forms(forms: dict, inputs, reference, repeats: int) -> dict[str, float
 
 
 def _jit_child(repeats: int) -> dict[str, float]:
-    """Run in a child process with asynchronous CPU dispatch off: the jitted forms' times."""
-    from benchmarks import process_info
+    """Run in a fresh child process: synchronous dispatch, then the jitted forms' times."""
+    from distil_jax.online import use_synchronous_dispatch
 
-    if process_info()["async_dispatch"]:
-        raise RuntimeError("the child must run with jax_cpu_enable_async_dispatch off")
+    use_synchronous_dispatch()  # raises if JAX had already started here
     _, policy, inputs, reference = _policy_and_inputs()
     times = _time_forms(_jit_forms(policy, inputs), inputs, reference, repeats)
     return {f"{name}_sync": t for name, t in times.items()}
@@ -182,9 +180,7 @@ def run(quick: bool = False) -> Result:
     z_ss = col.steady_state()
     repeats = 3 if quick else 30
     pol, pol_notes = _policy_timings(policy, inputs, reference, repeats)
-    sync = run_in_child(
-        "benchmarks.bench_online:_jit_child", {"repeats": repeats}, async_dispatch=False
-    )
+    sync = run_in_child("benchmarks.bench_online:_jit_child", {"repeats": repeats})
     pol = {"jit_sync": sync["jit_sync"], "jit_dispatch_sync": sync["jit_dispatch_sync"], **pol}
 
     # NMPC in closed loop: nominal steady state, F steps 1.0 → 1.2 at t = 1 min.
@@ -207,12 +203,12 @@ def run(quick: bool = False) -> Result:
 
     ratios = {k: median / v for k, v in pol.items()}
     labels = {
-        "jit_sync": "NN policy, jax.jit (weights constant), synchronous dispatch, NumPy in → "
-        "NumPy out",
+        "jit_sync": "NN policy, JitPolicy (jax.jit, weights constant), synchronous dispatch, "
+        "NumPy in → NumPy out",
         "jit_dispatch_sync": "NN policy, jax.jit, synchronous dispatch, device array in, "
         "result left on the device",
-        "jit": "NN policy, jax.jit (weights constant), default async dispatch, NumPy in → "
-        "NumPy out",
+        "jit": "NN policy, JitPolicy (jax.jit, weights constant), default async dispatch, "
+        "NumPy in → NumPy out",
         "jit_dispatch": "NN policy, jax.jit, default async dispatch, device array in, result "
         "not fetched (dispatch)",
         "numpy": "NN policy, distil_jax.online.NumpyPolicy",
@@ -244,8 +240,8 @@ def run(quick: bool = False) -> Result:
         "NumPy measurement vector and the result on the host (except the device-array rows); "
         "every form is checked against the JAX policy (max difference < 1e-12). The policy's "
         "arithmetic is ≈ 2 kflop: the jitted call's time is JAX's per-call overhead.",
-        "Synchronous dispatch (jax.config.update('jax_cpu_enable_async_dispatch', False) before "
-        "JAX's first computation, here in a child process): the call runs in the calling thread. "
+        "Synchronous dispatch (distil_jax.online.use_synchronous_dispatch() before JAX's first "
+        "computation, here in a child process): the call runs in the calling thread. "
         "With the default asynchronous dispatch a computation XLA deems non-trivial (the policy's "
         "matrix–vector products) is handed to a worker thread, and fetching the result waits for "
         "that thread to wake up.",

@@ -30,7 +30,7 @@ from .disturbances import (
 )
 from .errors import SolverFailure, UserInputError
 from .measurements import MeasurementSelection, NoiseModel, select_measurements
-from .online import NumpyPolicy, to_casadi
+from .online import JitPolicy, NumpyPolicy, to_casadi, use_synchronous_dispatch
 from .policy import AbstractPolicy, MLPPolicy
 from .policy_io import load_policy, save_policy
 from .region import (
@@ -51,6 +51,7 @@ __all__ = [
     "Column",
     "ConstantController",
     "DisturbanceSequence",
+    "JitPolicy",
     "MLPPolicy",
     "MeasurementSelection",
     "NMPC",
@@ -88,6 +89,7 @@ __all__ = [
     "to_casadi",
     "train",
     "trajectory_objective",
+    "use_synchronous_dispatch",
     "write_disturbances",
 ]
 

@@ -1,11 +1,20 @@
-"""Trained policies for online use: evaluation outside JAX, and export to CasADi.
+"""Trained policies for online use: a jitted form, evaluation outside JAX, and export to CasADi.
 
 In operation a controller is called once per sample with one fresh measurement vector (a NumPy
 array from the plant's data system) and must return two numbers. A jitted JAX call costs its
-dispatch there, ≈ 4 µs for an identity function on this 2-core CPU and ≈ 9–35 µs for the policy
-with NumPy in and out (``benchmarks/bench_online.py``) — far more than the ≈ 2 kflop of the
-network. This module gives two deployable forms of a trained :class:`~distil_jax.policy.MLPPolicy`
-that compute the very same function:
+per-call overhead there — far more than the ≈ 2 kflop of the network. Measured on this 2-core CPU
+(``benchmarks/bench_online.py``), NumPy in and out:
+
+* with JAX's default *asynchronous* CPU dispatch ≈ 35–50 µs: XLA hands a computation it deems
+  non-trivial (the policy's matrix–vector products) to a worker thread, and fetching the result
+  waits for that thread to wake up;
+* with *synchronous* dispatch (:func:`use_synchronous_dispatch`, once at the start of the
+  controller process) ≈ 9–14 µs: the call runs in the calling thread. JAX's floor is ≈ 7 µs for an
+  identity function with NumPy in and out.
+
+:class:`JitPolicy` is the jitted form of any :class:`~distil_jax.policy.AbstractPolicy`, NumPy in
+and out, compiled once at construction. For the paper's architecture
+(:class:`~distil_jax.policy.MLPPolicy`) two more forms compute the very same function:
 
 * :class:`NumpyPolicy` — NumPy only, ≈ 2–3 µs per call: the diagonal gain H and the sigmoids'
   affine parts are folded into the weights once, so a call is two matrix–vector products and two
@@ -16,20 +25,90 @@ that compute the very same function:
   self-contained C code for a PLC or embedded target with ``Function.generate()``.
 
 Both agree with the JAX policy to round-off (≈ 1e-15; tested). A NaN in a measurement the policy
-reads propagates to ``u``; unread measurements are ignored, as in the JAX policy. Only the
-paper's architecture (:class:`MLPPolicy`) is supported; any other
-:class:`~distil_jax.policy.AbstractPolicy` is evaluated with ``jax.jit``.
+reads propagates to ``u``; unread measurements are ignored, as in the JAX policy. Any other
+:class:`~distil_jax.policy.AbstractPolicy` is evaluated with :class:`JitPolicy`.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import equinox as eqx
+import jax
 import numpy as np
 
-from .policy import MLPPolicy
+from .policy import AbstractPolicy, MLPPolicy
 
-__all__ = ["NumpyPolicy", "to_casadi"]
+__all__ = ["JitPolicy", "NumpyPolicy", "to_casadi", "use_synchronous_dispatch"]
+
+
+def _repr(kind: str, names: tuple[str, ...], extra: str = "") -> str:
+    """``kind(k inputs<extra>: a, b, ...)`` with the first six measurement names."""
+    shown = ", ".join(names[:6]) + (", ..." if len(names) > 6 else "")
+    return f"{kind}({len(names)} inputs{extra}: {shown})"
+
+
+def use_synchronous_dispatch() -> None:
+    """Make jitted CPU calls of this process run inline, in the calling thread.
+
+    Sets JAX's ``jax_cpu_enable_async_dispatch`` off. For a controller process that calls a
+    small jitted policy once per sample, this cuts the call from ≈ 35–50 µs to ≈ 9–14 µs (module
+    doc); a training process gains nothing from it. JAX reads the flag once, when it creates its
+    CPU backend, so call this before the first JAX computation (right after the imports);
+    afterwards it raises instead of silently doing nothing.
+    """
+    from jax._src import xla_bridge  # no public test for "backend created" exists
+
+    if xla_bridge.backends_are_initialized():
+        raise RuntimeError(
+            "use_synchronous_dispatch() must run before JAX's first computation: the CPU backend "
+            "already exists and reads the dispatch mode only when it is created. Call it at the "
+            "start of the process, right after importing distil_jax."
+        )
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
+
+
+class JitPolicy:
+    """Any policy as a jitted online function: ``JitPolicy(policy)(y) -> u``, NumPy in and out.
+
+    The policy's weights are constants of the compiled function (later changes to ``policy`` do
+    not reach it), compiled at construction for the measurement-vector length ``n_candidates``
+    (the policy's own ``n_candidates`` when it has one, as :class:`MLPPolicy` does). A vector of
+    any other shape is refused before the call, so operation never pauses to recompile. The
+    result is a new float64 array ``[L_T, V_B]``. See :func:`use_synchronous_dispatch` for the
+    per-call time.
+    """
+
+    def __init__(self, policy: AbstractPolicy, n_candidates: int | None = None):
+        if not isinstance(policy, AbstractPolicy):
+            raise TypeError(
+                f"JitPolicy takes a distil_jax AbstractPolicy; got {type(policy).__name__}."
+            )
+        n = getattr(policy, "n_candidates", None) if n_candidates is None else n_candidates
+        if not isinstance(n, int) or isinstance(n, bool) or n <= 0:
+            raise ValueError(
+                "n_candidates (the length of the measurement vector the policy reads from) must "
+                f"be a positive integer; got {n!r}. Pass it for a policy without n_candidates."
+            )
+        self.n_candidates = n
+        self.measurement_names = tuple(policy.measurement_names)
+        frozen = jax.tree_util.tree_map(lambda x: np.array(x) if eqx.is_array(x) else x, policy)
+        self._fn = jax.jit(lambda y: frozen(y))
+        u = np.asarray(self._fn(np.zeros(n)))  # compile now, and check what it returns
+        if u.shape != (2,):
+            raise ValueError(f"the policy must return 2 inputs [L_T, V_B]; it returned {u.shape}.")
+
+    def __call__(self, y: Any) -> np.ndarray:
+        y = np.asarray(y, dtype=float)
+        if y.shape != (self.n_candidates,):
+            raise ValueError(
+                f"the policy takes the full candidate-measurement vector of shape "
+                f"({self.n_candidates},); got shape {y.shape}."
+            )
+        return np.asarray(self._fn(y))
+
+    def __repr__(self) -> str:
+        return _repr("JitPolicy", self.measurement_names)
 
 
 def _folded(policy: MLPPolicy) -> dict[str, np.ndarray]:
@@ -93,9 +172,7 @@ class NumpyPolicy:
         return self._u0 + self._u1 * np.tanh(self._C @ t + self._c)
 
     def __repr__(self) -> str:
-        names = self.measurement_names
-        shown = ", ".join(names[:6]) + (", ..." if len(names) > 6 else "")
-        return f"NumpyPolicy({len(names)} inputs, width {self._A.shape[0]}: {shown})"
+        return _repr("NumpyPolicy", self.measurement_names, f", width {self._A.shape[0]}")
 
 
 def to_casadi(policy: MLPPolicy, name: str = "policy"):

@@ -55,18 +55,9 @@ def test_run_in_child_sets_what_must_precede_jax():
     from benchmarks import process_info, run_in_child
 
     here = process_info()
-    assert here["async_dispatch"] is True
-    child = run_in_child(
-        "benchmarks:process_info",
-        {},
-        env={"XLA_FLAGS": "--xla_cpu_enable_fast_math=false"},
-        async_dispatch=False,
-    )
-    assert child == {
-        "cores": here["cores"],
-        "async_dispatch": False,
-        "xla_flags": "--xla_cpu_enable_fast_math=false",
-    }
+    flags = "--xla_cpu_enable_fast_math=false"
+    child = run_in_child("benchmarks:process_info", {}, env={"XLA_FLAGS": flags})
+    assert child == {"cores": here["cores"], "async_dispatch": True, "xla_flags": flags}
     if hasattr(os, "sched_setaffinity"):
         assert run_in_child("benchmarks:process_info", {}, cores=1)["cores"] == 1
 

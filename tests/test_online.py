@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from distil_jax.measurements import NoiseModel, select_measurements
-from distil_jax.online import NumpyPolicy, to_casadi
+from distil_jax.online import JitPolicy, NumpyPolicy, to_casadi, use_synchronous_dispatch
 from distil_jax.policy import AbstractPolicy, MLPPolicy
 
 
@@ -98,3 +98,70 @@ def test_other_policies_are_refused(column):
         NumpyPolicy(p)
     with pytest.raises(TypeError, match="MLPPolicy"):
         to_casadi(p)
+
+
+def test_jit_policy_equals_jax_policy_and_never_recompiles(column, policy):
+    f = JitPolicy(policy)
+    ys = _measurement_vectors(column)
+    expected = np.asarray(jax.vmap(policy)(jnp.asarray(ys)))
+    got = np.stack([f(y) for y in ys])
+    assert isinstance(got, np.ndarray) and got.dtype == np.float64
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(f(list(ys[0])), expected[0], rtol=0, atol=1e-13)
+    # A wrong shape is refused before the call: it would otherwise trigger a new compilation.
+    with pytest.raises(ValueError, match=r"shape \(30,\); got shape \(29,\)"):
+        f(np.zeros(29))
+    assert f._fn._cache_size() == 1
+    assert repr(f).startswith(f"JitPolicy({policy.n_inputs} inputs:")
+
+
+def test_jit_policy_takes_any_policy_and_copies_its_weights(column):
+    class Linear(AbstractPolicy):
+        selection: object
+        w: jax.Array
+
+        def __call__(self, y):
+            return jnp.array([2.7, 3.2]) + self.w * self.selection(y).sum()
+
+    w = np.array([0.01, -0.02])
+    p = Linear(select_measurements(column, ["T1", "T2"]), w)
+    with pytest.raises(ValueError, match="n_candidates .* must be a positive integer; got None"):
+        JitPolicy(p)
+    f = JitPolicy(p, n_candidates=column.n_measurements)
+    y = _measurement_vectors(column)[0]
+    expected = np.array([2.7, 3.2]) + w * (y[0] + y[1])
+    w[:] = 0.0  # the jitted form holds its own copy of the weights
+    np.testing.assert_allclose(f(y), expected, rtol=0, atol=1e-15)
+    with pytest.raises(TypeError, match="AbstractPolicy; got function"):
+        JitPolicy(lambda y: y)
+
+    class Three(Linear):
+        def __call__(self, y):
+            return jnp.zeros(3)
+
+    with pytest.raises(ValueError, match=r"return 2 inputs .*returned \(3,\)"):
+        JitPolicy(Three(p.selection, p.w), n_candidates=column.n_measurements)
+
+
+def test_use_synchronous_dispatch_refuses_once_jax_has_started():
+    # This test process has long created JAX's CPU backend: the flag would be ignored.
+    with pytest.raises(RuntimeError, match="must run before JAX's first computation"):
+        use_synchronous_dispatch()
+
+
+def test_use_synchronous_dispatch_in_a_fresh_process():
+    import subprocess
+    import sys
+
+    code = (
+        "import distil_jax as dj, numpy as np, jax\n"
+        "dj.online.use_synchronous_dispatch()\n"
+        "from jax._src import xla_bridge\n"
+        "col = dj.Column()\n"
+        "f = dj.JitPolicy(dj.MLPPolicy(col, jax.random.PRNGKey(0)))\n"
+        "u = f(np.asarray(col.measurements(col.steady_state(), col.d_nominal)))\n"
+        "print(xla_bridge._CPU_ENABLE_ASYNC_DISPATCH.value, u.shape)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split() == ["False", "(2,)"]
