@@ -153,9 +153,8 @@ def run(quick: bool = False) -> Result:
         + " (one core).",
         "'cores': the CPU cores the process may use. The one-core rows are the same comparison "
         "re-run in a child process restricted to one core (sched_setaffinity, as `taskset -c 0` "
-        "does), so that XLA sizes its thread pool to 1: on this 2-core machine that runs the "
-        "distil_jax step faster (its many small kernels no longer hand work between threads), "
-        "while torch's time hardly changes.",
+        "does), so that XLA sizes its thread pool to 1 and its many small kernels need no "
+        "hand-over between threads; torch's time hardly depends on it.",
     ]
     return Result(
         name="gradient",
