@@ -48,6 +48,17 @@ def _repr(kind: str, names: tuple[str, ...], extra: str = "") -> str:
     return f"{kind}({len(names)} inputs{extra}: {shown})"
 
 
+def _measurement_vector(y: Any, n: int) -> np.ndarray:
+    """``y`` as a float64 array, refused unless it is the full candidate vector (n,)."""
+    y = np.asarray(y, dtype=float)
+    if y.shape != (n,):
+        raise ValueError(
+            f"the policy takes the full candidate-measurement vector of shape ({n},); "
+            f"got shape {y.shape}."
+        )
+    return y
+
+
 def use_synchronous_dispatch() -> None:
     """Make jitted CPU calls of this process run inline, in the calling thread.
 
@@ -99,12 +110,7 @@ class JitPolicy:
             raise ValueError(f"the policy must return 2 inputs [L_T, V_B]; it returned {u.shape}.")
 
     def __call__(self, y: Any) -> np.ndarray:
-        y = np.asarray(y, dtype=float)
-        if y.shape != (self.n_candidates,):
-            raise ValueError(
-                f"the policy takes the full candidate-measurement vector of shape "
-                f"({self.n_candidates},); got shape {y.shape}."
-            )
+        y = _measurement_vector(y, self.n_candidates)
         return np.asarray(self._fn(y))
 
     def __repr__(self) -> str:
@@ -161,12 +167,7 @@ class NumpyPolicy:
         self._u0, self._u1 = w["u0"], w["u1"]
 
     def __call__(self, y: Any) -> np.ndarray:
-        y = np.asarray(y, dtype=float)
-        if y.shape != (self.n_candidates,):
-            raise ValueError(
-                f"the policy takes the full candidate-measurement vector of shape "
-                f"({self.n_candidates},); got shape {y.shape}."
-            )
+        y = _measurement_vector(y, self.n_candidates)
         zeta = y if self._index is None else y[self._index]
         t = np.tanh(self._A @ zeta + self._a)
         return self._u0 + self._u1 * np.tanh(self._C @ t + self._c)
