@@ -9,14 +9,14 @@ per-call overhead there — far more than the ≈ 2 kflop of the network. Measur
   non-trivial (the policy's matrix–vector products) to a worker thread, and fetching the result
   waits for that thread to wake up;
 * with *synchronous* dispatch (:func:`use_synchronous_dispatch`, once at the start of the
-  controller process) ≈ 9–14 µs: the call runs in the calling thread. JAX's floor is ≈ 7 µs for an
+  controller process) ≈ 10–16 µs: the call runs in the calling thread. JAX's floor is ≈ 7 µs for an
   identity function with NumPy in and out.
 
 :class:`JitPolicy` is the jitted form of any :class:`~distil_jax.policy.AbstractPolicy`, NumPy in
 and out, compiled once at construction. For the paper's architecture
 (:class:`~distil_jax.policy.MLPPolicy`) two more forms compute the very same function:
 
-* :class:`NumpyPolicy` — NumPy only, ≈ 2–3 µs per call: the diagonal gain H and the sigmoids'
+* :class:`NumpyPolicy` — NumPy only, ≈ 3–6 µs per call: the diagonal gain H and the sigmoids'
   affine parts are folded into the weights once, so a call is two matrix–vector products and two
   ``tanh`` (σ(x) = ½ + ½ tanh(x/2)), and the input transform ``½ u_max (1 + σ)`` becomes one
   multiply–add.
@@ -24,8 +24,8 @@ and out, compiled once at construction. For the paper's architecture
   policy in CasADi models (e.g. to simulate or verify it next to the NMPC) or to generate
   self-contained C code for a PLC or embedded target with ``Function.generate()``.
 
-Both agree with the JAX policy to round-off (≈ 1e-15; tested). A NaN in a measurement the policy
-reads propagates to ``u``; unread measurements are ignored, as in the JAX policy. Any other
+All three agree with the JAX policy to round-off (≈ 1e-15; tested). A NaN in a measurement the
+policy reads propagates to ``u``; unread measurements are ignored, as in the JAX policy. Any other
 :class:`~distil_jax.policy.AbstractPolicy` is evaluated with :class:`JitPolicy`.
 """
 
@@ -63,7 +63,7 @@ def use_synchronous_dispatch() -> None:
     """Make jitted CPU calls of this process run inline, in the calling thread.
 
     Sets JAX's ``jax_cpu_enable_async_dispatch`` off. For a controller process that calls a
-    small jitted policy once per sample, this cuts the call from ≈ 35–50 µs to ≈ 9–14 µs (module
+    small jitted policy once per sample, this cuts the call from ≈ 35–50 µs to ≈ 10–16 µs (module
     doc); a training process gains nothing from it. JAX reads the flag once, when it creates its
     CPU backend, so call this before the first JAX computation (right after the imports);
     afterwards it raises instead of silently doing nothing.
@@ -111,7 +111,7 @@ class JitPolicy:
 
     def __call__(self, y: Any) -> np.ndarray:
         y = _measurement_vector(y, self.n_candidates)
-        return np.asarray(self._fn(y))
+        return np.array(self._fn(y))  # a writable copy, not a read-only view of JAX's buffer
 
     def __repr__(self) -> str:
         return _repr("JitPolicy", self.measurement_names)

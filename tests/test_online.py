@@ -106,6 +106,9 @@ def test_jit_policy_equals_jax_policy_and_never_recompiles(column, policy):
     expected = np.asarray(jax.vmap(policy)(jnp.asarray(ys)))
     got = np.stack([f(y) for y in ys])
     assert isinstance(got, np.ndarray) and got.dtype == np.float64
+    u = f(ys[0])
+    u[0] = -1.0  # a new, writable array each call
+    np.testing.assert_allclose(f(ys[0]), expected[0], rtol=0, atol=1e-13)
     np.testing.assert_allclose(got, expected, rtol=0, atol=1e-13)
     np.testing.assert_allclose(f(list(ys[0])), expected[0], rtol=0, atol=1e-13)
     # A wrong shape is refused before the call: it would otherwise trigger a new compilation.
