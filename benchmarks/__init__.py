@@ -153,16 +153,10 @@ def run_in_child(
 
 
 def process_info() -> dict[str, Any]:
-    """What this process runs with: usable CPU cores, JAX's CPU dispatch mode, ``XLA_FLAGS``
-    (reported by :func:`run_in_child`'s children, and checked by the tests)."""
-    from jax._src import xla_bridge
-
+    """What this process runs with: usable CPU cores and ``XLA_FLAGS`` (reported by
+    :func:`run_in_child`'s children, and checked by the tests)."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return {
-        "cores": cores,
-        "async_dispatch": bool(xla_bridge._CPU_ENABLE_ASYNC_DISPATCH.value),
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
-    }
+    return {"cores": cores, "xla_flags": os.environ.get("XLA_FLAGS", "")}
 
 
 @dataclass

@@ -25,27 +25,28 @@ their change times, and ``cost_start``, are given to the step-size controller as
 (``diffrax.ClipStepSizeController``) so the solver steps up to just before and restarts just after
 each discontinuity instead of rejecting steps to locate it.
 
-Solver defaults (measured with ``benchmarks/bench_solvers.py``, table in
-``benchmarks/RESULTS.md``): Bosh3 (the 3(2) Bogacki–Shampine pair) with a PI step-size controller
-(pcoeff 0.4, icoeff 0.3) at rtol 1e-6, atol 1e-8. The fastest liquid mode (≈ −33 min⁻¹) holds every
-explicit solver to steps of ≈ 0.06–0.1 min almost whatever the tolerance, so the cheapest
-evaluations per unit of time win: Bosh3 takes ≈ 310 steps of 3 evaluations for 20 min where Tsit5
-takes ≈ 210 of 6 (Tsit5's larger steps do not make up for twice the evaluations). In the committed
-run (one trajectory, 20 min) the gradient took Bosh3 13.0 ms, Tsit5 18.1, Dopri5 16.0, Kvaerno5
-51.2, Kvaerno3 177; at 200 min Bosh3 173 ms, Tsit5 246, Kvaerno3 260 (implicit solvers take far
-fewer steps but each costs Newton iterations with the policy inside the Jacobian; over three runs
-Kvaerno3 at 200 min ranged 176–260 ms, so they break even at best, and only at long horizons); a
-minibatch of 64 took 163 ms (Bosh3) vs 268 ms (Tsit5), and the 64 trajectories of the 557-minute
-test sequence (the set-up of ``benchmarks/bench_forward.py``) 0.78 s vs 0.97 s in one side-by-side
-run. Bosh3's gradients agree with a Tsit5 1e-8/1e-10 reference to 5e-8 (Tsit5's to 6e-9) and the
-objective to ≈ 1e-7, well inside the tolerance; second-order pairs (Heun, Midpoint, Ralston) are
-accuracy-limited and ran out of steps. For much tighter tolerances pass a higher-order pair
-(``SolverOptions(solver=diffrax.Tsit5(), rtol=1e-10, ...)``, as the tests' references do). The PI
-controller kept the rejected steps at ≈ 5 % where diffrax's default I controller rejected ≈ 20 %
-(measured with Tsit5). Any diffrax solver can be passed through :class:`SolverOptions`.
-``RecursiveCheckpointAdjoint`` (exact gradients of the discretised solve; BacksolveAdjoint's
-differed from them by 100 % here) with a checkpoint at every step (up to
-:data:`MAX_DEFAULT_CHECKPOINTS`) is the default adjoint. ``max_steps`` defaults to
+Solver defaults (measured with ``benchmarks/bench_solvers.py``, table in ``benchmarks/RESULTS.md``):
+Bosh3 (the 3(2) Bogacki–Shampine pair) with a PI step-size controller (pcoeff 0.4, icoeff 0.3) at
+rtol 1e-6, atol 1e-8. The fastest liquid mode (≈ −33 min⁻¹) holds every explicit solver to steps of
+≈ 0.06–0.1 min almost whatever the tolerance, so the cheapest evaluations per unit of time win:
+Bosh3 takes ≈ 310 steps of 3 evaluations for 20 min where Tsit5 takes ≈ 210 of 6 (Tsit5's larger
+steps do not make up for twice the evaluations). Gradient of one trajectory over 20 min in the two
+latest suite runs (the committed one first, the one before in brackets): Bosh3 13.2 ms [13.0], Tsit5
+26.6 [18.1], Dopri5 29.2 [16.0], Kvaerno5 67.0 [51.2], Kvaerno3 101 [177] (implicit solvers take far
+fewer steps but each costs Newton iterations with the policy inside the Jacobian); a minibatch of
+64, Bosh3 168 ms [163] vs Tsit5 245 [268]; the 64 trajectories of the 557-minute test sequence (the
+set-up of ``benchmarks/bench_forward.py``) 0.78 s vs 0.97 s in one side-by-side run. Bosh3 is chosen
+for the training horizon: at 200 min the runs disagree (Bosh3 281 ms [173], Tsit5 184 [246],
+Kvaerno3 187 [260]; Bosh3's ≈ 2850 steps exceed the 1024 default checkpoints there, so part of the
+solve is recomputed), and for long horizons Tsit5 is as good a choice. Bosh3's gradients agree with
+a Tsit5 1e-8/1e-10 reference to 5e-8 (Tsit5's to 6e-9) and the objective to ≈ 1e-7, well inside the
+tolerance; second-order pairs (Heun, Midpoint, Ralston) are accuracy-limited and ran out of steps.
+For much tighter tolerances pass a higher-order pair (``SolverOptions(solver=diffrax.Tsit5(),
+rtol=1e-10, ...)``, as the tests' references do). The PI controller kept the rejected steps at ≈ 5 %
+where diffrax's default I controller rejected ≈ 20 % (measured with Tsit5). Any diffrax solver can
+be passed through :class:`SolverOptions`. ``RecursiveCheckpointAdjoint`` (exact gradients of the
+discretised solve; BacksolveAdjoint's differed from them by 100 % here) with a checkpoint at every
+step (up to :data:`MAX_DEFAULT_CHECKPOINTS`) is the default adjoint. ``max_steps`` defaults to
 ``64 + 40·(t1 − t0)`` (≈ 2.7× the default solver's step count).
 
 Batching (:class:`SolverOptions` ``batching``). A batch — the training minibatch,
@@ -59,7 +60,8 @@ of B values and the policy's layers are plain matrix products; the same vector f
 for a minibatch of 64 over 20 min in one run). The
 alternative, ``"vmap"``, vmaps whole solves, each member with its own steps. Measured on one
 gradient of a minibatch-64 training loss (20 min, 2 cores; ``benchmarks/bench_solvers.py``):
-joint 264 ms, vmap 586 ms (forward 48 vs 71 ms), because a vmapped adaptive loop runs
+joint 168 ms [163], vmap 421 ms [332] (forward 28 [25] vs 72 [64] ms), because a vmapped
+adaptive loop runs
 all members' bookkeeping (step-size control, checkpoint writes at per-member indices) masked until
 the slowest member finishes, whereas the members here take nearly the same steps anyway (the
 fastest liquid mode sets them). The price: member results equal their single solves to the
@@ -115,9 +117,9 @@ __all__ = [
 #: (``max_steps`` = 864 there), so reverse mode recomputes nothing; longer solves recompute from
 #: the checkpoints. Memory ≈ 3 × B × (2n + 2) float64 per checkpoint (≈ 70 MB at B = 64 and
 #: 864 checkpoints for the 25-stage column). Measured on one minibatch-64 gradient (Bosh3, 20 min,
-#: ≈ 320 steps; ``benchmarks/bench_solvers.py``, committed run): checkpoint at every step 163 ms,
-#: 256 checkpoints 179 ms, diffrax's default √(2·max_steps) ≈ 42 checkpoints 250 ms; one trajectory
-#: 13.0 ms against 21.5 ms with 256 checkpoints.
+#: ≈ 320 steps; ``benchmarks/bench_solvers.py``, committed run [the one before]): checkpoint at
+#: every step 168 ms [163], 256 checkpoints 172 ms [179], diffrax's default √(2·max_steps) ≈ 42
+#: checkpoints 269 ms [250]; one trajectory 13.2 ms [13.0] against 43.1 ms [21.5] with 256.
 MAX_DEFAULT_CHECKPOINTS = 1024
 
 

@@ -253,11 +253,15 @@ class Column(eqx.Module):
 
     def stage_cost(self, z: Float[Array, " 2n"], u: Float[Array, " 2"]) -> Float[Array, ""]:
         """Stage cost l (SPEC §2): (x_1 − 0.01)² + (x_n − 0.99)² + 0.001‖u − u⁰‖², per minute."""
+        return self._stage_cost(z, u, self.u_nominal)
+
+    def _stage_cost(self, z, u, u_ref):
+        # One member (z (2n,), u_ref (2,)) or members as columns (z (2n, B), u_ref (2, 1)).
         return _equations.stage_cost(
             z[0],
             z[self.n_stages - 1],
             u,
-            self.u_nominal,
+            u_ref,
             self.x_bottom_ref,
             self.x_top_ref,
             self.input_weight,
@@ -299,15 +303,7 @@ class Column(eqx.Module):
     ) -> Float[Array, " B"]:
         """:meth:`stage_cost` of B members at once, one member per column."""
         self._check_batch(z, u)
-        return _equations.stage_cost(
-            z[0],
-            z[self.n_stages - 1],
-            u,
-            self.u_nominal[:, None],
-            self.x_bottom_ref,
-            self.x_top_ref,
-            self.input_weight,
-        )
+        return self._stage_cost(z, u, self.u_nominal[:, None])
 
     def measurements_batch(
         self, z: Float[Array, "2n B"], d: Float[Array, "3 B"]

@@ -57,7 +57,7 @@ def test_run_in_child_sets_what_must_precede_jax():
     here = process_info()
     flags = "--xla_cpu_enable_fast_math=false"
     child = run_in_child("benchmarks:process_info", {}, env={"XLA_FLAGS": flags})
-    assert child == {"cores": here["cores"], "async_dispatch": True, "xla_flags": flags}
+    assert child == {"cores": here["cores"], "xla_flags": flags}
     if hasattr(os, "sched_setaffinity"):
         assert run_in_child("benchmarks:process_info", {}, cores=1)["cores"] == 1
 
