@@ -147,8 +147,14 @@ def run(quick: bool = False) -> Result:
         f"{type(solver).__name__}: {evals} evaluations per step + {f_rk:.0f} flops of update "
         f"→ {per_step:.0f} flops per step for {n_aug} states.",
         f"Peak: {peak / 1e9:.1f} GFLOP/s (float64 1024² matmul, best of 5, all cores, same run).",
-        f"Horizon {horizon} min; per-trajectory time = batch time / batch; in a vmapped batch "
-        "every member pays for the slowest member's steps (the flop count uses each member's own).",
+        f"Horizon {horizon} min; per-trajectory time = batch time / batch; "
+        + (
+            "the batch is one joint solve (batching='joint'): every member takes the batch's "
+            "steps, and the flop count uses that shared count."
+            if setup.options.batching == "joint"
+            else "in a vmapped batch every member pays for the slowest member's steps (the flop "
+            "count uses each member's own)."
+        ),
     ]
     return Result(
         name="flops",

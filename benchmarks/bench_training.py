@@ -158,9 +158,9 @@ def main(argv=None) -> None:
     fwd = _median_time(forward, args.repeats)
     steps = simulate_batch(column, policy, states, d, ts, noise=noise).num_steps
     print(
-        f"forward, vmapped batch of 64: {fwd * 1e3:.1f} ms total, {fwd / 64 * 1e3:.2f} ms per "
-        f"trajectory; solver steps per trajectory median {int(jnp.median(steps))}, "
-        f"max {int(steps.max())}"
+        f"forward, one batched solve of 64 (batching='joint'): {fwd * 1e3:.1f} ms total, "
+        f"{fwd / 64 * 1e3:.2f} ms per trajectory; solver steps per trajectory median "
+        f"{int(jnp.median(steps))}, max {int(steps.max())}"
     )
 
     if args.compare_solvers:
