@@ -91,7 +91,7 @@ from jaxtyping import Array, Bool, Float, Int
 from . import _numerics  # noqa: F401  (float64)
 from ._numerics import is_concrete
 from .column import Column
-from .disturbances import DisturbanceSequence
+from .disturbances import DisturbanceSequence, check_disturbance_values
 from .errors import SolverFailure
 from .policy import AbstractPolicy
 
@@ -211,6 +211,7 @@ def _as_sequence(disturbances, t0, t1) -> DisturbanceSequence:
             "disturbances must be a DisturbanceSequence or d = [F, zF, qF] of shape (3,); got "
             f"shape {d.shape}."
         )
+    check_disturbance_values(d, "disturbances")
     # A constant sequence; its times only need to bracket [t0, t1] (no interior jumps).
     return DisturbanceSequence(jnp.array([0.0, 1.0]), jnp.stack([d, d]))
 
@@ -307,6 +308,19 @@ def _solve(term, y0, args, t0, t1, saveat, controller, opts: SolverOptions, max_
     )
 
 
+def _check_values(column, z0s, noises, gains) -> None:
+    """Concrete inputs must be physical before a solve: states (column.check_state_values),
+    finite noise, finite positive gains (disturbances: :func:`_as_sequence`, the batched
+    branch of :func:`simulate_batch`, and DisturbanceSequence itself). Traced ones pass."""
+    column.check_state_values(z0s, "z0")
+    if noises is not None and is_concrete(noises) and not np.all(np.isfinite(np.asarray(noises))):
+        raise ValueError("noise must be finite.")
+    if gains is not None and is_concrete(gains):
+        g = np.asarray(gains, dtype=float)
+        if not np.all(np.isfinite(g) & (g > 0)):
+            raise ValueError(f"gain_error must be finite and > 0 (g ∘ u); got {g.tolist()}.")
+
+
 def _check_common(column, z0, noise, gain):
     n, m = column.n_states, column.n_measurements
     if jnp.shape(z0) != (n,):
@@ -318,6 +332,7 @@ def _check_common(column, z0, noise, gain):
         )
     if gain is not None and jnp.shape(gain) != (2,):
         raise ValueError(f"gain_error must have shape (2,) = [g_L, g_V]; got {jnp.shape(gain)}.")
+    _check_values(column, z0, noise, gain)
 
 
 def _defaults(column, noise, gain):
@@ -463,6 +478,30 @@ def _simulate_batch_jit(
     return jax.vmap(one)(z0s, noises, gains, d_in)
 
 
+def _check_time(value, name: str) -> float:
+    """A finite time in minutes (float), or ValueError naming it."""
+    try:
+        t = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number of minutes; got {value!r}.") from None
+    if not math.isfinite(t):
+        raise ValueError(f"{name} must be finite (minutes); got {value!r}.")
+    return t
+
+
+def _check_cost_start(cost_start):
+    """None (count from t0), a time, or ±inf; NaN or a non-number is refused."""
+    if cost_start is None:
+        return None
+    try:
+        t = float(cost_start)
+    except (TypeError, ValueError):
+        raise ValueError(f"cost_start must be None or minutes; got {cost_start!r}.") from None
+    if math.isnan(t):
+        raise ValueError("cost_start must be None or a time in minutes; got nan.")
+    return t
+
+
 def _check_ts(ts, t0):
     ts = jnp.asarray(ts, dtype=jnp.float64)
     if ts.ndim != 1 or ts.shape[0] < 1:
@@ -584,7 +623,9 @@ def simulate_batch(
         raise ValueError(f"gain_error must have shape (2,) or ({B}, 2); got {gains.shape}.")
     if not isinstance(policy, AbstractPolicy):
         raise TypeError(f"policy must be an AbstractPolicy; got {type(policy).__name__}.")
-    t0 = float(t0)
+    _check_values(column, z0s, noises, gains)
+    t0 = _check_time(t0, "t0")
+    cost_start = _check_cost_start(cost_start)
     ts = _check_ts(ts, t0)
     if isinstance(disturbances, DisturbanceSequence):
         dist, d_batched = disturbances, False
@@ -593,6 +634,7 @@ def simulate_batch(
         if d.shape == (3,):
             dist, d_batched = _as_sequence(d, t0, ts[-1]), False
         elif d.shape == (B, 3):
+            check_disturbance_values(d, "disturbances")
             dist, d_batched = d, True
         else:
             raise ValueError(
@@ -844,7 +886,8 @@ def simulate_sampled(
         if not isinstance(disturbances, DisturbanceSequence):
             raise ValueError("t_end is required when the disturbances are a constant d.")
         t_end = float(disturbances.t_end)
-    t0, t_end, dt = float(t0), float(t_end), float(dt)
+    t0, t_end, dt = _check_time(t0, "t0"), float(t_end), float(dt)
+    cost_start = _check_cost_start(cost_start)
     if not (math.isfinite(dt) and dt > 0):
         raise ValueError(f"the sample time dt must be > 0; got {dt}.")
     if not (math.isfinite(t_end) and t_end > t0):

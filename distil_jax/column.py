@@ -238,6 +238,33 @@ class Column(eqx.Module):
                     " Use jax.vmap for batches."
                 )
 
+    def check_state_values(self, z, what: str = "z") -> None:
+        """Raise ValueError unless every state in ``z`` (..., 2n) is physical: finite,
+        compositions x_i in [0, 1], holdups M_i > 0. Not checked (returns) if ``z`` is traced.
+
+        The closed-loop entry points and training call it on the states a user gives, so that a
+        NaN or an impossible state is named at once instead of surfacing as a failed solve.
+        """
+        if not is_concrete(z):
+            return
+        n = self.n_stages
+        arr = np.asarray(z, dtype=float).reshape(-1, 2 * n)
+        bad = ~np.all(np.isfinite(arr), axis=1)
+        if np.any(bad):
+            raise ValueError(f"{what} must be finite; state {int(np.argmax(bad))} is not.")
+        x, M = arr[:, :n], arr[:, n:]
+        for cond, msg in (
+            ((x < 0) | (x > 1), "compositions x_1..x_n must lie in [0, 1]"),
+            (M <= 0, "holdups M_1..M_n must be > 0"),
+        ):
+            if np.any(cond):
+                k, i = np.argwhere(cond)[0]
+                value = float((x if "compositions" in msg else M)[k, i])
+                raise ValueError(
+                    f"{what}: {msg}; state {k} has {'x' if 'compositions' in msg else 'M'}_{i + 1}"
+                    f" = {value!r}."
+                )
+
     def rhs(
         self, z: Float[Array, " 2n"], u: Float[Array, " 2"], d: Float[Array, " 3"]
     ) -> Float[Array, " 2n"]:

@@ -57,6 +57,28 @@ TEST_SEED = 2
 """Seed of the test sequence (controller comparison, SPEC §8)."""
 
 
+#: Physical range of each disturbance: a feed flow is not negative, a mole fraction and the feed
+#: liquid fraction lie in [0, 1].
+_PHYSICAL = {"F": (0.0, math.inf), "zF": (0.0, 1.0), "qF": (0.0, 1.0)}
+
+
+def check_disturbance_values(values, what: str = "disturbances") -> None:
+    """Raise ValueError unless every row ``[F, zF, qF]`` of ``values`` (..., 3) is finite and in
+    its physical range (F ≥ 0, 0 ≤ zF ≤ 1, 0 ≤ qF ≤ 1). A traced array is not checked."""
+    if not is_concrete(values):
+        return
+    v = np.asarray(values, dtype=float).reshape(-1, 3)
+    for j, key in enumerate(DISTURBANCE_NAMES):
+        a, b = _PHYSICAL[key]
+        bad = ~(np.isfinite(v[:, j]) & (v[:, j] >= a) & (v[:, j] <= b))
+        if np.any(bad):
+            k = int(np.argmax(bad))
+            raise ValueError(
+                f"{what}: {key} = {float(v[k, j])!r} (row {k}) must be finite and in its "
+                f"physical range [{a}, {b}] (d = [F, zF, qF])."
+            )
+
+
 class DisturbanceSequence(eqx.Module):
     """d(t) held constant between change times (SPEC §9 CSV layout: one row per change).
 
@@ -84,6 +106,7 @@ class DisturbanceSequence(eqx.Module):
                     "times must be finite, start at 0 and be strictly increasing; got "
                     f"{t[:5]}{'...' if t.size > 5 else ''}."
                 )
+        check_disturbance_values(values, "DisturbanceSequence values")
         self.times = times
         self.values = values
 
@@ -268,9 +291,6 @@ def write_disturbances(path, seq: DisturbanceSequence, *, force: bool = True) ->
     _parse_csv(text, str(path))  # never write a file read_disturbances would reject
     atomic_write(path, text)
     return path
-
-
-_PHYSICAL = {"F": (0.0, math.inf), "zF": (0.0, 1.0), "qF": (0.0, 1.0)}
 
 
 def read_disturbances(path, *, d_min=None, d_max=None) -> DisturbanceSequence:

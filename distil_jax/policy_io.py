@@ -82,7 +82,9 @@ def save_policy(
 ) -> tuple[str, str]:
     """Save ``policy`` (an :class:`MLPPolicy`) as ``path`` (.eqx + .json); returns both paths.
 
-    Raises FileExistsError if either file exists and not ``force``.
+    ``column``: the column the policy was built for (default: the SPEC column); its structure is
+    stored, and a column whose candidate measurements or input bounds do not fit the policy is
+    refused (ValueError). Raises FileExistsError if either file exists and not ``force``.
     """
     if not isinstance(policy, MLPPolicy):
         raise TypeError(
@@ -95,7 +97,21 @@ def save_policy(
         raise FileExistsError(
             f"refusing to overwrite the existing policy {existing[0]}; pass --force (force=True)."
         )
-    column = Column() if column is None else column
+    default_column = column is None
+    column = Column() if default_column else column
+    names = column.measurement_names
+    if (
+        column.n_measurements != policy.n_candidates
+        or not np.allclose(np.asarray(column.u_max), policy.u_max)
+        or any(name not in names for name in policy.measurement_names)
+    ):
+        raise ValueError(
+            f"the policy was built for {policy.n_candidates} candidate measurements and u_max = "
+            f"{list(policy.u_max)}; the column "
+            + ("(by default the SPEC column) " if default_column else "")
+            + f"has {column.n_measurements} and {np.asarray(column.u_max).tolist()}: pass the "
+            "policy's own column, save_policy(path, policy, column=col)."
+        )
     buf = io.BytesIO()
     eqx.tree_serialise_leaves(buf, policy)
     payload = buf.getvalue()
@@ -189,7 +205,11 @@ def load_policy(path: str | os.PathLike, column: Column | None = None) -> tuple[
             f"{np.asarray(column.u_max).tolist()} (mismatched architecture)."
         )
     try:
-        template = MLPPolicy(column, jax.random.PRNGKey(0), names=names, width=width)
+        # The template's values are replaced by the saved leaves; a zero output bias builds it
+        # for any column (the nominal bias needs u_max/2 < u_nominal < u_max).
+        template = MLPPolicy(
+            column, jax.random.PRNGKey(0), names=names, width=width, output_bias="zero"
+        )
     except ValueError as err:
         raise UserInputError(f"policy {leaves_path} does not fit this column: {err}") from None
     try:

@@ -15,11 +15,15 @@
    marginal's normal truncated at ±3σ (``scipy.stats.truncnorm``), then reordered with the
    Iman–Conover method (:func:`iman_conover`) to induce the fitted correlations. **Truncation:**
    each marginal is truncated at μ_i ± 3σ_i (a box), so every point lies within ±3σ in every
-   coordinate. Temperatures convert back to compositions, x = (T_bH − T)/(T_bH − T_bL), giving the
-   ``initial_states`` (n_points, 50). The measurement noise is discretised the same way (Sobol
-   through the per-measurement truncated-normal inverse CDF of SPEC §3) *without* induced
-   correlation: one multi-dimensional Sobol sequence is already a quasi-uniform, independent
-   design on the cube.
+   coordinate. Where a temperature's box would pass a pure component's boiling point (T_bL or
+   T_bH, i.e. a composition outside [0, 1]) the box is cut there: the marginal is the normal
+   truncated at the boiling point on that side. The paper's column never reaches it (its
+   region is unchanged to the bit); purer columns (Skogestad's column A, x_1 ≈ 0.01 with a wide
+   spread in operation) do. Temperatures convert back to compositions,
+   x = (T_bH − T)/(T_bH − T_bL), giving the ``initial_states`` (n_points, 50). The measurement
+   noise is discretised the same way (Sobol through the per-measurement truncated-normal inverse
+   CDF of SPEC §3) *without* induced correlation: one multi-dimensional Sobol sequence is
+   already a quasi-uniform, independent design on the cube.
 
 Everything, with seeds and settings, is kept in one :class:`OperatingRegion` and saved to ONE
 ``.npz`` file (:func:`save_region` / :func:`load_region`) that training loads.
@@ -246,12 +250,38 @@ def _sobol(d: int, n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def truncated_normal_marginals(
-    u: np.ndarray, mean: np.ndarray, std: np.ndarray, truncation: float
+    u: np.ndarray,
+    mean: np.ndarray,
+    std: np.ndarray,
+    truncation: float,
+    lower: np.ndarray | None = None,
+    upper: np.ndarray | None = None,
 ) -> np.ndarray:
     """Uniform points ``u`` (n, k) → μ_j + σ_j·F⁻¹(u), F the standard normal truncated at
-    ±``truncation`` (scipy.stats.truncnorm); a zero σ gives the mean."""
-    z = stats.truncnorm.ppf(u, -truncation, truncation)
-    return np.asarray(mean)[None, :] + np.asarray(std)[None, :] * z
+    ±``truncation`` (scipy.stats.truncnorm); a zero σ gives the mean.
+
+    ``lower``/``upper`` (k,), optional: hard limits of each coordinate. Where μ_j ∓ truncation·σ_j
+    would pass one, that coordinate's normal is truncated at the limit instead (the box is cut
+    at it); elsewhere the result is exactly the ±truncation one.
+    """
+    mean = np.asarray(mean, dtype=float)
+    std = np.asarray(std, dtype=float)
+    a = np.full(mean.shape, -float(truncation))
+    b = np.full(mean.shape, float(truncation))
+    safe = np.where(std > 0, std, 1.0)
+    if lower is not None:
+        a = np.where(mean - truncation * std < lower, np.maximum(a, (lower - mean) / safe), a)
+    if upper is not None:
+        b = np.where(mean + truncation * std > upper, np.minimum(b, (upper - mean) / safe), b)
+    if np.any(a >= b):
+        raise ValueError(
+            "a coordinate's mean lies outside its limits [lower, upper]: nothing to sample."
+        )
+    if np.all(a == -truncation) and np.all(b == truncation):
+        z = stats.truncnorm.ppf(u, -truncation, truncation)
+    else:
+        z = stats.truncnorm.ppf(u, a[None, :], b[None, :])
+    return mean[None, :] + std[None, :] * z
 
 
 def sample_truncated_mvn(
@@ -260,8 +290,11 @@ def sample_truncated_mvn(
     n: int,
     truncation: float,
     rng: np.random.Generator,
+    lower: np.ndarray | None = None,
+    upper: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Quasi-random points of N(mean, cov) truncated at ±``truncation``σ per coordinate.
+    """Quasi-random points of N(mean, cov) truncated at ±``truncation``σ per coordinate (and at
+    the optional hard limits ``lower``/``upper``, see :func:`truncated_normal_marginals`).
 
     Returns ``(points, marginal_values, target_corr)``: ``marginal_values`` (n, k) are the
     Sobol-mapped values before Iman–Conover (each column of ``points`` is a permutation of the
@@ -274,7 +307,7 @@ def sample_truncated_mvn(
     if cov.shape != (k, k):
         raise ValueError(f"cov must have shape ({k}, {k}); got {cov.shape}.")
     std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-    marginals = truncated_normal_marginals(_sobol(k, n, rng), mean, std, truncation)
+    marginals = truncated_normal_marginals(_sobol(k, n, rng), mean, std, truncation, lower, upper)
     live = std > 0
     corr = np.eye(k)
     if live.sum() >= 2:
@@ -404,8 +437,11 @@ def sample_region(
     Independent streams from ``numpy.random.SeedSequence(seed)`` for the state points, their
     Iman–Conover scores and the noise. Returns a dict with ``initial_states``, ``noise``,
     ``T_points``, ``M_points``, ``T_marginals``, ``M_marginals``, ``T_target_corr``,
-    ``M_target_corr``. Raises ValueError if a converted composition leaves [0, 1] or a holdup is
-    not positive (the fit then reaches outside the physical state space).
+    ``M_target_corr``. Compositions stay in [0, 1]: where a temperature's ±truncation σ box
+    passes the boiling points [T_bL, T_bH] (columns with purer products than the paper's, e.g.
+    Skogestad's column A), that marginal is truncated at the boiling point instead (module doc).
+    Raises ValueError if a holdup is not positive within ±truncation σ (the fit then reaches
+    outside the physical state space).
     """
     from .measurements import NoiseModel
 
@@ -413,18 +449,20 @@ def sample_region(
     rng_T, rng_M, rng_noise = (
         np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3)
     )
+    T_lo = np.full(np.shape(fit.T_mean), float(column.T_bL))
+    T_hi = np.full(np.shape(fit.T_mean), float(column.T_bH))
     T_points, T_marg, T_corr = sample_truncated_mvn(
-        fit.T_mean, fit.T_cov, n_points, fit.truncation, rng_T
+        fit.T_mean, fit.T_cov, n_points, fit.truncation, rng_T, lower=T_lo, upper=T_hi
     )
+    T_points = np.clip(T_points, T_lo, T_hi)  # round-off at a cut bound; a no-op elsewhere
     M_points, M_marg, M_corr = sample_truncated_mvn(
         fit.M_mean, fit.M_cov, n_points, fit.truncation, rng_M
     )
     x = np.asarray(column.compositions_from_temperatures(T_points))
-    if np.any(x < 0) or np.any(x > 1) or np.any(M_points <= 0):
+    if np.any(M_points <= 0):
         raise ValueError(
-            "the fitted region reaches outside the physical state space (a composition outside "
-            "[0, 1] or a non-positive holdup within ±truncation σ); fit on a longer run or "
-            "lower the truncation."
+            "the fitted region reaches outside the physical state space (a non-positive holdup "
+            "within ±truncation σ); fit on a longer run or lower the truncation."
         )
     return {
         "initial_states": np.concatenate([x, M_points], axis=1),

@@ -20,7 +20,7 @@ from distil_jax.controllers import ConstantController
 from distil_jax.disturbances import DisturbanceSequence
 from distil_jax.errors import SolverFailure
 from distil_jax.measurements import NoiseModel
-from distil_jax.policy import MLPPolicy, policy_with_params, trainable_params
+from distil_jax.policy import AbstractPolicy, MLPPolicy, policy_with_params, trainable_params
 
 # A tight reference: a 5th-order pair (the default Bosh3 is 3rd order) at small tolerances.
 TIGHT = SolverOptions(solver=diffrax.Tsit5(), rtol=1e-10, atol=1e-12, max_steps=8192)
@@ -241,9 +241,21 @@ def test_plant_vector_field_is_the_column(column):
     assert float(f[50]) == float(column.stage_cost(z, u)) and float(f[51]) == 0.0
 
 
+class _NanWhenLarge(AbstractPolicy):
+    """The policy, but NaN inputs once the first measurement exceeds 10 (a member whose
+    solve fails, with inputs that pass the entry checks)."""
+
+    selection: object
+    inner: MLPPolicy
+
+    def __call__(self, y):
+        return jnp.where(y[0] > 10.0, jnp.nan, 1.0) * self.inner(y)
+
+
 def test_failures_are_reported_per_member(column, policy):
     z0s = jnp.stack([column.equimolar_state()] * 3)
-    noise = jnp.zeros((3, 30)).at[1, 0].set(jnp.nan)
+    noise = jnp.zeros((3, 30)).at[1, 0].set(100.0)
+    policy = _NanWhenLarge(policy.selection, policy)
     ts = jnp.array([0.0, 1.0])
     sol = simulate_batch(
         column, policy, z0s, column.d_nominal, ts, noise=noise, throw=False, options=VMAP
@@ -299,6 +311,45 @@ def test_custom_policy_in_the_loop(column, make_proportional):
     np.testing.assert_allclose(runs[0].zs, runs[1].zs, rtol=0, atol=1e-6)
     np.testing.assert_allclose(runs[0].us, runs[1].us, rtol=0, atol=1e-6)
     assert np.ptp(np.asarray(runs[0].us[1]), axis=0).min() > 1e-3  # the measurements act
+
+
+def test_unphysical_inputs_are_named_before_the_solve(column, policy):
+    # A NaN or an impossible value is named at once, not reported as a failed solve.
+    z0 = column.equimolar_state()
+    ts = jnp.array([0.0, 1.0])
+    d = column.d_nominal
+    run = lambda **kw: simulate(  # noqa: E731
+        column, policy, kw.pop("z0", z0), kw.pop("d", d), ts, **kw
+    )
+    for kw, match in (
+        ({"z0": z0.at[3].set(jnp.nan)}, "z0 must be finite"),
+        ({"z0": z0.at[3].set(1.2)}, r"compositions x_1..x_n must lie in \[0, 1\].*x_4 = 1.2"),
+        ({"z0": z0.at[30].set(-0.1)}, r"holdups M_1..M_n must be > 0.*M_6 = -0.1"),
+        ({"d": jnp.array([1.0, 1.5, 1.0])}, r"zF = 1.5 .*physical range \[0.0, 1.0\]"),
+        ({"d": jnp.array([-1.0, 0.5, 1.0])}, r"F = -1.0"),
+        ({"d": jnp.array([1.0, jnp.nan, 1.0])}, "zF = nan"),
+        ({"noise": jnp.zeros(30).at[2].set(jnp.inf)}, "noise must be finite"),
+        ({"gain_error": jnp.array([1.1, 0.0])}, "gain_error must be finite and > 0"),
+        ({"cost_start": float("nan")}, "cost_start must be None or a time"),
+        ({"t0": float("nan")}, "t0 must be finite"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            run(**kw)
+    with pytest.raises(ValueError, match=r"DisturbanceSequence values: zF = 2.0"):
+        DisturbanceSequence(jnp.array([0.0, 5.0]), jnp.array([[1.0, 2.0, 1.0]] * 2))
+    with pytest.raises(ValueError, match=r"disturbances: qF = 1.5 \(row 1\)"):
+        simulate_batch(column, policy, jnp.stack([z0, z0]), jnp.array([d, [1.0, 0.5, 1.5]]), ts)
+    with pytest.raises(ValueError, match="z0: holdups"):
+        simulate_sampled(column, policy, d, z0.at[49].set(0.0), 1.0)
+    with pytest.raises(ValueError, match="zF = 1.5"):
+        simulate_sampled(column, policy, jnp.array([1.0, 1.5, 1.0]), z0, 1.0)
+    with pytest.raises(ValueError, match="z0 must be finite"):
+        trajectory_objective(column, policy, z0.at[0].set(jnp.nan), jnp.zeros(30), d, 1.0)
+    # Traced inputs are not checked (training's jitted loss): the solve reports the failure.
+    J, ok = jax.jit(lambda z: trajectory_objective(column, policy, z, jnp.zeros(30), d, 1.0))(
+        z0.at[0].set(jnp.nan)
+    )
+    assert not bool(ok)
 
 
 def test_bad_inputs_raise(column, policy):

@@ -133,3 +133,25 @@ def test_mismatched_architecture(tmp_path, column, policy):
 def test_only_mlp_policies_are_saved(tmp_path):
     with pytest.raises(TypeError, match="MLPPolicy"):
         save_policy(tmp_path / "x", object())
+
+
+def test_save_refuses_a_column_the_policy_was_not_built_for(tmp_path):
+    col_a = Column(n_stages=41, feed_stage=21, alpha=1.5, LT_nominal=2.70629, VB_nominal=3.20629)
+    p = MLPPolicy(col_a, jax.random.PRNGKey(1))
+    with pytest.raises(ValueError, match=r"46 candidate measurements.*by default the SPEC column"):
+        save_policy(tmp_path / "a", p)  # no column=: the SPEC column has 30 candidates
+    assert list(tmp_path.iterdir()) == []
+    save_policy(tmp_path / "a", p, column=col_a)
+    loaded, meta = load_policy(tmp_path / "a", col_a)
+    assert _equal(loaded, p) and meta["column"] == {"n_stages": 41, "feed_stage": 21}
+
+
+def test_a_policy_with_a_zero_output_bias_loads_for_any_column(tmp_path):
+    # A column whose nominal inputs lie below u_max / 2: only output_bias="zero" builds there,
+    # and loading must not need the nominal bias (the saved leaves replace the template's).
+    col = Column(LT_nominal=1.2, VB_nominal=1.5)
+    p = MLPPolicy(col, jax.random.PRNGKey(2), output_bias="zero")
+    p = eqx.tree_at(lambda q: q.b1, p, jnp.array([0.3, -0.7]))
+    save_policy(tmp_path / "low", p, column=col)
+    loaded, _ = load_policy(tmp_path / "low", col)
+    assert _equal(loaded, p)

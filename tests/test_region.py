@@ -12,6 +12,7 @@ from distil_jax.errors import UserInputError
 from distil_jax.measurements import NoiseModel
 from distil_jax.region import (
     REGION_FORMAT_VERSION,
+    RegionFit,
     RegionSettings,
     fit_region,
     iman_conover,
@@ -103,6 +104,44 @@ def test_fit_keeps_samples_from_the_sequence_start():
     np.testing.assert_allclose(fit.T_cov, np.cov(T, rowvar=False))
     with pytest.raises(ValueError, match="fewer than 2 trajectory samples"):
         fit_region(col, t, z, keep_from=100.0)
+
+
+def test_a_box_past_a_boiling_point_is_cut_there():
+    # A fit whose ±3σ box leaves [T_bL, T_bH] on both end trays (a purer column than the
+    # paper's, as Skogestad's column A is): compositions stay in [0, 1], each cut marginal is the
+    # normal truncated at the boiling point, and the coordinates inside keep their ±3σ box.
+    col = Column()
+    T_mean = np.asarray(col.temperatures(col.steady_state()))
+    T_std = np.full(25, 0.3)
+    T_std[[0, 24]] = [0.2, 0.2]  # 3σ = 0.6 K > the 0.13 K / 0.17 K to the boiling points
+    fit = RegionFit(
+        T_mean=T_mean,
+        T_cov=np.diag(T_std**2),
+        M_mean=np.full(25, 0.5),
+        M_cov=np.eye(25) * 1e-4,
+        truncation=3.0,
+    )
+    out = sample_region(col, fit, 500, 1)
+    x, T = out["initial_states"][:, :25], out["T_points"]
+    assert np.all((x >= 0) & (x <= 1))
+    T_bL, T_bH = float(col.T_bL), float(col.T_bH)
+    assert T_mean[0] + 3 * T_std[0] > T_bH and T_mean[24] - 3 * T_std[24] < T_bL
+    assert T[:, 0].max() <= T_bH and T[:, 0].max() > T_bH - 0.01
+    assert T[:, 24].min() >= T_bL and T[:, 24].min() < T_bL + 0.01
+    # The cut marginals are the truncated normals on [μ − 3σ, T_bH] and [T_bL, μ + 3σ]:
+    a, b = -3.0, (T_bH - T_mean[0]) / T_std[0]
+    assert stats.kstest((T[:, 0] - T_mean[0]) / T_std[0], stats.truncnorm(a, b).cdf).pvalue > 0.01
+    a, b = (T_bL - T_mean[24]) / T_std[24], 3.0
+    assert (
+        stats.kstest((T[:, 24] - T_mean[24]) / T_std[24], stats.truncnorm(a, b).cdf).pvalue > 0.01
+    )
+    inner = T[:, 1:24]
+    assert np.all(np.abs(inner - T_mean[1:24]) <= 3 * T_std[1:24])
+    assert np.all(np.abs(inner - T_mean[1:24]).max(axis=0) > 2.5 * T_std[1:24])
+    # A non-positive holdup inside the box is still refused.
+    bad = RegionFit(T_mean, np.diag(T_std**2), np.full(25, 0.01), np.eye(25) * 1e-4, 3.0)
+    with pytest.raises(ValueError, match="non-positive holdup"):
+        sample_region(col, bad, 100, 1)
 
 
 @pytest.mark.parametrize(
