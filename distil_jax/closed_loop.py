@@ -144,7 +144,10 @@ class SolverOptions(eqx.Module):
       equals its single simulation only to the solver tolerance, and one member that cannot be
       integrated (non-finite values, too many steps) fails the solve of the whole batch.
     * ``"vmap"``: ``jax.vmap`` over whole solves, every member with its own steps; member b's
-      result equals ``simulate`` of member b to round-off, and failures stay per member. Slower
+      result equals ``simulate`` of member b closely (rtol 1e-10 over 3 min, tested; the
+      vmapped program rounds differently and over 20 min adaptive stepping grew that to 3e-8
+      absolute, 5e-7 relative, in one measured case: far inside the tolerance, but not
+      round-off), and failures stay per member. Slower
       (the batched loop runs every member's bookkeeping with masks until the slowest finishes).
     """
 

@@ -49,6 +49,11 @@ class Column(eqx.Module):
     ``L0`` (nominal liquid flows of trays 2..n-1) defaults to ``LT_nominal + q_F⁰ F⁰`` on trays
     at or below the feed and ``LT_nominal`` above it; ``V0`` (nominal vapour flow, used by the
     K2 term only) defaults to ``VB_nominal``.
+
+    Its methods work inside ``jax.jit``, ``jax.vmap`` and ``jax.grad``. To jit a method on its
+    own use ``eqx.filter_jit(col.rhs)`` or ``jax.jit(lambda z, u, d: col.rhs(z, u, d))``:
+    ``jax.jit(col.rhs)`` fails with "unhashable type", because JAX hashes the function and an
+    Equinox module's bound method hashes its array fields.
     """
 
     n_stages: int = eqx.field(static=True)
@@ -183,6 +188,22 @@ class Column(eqx.Module):
                     "disturbance ranges must satisfy F >= 0, 0 <= z_F <= 1, 0 <= q_F <= 1; "
                     f"got d_min={lo}, d_max={hi}."
                 )
+            if is_concrete(self.d_nominal):
+                d0 = np.asarray(self.d_nominal)
+                if np.any(d0 < lo) or np.any(d0 > hi):
+                    raise ValueError(
+                        f"d_nominal must lie within [d_min, d_max] = [{lo.tolist()}, "
+                        f"{hi.tolist()}] entrywise; got {d0.tolist()}."
+                    )
+        if is_concrete(self.u_nominal) and is_concrete(self.u_min) and is_concrete(self.u_max):
+            u0, lo, hi = (np.asarray(a) for a in (self.u_nominal, self.u_min, self.u_max))
+            if np.any(u0 < lo) or np.any(u0 > hi):
+                raise ValueError(
+                    f"the nominal inputs [LT_nominal, VB_nominal] = {u0.tolist()} must lie within "
+                    f"[u_min, u_max] = [{lo.tolist()}, {hi.tolist()}] entrywise."
+                )
+        _check_scalar("x_bottom_ref", self.x_bottom_ref, low=0.0, high=1.0)
+        _check_scalar("x_top_ref", self.x_top_ref, low=0.0, high=1.0)
 
     # ------------------------------------------------------------------ sizes and names
     @property
@@ -280,7 +301,8 @@ class Column(eqx.Module):
 
     def stage_cost(self, z: Float[Array, " 2n"], u: Float[Array, " 2"]) -> Float[Array, ""]:
         """Stage cost l (SPEC §2): (x_1 − 0.01)² + (x_n − 0.99)² + 0.001‖u − u⁰‖², per minute."""
-        return self._stage_cost(z, u, self.u_nominal)
+        self._check_shapes(z, u)
+        return self._stage_cost(jnp.asarray(z), jnp.asarray(u), self.u_nominal)
 
     def _stage_cost(self, z, u, u_ref):
         # One member (z (2n,), u_ref (2,)) or members as columns (z (2n, B), u_ref (2, 1)).
@@ -337,7 +359,7 @@ class Column(eqx.Module):
     ) -> Float[Array, "n+5 B"]:
         """:meth:`measurements` of B members at once, one member per column."""
         self._check_batch(z, None, d)
-        return self._measurements(jnp.asarray(z), jnp.asarray(d))
+        return self._measurements(jnp.asarray(z, jnp.float64), jnp.asarray(d, jnp.float64))
 
     def temperatures(self, z: Float[Array, " 2n"]) -> Float[Array, " n"]:
         """Tray temperatures in K, T_i = x_i T_bL + (1 − x_i) T_bH."""
@@ -355,7 +377,7 @@ class Column(eqx.Module):
         T̄_F = 1 − z_F.
         """
         self._check_shapes(z, None, d)
-        return self._measurements(jnp.asarray(z), jnp.asarray(d))
+        return self._measurements(jnp.asarray(z, jnp.float64), jnp.asarray(d, jnp.float64))
 
     def _measurements(self, z, d):
         # One definition for one member, z (2n,), or members as columns, z (2n, B).
@@ -366,6 +388,8 @@ class Column(eqx.Module):
 
     def equimolar_state(self, x0: float = 0.5) -> Float[Array, " 2n"]:
         """The start-up state of SPEC §7: x_i = x0 (0.5) and M_i = M⁰_i."""
+        if is_concrete(x0) and not 0.0 <= float(x0) <= 1.0:
+            raise ValueError(f"x0 is a mole fraction and must lie in [0, 1]; got {x0!r}.")
         return jnp.concatenate([jnp.full((self.n_stages,), x0), self.M0])
 
     # ------------------------------------------------------------------ steady state

@@ -9,6 +9,7 @@ training the noise of a trajectory is drawn once and held (a constant bias).
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -78,6 +79,19 @@ def select_measurements(column: Column, names: Sequence[str] | None = None) -> M
     return MeasurementSelection(names=names, indices=tuple(valid.index(n) for n in names))
 
 
+def _shape(shape) -> tuple[int, ...]:
+    """A sample shape: an int n is ``(n,)``; anything else must be a tuple of ints >= 0."""
+    if isinstance(shape, numbers.Integral) and not isinstance(shape, bool):
+        shape = (int(shape),)
+    if not (
+        isinstance(shape, tuple)
+        and all(isinstance(k, numbers.Integral) and not isinstance(k, bool) for k in shape)
+        and all(k >= 0 for k in shape)
+    ):
+        raise ValueError(f"shape must be an int or a tuple of ints >= 0; got {shape!r}.")
+    return tuple(int(k) for k in shape)
+
+
 class NoiseModel(eqx.Module):
     """Independent truncated-normal additive noise on the candidate measurements (SPEC §3).
 
@@ -120,17 +134,22 @@ class NoiseModel(eqx.Module):
     def size(self) -> int:
         return self.std.shape[0]
 
-    def sample(self, key: PRNGKeyArray, shape: tuple[int, ...] = ()) -> Float[Array, "... m"]:
-        """Truncated-normal noise of shape ``shape + (m,)``; the same key gives the same sample."""
+    def sample(self, key: PRNGKeyArray, shape: tuple[int, ...] | int = ()) -> Float[Array, "... m"]:
+        """Truncated-normal noise of shape ``shape + (m,)`` (an int n means ``(n,)``); the same key
+        gives the same sample."""
+        shape = _shape(shape)
         safe_std = jnp.where(self.std > 0, self.std, 1.0)
         limit = jnp.where(self.std > 0, self.bound / safe_std, 0.0)
         xi = jax.random.truncated_normal(key, -limit, limit, shape + (self.size,), jnp.float64)
         return jnp.where(self.std > 0, self.std * xi, 0.0)
 
-    def extreme(self, key: PRNGKeyArray, shape: tuple[int, ...] = ()) -> Float[Array, "... m"]:
+    def extreme(
+        self, key: PRNGKeyArray, shape: tuple[int, ...] | int = ()
+    ) -> Float[Array, "... m"]:
         """Every entry at ± its bound, the signs drawn independently (SPEC §8)."""
+        shape = _shape(shape)
         signs = jax.random.rademacher(key, shape + (self.size,), dtype=jnp.float64)
         return signs * self.bound
 
-    def zeros(self, shape: tuple[int, ...] = ()) -> Float[Array, "... m"]:
-        return jnp.zeros(shape + (self.size,))
+    def zeros(self, shape: tuple[int, ...] | int = ()) -> Float[Array, "... m"]:
+        return jnp.zeros(_shape(shape) + (self.size,))

@@ -26,9 +26,23 @@ static field (a tuple), so it is never trained and never appears among the param
 (H, W0, b0, W1, b1).
 
 Users can plug in their own policy: subclass :class:`AbstractPolicy` (an Equinox module with a
-``selection`` field and a ``__call__(y) -> u``) and it works with the closed loop, training and
-saving. The joint batch solve calls :meth:`AbstractPolicy.batch` (members as columns), which
-defaults to ``jax.vmap`` of ``__call__``.
+``selection`` field and a ``__call__(y) -> u``) and it works with the closed loop
+(:func:`~distil_jax.closed_loop.simulate` and friends, also sampled), with training
+(``train(..., policy=...)``) and with the online forms that take any policy
+(:class:`~distil_jax.online.JitPolicy`). The joint batch solve calls
+:meth:`AbstractPolicy.batch` (members as columns), which defaults to ``jax.vmap`` of
+``__call__``. Three things to know:
+
+* **What is trained:** every inexact (floating-point) JAX array field of the module
+  (:func:`trainable_params`, Equinox's convention). Keep constants out of θ̄ as Python numbers,
+  tuples or ``eqx.field(static=True)``, as :class:`MLPPolicy` does with ``u_max``.
+* **Bounds:** the inputs must stay within ``[u_min, u_max]`` for every parameter value, by
+  construction (e.g. a sigmoid output). The continuous closed loop does not check them in its
+  vector field (the solver's hot path); only Python controllers' outputs are checked.
+* **Saving:** :func:`~distil_jax.policy_io.save_policy` stores :class:`MLPPolicy` modules (it
+  rebuilds the architecture from its metadata); save your own with
+  ``eqx.tree_serialise_leaves`` and rebuild the module yourself before
+  ``eqx.tree_deserialise_leaves``.
 """
 
 from __future__ import annotations

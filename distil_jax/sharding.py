@@ -7,7 +7,8 @@ parameters, optimiser state, column — is replicated. Nothing in the training c
 device's share of the batch's solves on that device and inserts the all-reduces the batch mean
 and the solver loop's stopping test need.
 ``shard_map``/``pmap`` around ``diffeqsolve`` with gradients fail on jax 0.10 (diffrax #765), jit
-with sharded inputs works (PERFORMANCE.md) — hence this design.
+with sharded inputs works (checked on 2 forced CPU devices, ``tests/test_sharding.py``) — hence
+this design.
 
 Use::
 

@@ -25,7 +25,7 @@ Choices where the paper and SPEC are silent (a process-control reading of the pa
 * **Horizon.** ``horizon = 20`` min by default: the NMPC's prediction horizon (SPEC §6), long
   enough for the product compositions to respond to a disturbance through the column (the slow
   composition dynamics dominate J), short enough that an explicit solver (≈ 200 steps) and
-  reverse mode stay cheap, and the horizon at which PERFORMANCE.md's figures were measured.
+  reverse mode stay cheap, and the horizon of the benchmarks' training-step figures.
 * **Optimiser.** ``optax.rmsprop(1e-3, decay=0.9, eps=1e-8, eps_in_sqrt=False)``: Flux.jl's
   ``RMSProp`` defaults (η = 0.001, ρ = 0.9, ε added to √v), as the paper used Flux.
 * **κ_reg's second stage.** After the penalised run the entries |H_i| < 0.001 are zeroed and
@@ -156,6 +156,11 @@ class TrainingConfig:
                 f"disturbances must be 'levels' or 'nominal'; got {self.disturbances!r}."
             )
         if self.names is not None:
+            if isinstance(self.names, str):
+                raise ValueError(
+                    f"names must be a sequence of measurement names, e.g. ({self.names!r},); got "
+                    f"the string {self.names!r}."
+                )
             object.__setattr__(self, "names", tuple(self.names))
         object.__setattr__(self, "schedule", tuple(tuple(s) for s in self.schedule))
 
@@ -667,7 +672,8 @@ def train(
     an uninterrupted run. ``callback(phase, iteration, loss)`` is called after every iteration
     (raising from it interrupts the run; the last checkpoint stays valid). ``policy``: start
     from this policy instead of the seed's :class:`MLPPolicy` (any :class:`AbstractPolicy`;
-    the κ_reg retrain needs an MLPPolicy).
+    the κ_reg retrain needs an MLPPolicy); ``config.names`` (and, for an MLPPolicy,
+    ``config.width``) are then replaced by the policy's own in the result's config.
     """
     if not isinstance(seed, int) or isinstance(seed, bool):
         raise ValueError(f"seed must be an integer; got {seed!r}.")
@@ -687,6 +693,12 @@ def train(
         raise TypeError(f"policy must be an AbstractPolicy; got {type(policy).__name__}.")
     else:
         init = policy
+        # The result (and a saved policy's metadata) must describe the policy trained, not the
+        # preset's default architecture: its measurements, and its width if it is an MLP.
+        given = {"names": tuple(policy.measurement_names)}
+        if isinstance(policy, MLPPolicy):
+            given["width"] = int(policy.width)
+        config = dataclasses.replace(config, **given)
     optim = make_optimizer(config)
     n_phases = 2 if (config.penalised and config.retrain) else 1
     if n_phases == 2 and not isinstance(init, MLPPolicy):

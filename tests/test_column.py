@@ -208,6 +208,10 @@ def test_default_parameters_match_spec(column):
         (dict(u_min=(0.0, 4.0)), "u_min must be <= u_max"),
         (dict(T_bL=360.0), "T_bH .* must exceed T_bL"),
         (dict(d_max=(1.2, 1.5, 1.0)), "0 <= z_F <= 1"),
+        (dict(d_nominal=(5.0, 0.5, 1.0)), r"d_nominal must lie within \[d_min, d_max\]"),
+        (dict(LT_nominal=5.0), r"nominal inputs .* must lie within \[u_min, u_max\]"),
+        (dict(x_top_ref=2.0), r"'x_top_ref' must be finite and >= 0.0 and <= 1.0"),
+        (dict(x_bottom_ref=-0.1), r"'x_bottom_ref' must be finite and >= 0.0"),
     ],
 )
 def test_bad_construction(kwargs, match):
@@ -227,6 +231,19 @@ def test_bad_construction(kwargs, match):
 def test_bad_shapes(column, z, u, d, match):
     with pytest.raises(ValueError, match=match):
         column.rhs(z, u, d)
+
+
+def test_stage_cost_measurements_and_start_state_check_their_inputs(column):
+    z, u = column.equimolar_state(), column.u_nominal
+    with pytest.raises(ValueError, match=r"z must have shape \(50,\)"):
+        column.stage_cost(z[:10], u)
+    with pytest.raises(ValueError, match=r"u must have shape \(2,\)"):
+        column.stage_cost(z, np.ones(3))
+    with pytest.raises(ValueError, match=r"x0 is a mole fraction and must lie in \[0, 1\]"):
+        column.equimolar_state(2.0)
+    # float32 input is computed in float64, like rhs.
+    y = column.measurements(np.asarray(z, np.float32), np.asarray(column.d_nominal, np.float32))
+    assert y.dtype == jnp.float64
 
 
 def test_batch_methods_equal_the_per_member_ones(column, column_a):

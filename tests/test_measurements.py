@@ -52,6 +52,15 @@ def test_noise_statistics_and_bounds(column):
     np.testing.assert_allclose(np.asarray(noise.std)[is_T], 0.015)
 
 
+def test_sample_shape_may_be_an_int(column):
+    nm = dj.NoiseModel(column)
+    key = jax.random.PRNGKey(0)
+    np.testing.assert_array_equal(nm.sample(key, 5), nm.sample(key, (5,)))
+    assert nm.extreme(key, 4).shape == (4, 30) and nm.zeros(3).shape == (3, 30)
+    with pytest.raises(ValueError, match="shape must be an int or a tuple of ints"):
+        nm.sample(key, (2.5,))
+
+
 def test_same_key_same_sample(column):
     noise = dj.NoiseModel(column)
     k = jax.random.PRNGKey(7)

@@ -328,6 +328,12 @@ def test_bad_inputs_raise(column, states):
         tr.train(column, tr.preset("all"), np.zeros(50), progress=False)
     with pytest.raises(ValueError, match="non-finite"):
         tr.train(column, tr.preset("all"), np.full((2, 50), np.nan), progress=False)
+    unphysical = np.asarray(states).copy()
+    unphysical[:, 25:] = -0.5
+    with pytest.raises(ValueError, match=r"initial_states: holdups M_1..M_n must be > 0"):
+        tr.train(column, tr.preset("all"), unphysical, progress=False)
+    with pytest.raises(ValueError, match="names must be a sequence of measurement names"):
+        tr.preset("all", names="T5")
     cfg = tr.preset("all", schedule=((2, 9),), replace=False)
     with pytest.raises(ValueError, match="batch size 9 exceeds the 8 initial states"):
         tr.train(column, cfg, states, progress=False)
@@ -355,3 +361,13 @@ def test_learning_rate_decay_over_the_last_stage():
     assert {learning_rate_at(const, i) for i in range(10)} == {1e-3}
     with pytest.raises(ValueError, match="final learning rate must be > 0"):
         TrainingConfig(final_learning_rate=0.0)
+
+
+def test_a_given_policy_is_what_the_result_config_describes(column, states):
+    # preset "sel" says T5/T10/T16/T21 at width 150; the policy given reads T1 at width 4.
+    pol = MLPPolicy(column, jax.random.PRNGKey(3), names=["T1"], width=4)
+    cfg = tr.preset("sel", horizon=0.2, schedule=((1, 1),))
+    res = tr.train(column, cfg, states, seed=0, progress=False, policy=pol)
+    assert res.config.names == ("T1",) and res.config.width == 4
+    assert res.policy.measurement_names == ("T1",)
+    assert tr.TrainingConfig.from_json(res.config.to_json()) == res.config

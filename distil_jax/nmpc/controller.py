@@ -26,10 +26,11 @@ simulator (Tsit5, rtol 1e-6) over the first sample: 15–20 % of the one-sample 
 ≈ 0.03 from the equimolar start); the error halves with the step (first order). The tests assert
 ≤ 30 % and the first-order decrease.
 
-Speed (PERFORMANCE.md): the NLP is built once in SX and solved with ``expand=True``, IPOPT's
-exact Hessian and MUMPS; each solve is warm-started from the previous solution shifted by one
-interval (the last interval repeated). Small ``bound_push``/``bound_frac`` keep IPOPT from moving
-that warm start away from the bounds (x_25 ≈ 0.99 sits close to x ≤ 1).
+Speed (``benchmarks/bench_online.py`` times it): the NLP is built once in SX and solved with
+``expand=True``, IPOPT's exact Hessian and MUMPS; each solve is warm-started from the previous
+solution shifted by one interval (the last interval repeated). Small ``bound_push``/
+``bound_frac`` keep IPOPT from moving that warm start away from the bounds (x_25 ≈ 0.99 sits
+close to x ≤ 1).
 
 Failures never stop a run: when IPOPT does not report success (iteration limit, restoration
 failure, …) or raises, the previously applied input is held (the nominal input, clipped to the
