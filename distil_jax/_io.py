@@ -9,7 +9,7 @@ import tempfile
 from collections.abc import Iterator
 from typing import BinaryIO
 
-__all__ = ["atomic_file", "atomic_write"]
+__all__ = ["atomic_file", "atomic_write", "check_output_file"]
 
 
 @contextlib.contextmanager
@@ -50,3 +50,47 @@ def atomic_write(path: str | os.PathLike, data: bytes | str, *, make_dirs: bool 
         data = data.encode("utf-8")
     with atomic_file(path, make_dirs=make_dirs) as f:
         f.write(data)
+
+
+def check_output_file(
+    path: str | os.PathLike,
+    *,
+    what: str = "--out",
+    force: bool = False,
+    make_dirs: bool = False,
+    protect: tuple[str | os.PathLike, ...] = (),
+) -> str:
+    """Check, before any work, that ``path`` can be written as a new file; returns it.
+
+    Refused (ValueError / FileExistsError / FileNotFoundError, naming ``what``): an empty file
+    name or one ending in a separator, a name longer than the file system allows, an existing
+    directory, a missing parent directory (unless ``make_dirs``), an existing file unless
+    ``force``, and — even with ``force`` — any of the ``protect`` paths (inputs of the run) or a
+    file of a saved policy (``X.eqx`` or ``X.json`` with its partner beside it).
+    """
+    p = os.fspath(path)
+    base = os.path.basename(p)
+    if not p or not base or base in (".", ".."):
+        raise ValueError(f"{what} must name a file; got {p!r}.")
+    directory = os.path.dirname(os.path.abspath(p))
+    try:
+        name_max = os.pathconf(directory if os.path.isdir(directory) else ".", "PC_NAME_MAX")
+    except (OSError, ValueError):
+        name_max = 255
+    if len(base.encode()) > name_max:
+        raise ValueError(f"{what}: the file name is longer than {name_max} bytes.")
+    if os.path.isdir(p):
+        raise ValueError(f"{what} {p} is a directory; give a file name.")
+    if not make_dirs and not os.path.isdir(directory):
+        raise FileNotFoundError(f"{what}: output directory {directory} does not exist.")
+    real = os.path.realpath(p)
+    for q in protect:
+        if os.path.realpath(os.fspath(q)) == real:
+            raise ValueError(f"{what} {p} is an input of this run; write the output elsewhere.")
+    stem, ext = os.path.splitext(p)
+    partner = {".eqx": ".json", ".json": ".eqx"}.get(ext)
+    if partner and os.path.exists(p) and os.path.exists(stem + partner):
+        raise FileExistsError(f"{what} {p} is part of a saved policy; it is never overwritten.")
+    if os.path.exists(p) and not force:
+        raise FileExistsError(f"refusing to overwrite the existing file {p}; pass --force.")
+    return p

@@ -44,20 +44,30 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.command is None:
-        parser.print_help()
-        return 0
+    """Run the command line; returns the exit code. ``argv=None``: the console script (then an
+    interrupt ends the process at once, see below)."""
+    command = "?"
     try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        command = args.command
+        if args.command is None:
+            parser.print_help()
+            return 0
         return int(args.func(args) or 0)
     except (UserInputError, SolverFailure, ValueError, FileNotFoundError, FileExistsError) as err:
         if os.environ.get("DISTIL_JAX_DEBUG"):
             raise
-        print(f"distil-jax {args.command}: error: {err}", file=sys.stderr)
+        print(f"distil-jax {command}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"distil-jax {args.command}: interrupted", file=sys.stderr)
+        print(f"distil-jax {command}: interrupted", file=sys.stderr)
+        if argv is None:
+            # Every file is written atomically, so nothing is left half-done; ending here skips
+            # the interpreter's teardown, where XLA's threads interrupted mid-work crashed it.
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(130)
         return 130
 
 

@@ -303,9 +303,17 @@ def read_disturbances(path, *, d_min=None, d_max=None) -> DisturbanceSequence:
     :class:`~distil_jax.errors.UserInputError` (a ValueError) or FileNotFoundError.
     """
     path = Path(path)
+    if path.is_dir():
+        raise UserInputError(f"disturbance file {path} is a directory; give a CSV file.")
     if not path.is_file():
         raise FileNotFoundError(f"disturbance file {path} does not exist.")
-    text = path.read_text()
+    try:
+        text = path.read_text(encoding="utf-8-sig")  # a leading BOM (spreadsheet export) is fine
+    except UnicodeDecodeError as err:
+        raise UserInputError(
+            f"disturbance file {path} is not UTF-8 text ({err.reason} at byte {err.start}); save "
+            "it as a UTF-8 CSV with the header t,F,zF,qF."
+        ) from None
     times, values = _parse_csv(text, str(path), d_min=d_min, d_max=d_max)
     return DisturbanceSequence(times, values)
 

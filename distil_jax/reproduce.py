@@ -297,6 +297,8 @@ def reproduce(
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise UserInputError(f"--seed must be a non-negative integer; got {seed!r}.")
     preset = PRESETS["quick" if quick else "full"]
+    if not os.fspath(out).strip():
+        raise UserInputError("--out must name the study's directory; got an empty path.")
     out = os.path.abspath(os.fspath(out))
     state = _prepare_dir(out, preset, seed, force)
     column = Column() if column is None else column

@@ -718,9 +718,17 @@ def train(
             raise FileNotFoundError(f"no checkpoint to resume from at {ckpt}.")
         header, payload = _read_checkpoint_header(ckpt)
         if header.get("config") != config.to_json() or header.get("seed") != seed:
+            saved = dict(header.get("config") or {}, seed=header.get("seed"))
+            now = dict(config.to_json(), seed=seed)
+            diff = [
+                f"{k}: {saved.get(k)!r} there, {now.get(k)!r} now"
+                for k in sorted(set(saved) | set(now))
+                if saved.get(k) != now.get(k)
+            ]
             raise UserInputError(
-                f"checkpoint {ckpt} was written by a different configuration or seed; start "
-                "afresh without resume."
+                f"checkpoint {ckpt} was written by a different configuration or seed "
+                f"({'; '.join(diff[:4])}{'; ...' if len(diff) > 4 else ''}): resume with the "
+                "same settings, or start afresh (the checkpoint is then overwritten)."
             )
         phase, it0 = header["phase"], header["iteration"]
         history = header["history"]

@@ -277,3 +277,98 @@ def test_train_bad_inputs(tmp_path, region_file, capsys):
         "no checkpoint",
     )
     assert not (tmp_path / "p.eqx").exists()
+
+
+def test_simulate_never_overwrites_without_force_nor_a_policy_or_its_input(
+    tmp_path, seq_csv, capsys, column
+):
+    base = ["simulate", "--controller", "constant:2.5,3.0", "--disturbances", str(seq_csv)]
+    out = tmp_path / "o.csv"
+    out.write_text("precious")
+    rc, _, err = _run(capsys, base + ["--out", str(out)])
+    _one_line_error(rc, err, "refusing to overwrite the existing file")
+    assert out.read_text() == "precious"
+    rc, _, _ = _run(capsys, base + ["--out", str(out), "--force"])
+    assert rc == 0 and out.read_text().startswith("t,x1,")
+    # A saved policy and the run's own input are never overwritten, --force or not.
+    leaves, meta = save_policy(tmp_path / "pol", MLPPolicy(column, jax.random.PRNGKey(0)))
+    before = (open(leaves, "rb").read(), open(meta, "rb").read())
+    for target in (leaves, meta):
+        rc, _, err = _run(capsys, base + ["--out", target, "--force"])
+        _one_line_error(rc, err, "is part of a saved policy")
+    assert (open(leaves, "rb").read(), open(meta, "rb").read()) == before
+    rc, _, err = _run(capsys, base + ["--out", str(seq_csv), "--force"])
+    _one_line_error(rc, err, "is an input of this run")
+    assert seq_csv.read_text() == SEQ
+
+
+@pytest.mark.parametrize(
+    ("extra", "match"),
+    [
+        (["--out", "{tmp}"], "is a directory"),
+        (["--out", "{tmp}/nodir/x.csv"], "does not exist"),
+        (["--out", "{tmp}/" + "a" * 300 + ".csv"], "file name is longer than"),
+        (["--out", "{tmp}/o.csv", "--t-end", "10"], "past the end of"),
+        (["--out", "{tmp}/o.csv", "--seed", str(2**70)], "--seed must be an integer in [0, 2**63)"),
+    ],
+)
+def test_simulate_refuses_bad_outputs_and_ranges_before_the_run(
+    tmp_path, seq_csv, capsys, extra, match
+):
+    argv = ["simulate", "--controller", "mpc", "--disturbances", str(seq_csv)]
+    argv += [a.replace("{tmp}", str(tmp_path)) for a in extra]
+    rc, _, err = _run(capsys, argv)  # the NMPC is never built: these fail at once
+    _one_line_error(rc, err, match)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["seq.csv"]
+
+
+def test_train_never_clobbers_a_checkpoint_and_checks_its_flags_first(tmp_path, capsys):
+    ckpt = tmp_path / "p.ckpt"
+    ckpt.write_bytes(b"an unfinished run")
+    base = ["train", "--preset", "all", "--no-progress"]
+    rc, _, err = _run(capsys, base + ["--out", str(tmp_path / "p")])
+    _one_line_error(rc, err, "a checkpoint of an unfinished run exists")
+    assert "--resume" in err and ckpt.read_bytes() == b"an unfinished run"
+    rc, _, err = _run(capsys, base + ["--out", str(tmp_path / "q"), "--checkpoint-every", "0"])
+    _one_line_error(rc, err, "--checkpoint-every must be a positive number")
+    rc, _, err = _run(capsys, base + ["--out", str(tmp_path) + "/"])
+    _one_line_error(rc, err, "--out must name a policy file")
+    rc, _, err = _run(capsys, base + ["--out", str(tmp_path / "q"), "--seed", "-1"])
+    _one_line_error(rc, err, "--seed must be an integer in [0, 2**63)")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.ckpt"]
+
+
+@pytest.mark.parametrize(
+    ("argv", "match"),
+    [
+        (["steady-state", "--u", "nan,3"], "--u must be 2 comma-separated finite numbers"),
+        (["steady-state", "--u=-1,3"], "L_T must lie in"),
+        (["steady-state", "--u", "5,1"], "L_T must lie in"),
+        (["steady-state", "--d", "1,2,1"], "zF = 2.0"),
+        (["reproduce", "--quick", "--out", ""], "--out must name the study's directory"),
+    ],
+)
+def test_other_commands_name_bad_values(capsys, argv, match):
+    _one_line_error(*_run(capsys, argv)[::2], match)
+
+
+def test_simulate_reports_a_failed_integration_in_its_own_terms(
+    tmp_path, seq_csv, capsys, column, monkeypatch
+):
+    from distil_jax import closed_loop
+    from distil_jax.errors import SolverFailure
+
+    def fails(*args, **kwargs):
+        raise SolverFailure(
+            "simulate: solve failed for 1 of 1 trajectories (batch indices [0]): The maximum "
+            "number of solver steps was reached. Pass throw=False to get per-trajectory `ok` "
+            "flags instead."
+        )
+
+    monkeypatch.setattr(closed_loop, "simulate", fails)
+    save_policy(tmp_path / "pol", MLPPolicy(column, jax.random.PRNGKey(0)))
+    argv = ["simulate", "--controller", str(tmp_path / "pol"), "--disturbances", str(seq_csv)]
+    rc, _, err = _run(capsys, argv + ["--gain-error", "2,2", "--out", str(tmp_path / "o.csv")])
+    _one_line_error(rc, err, "could not be integrated to t = 3 min (The maximum number")
+    assert "--gain-error 2,2" in err and "throw=False" not in err
+    assert not (tmp_path / "o.csv").exists()

@@ -200,3 +200,16 @@ def test_plot_writes_png(tmp_path):
     fig = plot_disturbances(generate_sequence(1, settings=SequenceSettings(n_changes=8)), p)
     assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert len(fig.axes) == 3
+
+
+def test_reader_accepts_a_bom_and_names_unreadable_files(tmp_path):
+    from distil_jax.disturbances import read_disturbances
+
+    p = tmp_path / "bom.csv"
+    p.write_bytes("\ufefft,F,zF,qF\n0,1,0.5,1\n5,1,0.5,1\n".encode())
+    assert float(read_disturbances(p).t_end) == 5.0
+    p.write_bytes("t,F,zF,qF\n0,1,0.5,1\n".encode("utf-16"))
+    with pytest.raises(ValueError, match=r"bom.csv is not UTF-8 text"):
+        read_disturbances(p)
+    with pytest.raises(ValueError, match="is a directory"):
+        read_disturbances(tmp_path)

@@ -203,6 +203,30 @@ def test_cli_simulate_with_mpc_and_unknown_controller(tmp_path, capsys):
     assert rows[0].startswith("t,x1,") and len(rows) == 1 + 5
     rc = cli.main(
         ["simulate", "--controller", "mcp", "--disturbances", str(csv), "--out", str(out)]
+        + ["--force"]
     )
     assert rc == 2
     assert "neither 'mpc'" in capsys.readouterr().err
+
+
+def test_ctrl_c_during_a_solve_stops_the_run(col):
+    """CasADi turns a SIGINT inside IPOPT into a failed solve; the NMPC re-raises it instead
+    (a Ctrl-C must not become a held input and a silently altered result)."""
+    import os
+    import signal
+    import threading
+
+    ctrl = NMPC(col)
+    ctrl.reset()
+    z, d = np.asarray(col.equimolar_state()), D_NOM
+    ctrl(0.0, z, None, d)  # warm: the next solves take ~20-50 ms each
+    timer = threading.Timer(0.05, os.kill, (os.getpid(), signal.SIGINT))
+    timer.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            for k in range(1, 400):  # ends only by the interrupt
+                ctrl(0.5 * k, z, None, d)
+    finally:
+        timer.cancel()
+    assert all(r.success for r in ctrl.stats), [r.status for r in ctrl.stats]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler

@@ -50,7 +50,7 @@ def test_cli_steady_state_and_one_line_error():
     assert abs(res["x_bottom"] - 0.0087) < 1e-4 and abs(res["x_top"] - 0.9893) < 1e-4
     out = _run("steady-state", "--u", "2.7")
     assert out.returncode == 2
-    assert "--u must be 2 comma-separated numbers" in out.stderr
+    assert "--u must be 2 comma-separated finite numbers" in out.stderr
     assert "Traceback" not in out.stderr
 
 

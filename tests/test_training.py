@@ -269,7 +269,10 @@ def test_kill_and_resume_is_bit_identical(column, states, tmp_path):
     _resume_case(column, states, tmp_path, config, interrupt_at=(0, 4))
     # A checkpoint of another configuration or seed is refused.
     other = tr.preset("all", horizon=0.5, schedule=((3, 1), (3, 2)), learning_rate=2e-2)
-    with pytest.raises(UserInputError, match="different configuration or seed"):
+    with pytest.raises(
+        UserInputError,
+        match=r"different configuration or seed \(learning_rate: 0.01 there, 0.02 now",
+    ):
         tr.train(
             column,
             other,

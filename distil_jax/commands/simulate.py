@@ -6,8 +6,11 @@ the path of a saved policy. Saved policies are static feedback laws trained with
 inside the vector field, so they are simulated the same way (continuous closed loop, as in the
 studies); the CSV samples that run every 30 s. The output CSV has the header
 ``t,x1..xn,M1..Mn,LT,VB,F,zF,qF`` (inputs as applied to the plant, i.e. after ``--gain-error``)
-and is written atomically; the last stdout line is a JSON object with ``cumulative_objective``
-(∫ l dt from 15 min, SPEC §2) and ``total_objective``.
+and is written atomically, never over an existing file without ``--force`` (nor ever over the
+input sequence or a saved policy); rows every 30 s, and a last row at ``--t-end`` if that is
+off the 30 s grid (the run's end, where the objectives are read). ``--t-end`` may not pass the
+sequence's last row. The last stdout line is a JSON object with ``cumulative_objective`` (∫ l dt
+from 15 min, SPEC §2) and ``total_objective``.
 
 ``--noise``: ``none``; ``sample`` (one truncated-normal realisation from ``--seed``, held);
 ``extreme`` (every entry at ± its bound, signs from ``--seed``). The NMPC receives the exact
@@ -20,7 +23,7 @@ import json
 import os
 import sys
 
-__all__ = ["register", "run", "parse_controller"]
+__all__ = ["register", "run", "parse_controller", "check_seed"]
 
 DT = 0.5  # minutes between rows (and NMPC samples)
 
@@ -38,6 +41,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--gain-error", default=None, metavar="GL,GV", help="e.g. 1.1,0.9")
     p.add_argument("--out", required=True, metavar="OUT.csv")
+    p.add_argument("--force", action="store_true", help="overwrite an existing OUT.csv")
     p.add_argument("--progress", action="store_true", help="progress bar (NMPC runs)")
     p.set_defaults(func=run)
 
@@ -54,6 +58,15 @@ def _floats(text: str, n: int, what: str) -> list[float]:
     if len(vals) != n or not all(math.isfinite(v) for v in vals):
         raise UserInputError(f"{what} must be {n} comma-separated finite numbers; got {text!r}.")
     return vals
+
+
+def check_seed(seed: int, flag: str = "--seed") -> int:
+    """A seed the random-number generators take: an integer in [0, 2**63)."""
+    from ..errors import UserInputError
+
+    if not 0 <= seed < 2**63:
+        raise UserInputError(f"{flag} must be an integer in [0, 2**63); got {seed}.")
+    return seed
 
 
 def parse_controller(spec: str, column):
@@ -98,18 +111,26 @@ def run(args) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from .._io import atomic_write
+    from .._io import atomic_write, check_output_file
     from ..closed_loop import sample_times, simulate, simulate_sampled
     from ..column import Column
     from ..disturbances import read_disturbances
-    from ..errors import UserInputError
+    from ..errors import SolverFailure, UserInputError
     from ..measurements import NoiseModel
 
+    check_output_file(args.out, force=args.force, protect=(args.disturbances,))
+    check_seed(args.seed)
     column = Column()
     seq = read_disturbances(args.disturbances)
     t_end = float(seq.t_end) if args.t_end is None else float(args.t_end)
     if not (np.isfinite(t_end) and t_end > 0):
         raise UserInputError(f"--t-end must be > 0 minutes; got {args.t_end}.")
+    if t_end > float(seq.t_end):
+        raise UserInputError(
+            f"--t-end {args.t_end} is past the end of {args.disturbances} (its last row, "
+            f"t = {float(seq.t_end):g} min, marks the end of the run); give --t-end <= "
+            f"{float(seq.t_end):g} or extend the sequence."
+        )
     gain = None if args.gain_error is None else _floats(args.gain_error, 2, "--gain-error")
     if gain is not None and not all(g > 0 for g in gain):
         raise UserInputError(f"--gain-error factors must be > 0; got {args.gain_error}.")
@@ -124,9 +145,21 @@ def run(args) -> int:
     z0 = column.equimolar_state()
     if kind == "policy":
         ts = jnp.asarray(sample_times(0.0, t_end, DT))
-        sol = simulate(
-            column, controller, z0, seq, ts, noise=noise, gain_error=gain, cost_start=15.0
-        )
+        try:
+            sol = simulate(
+                column, controller, z0, seq, ts, noise=noise, gain_error=gain, cost_start=15.0
+            )
+        except SolverFailure as err:  # say it in the command line's terms
+            reason = str(err).split("): ", 1)[-1].split(". Pass throw=False")[0]
+            raise SolverFailure(
+                f"the closed loop could not be integrated to t = {t_end:g} min ({reason})"
+                + (
+                    f"; with --gain-error {args.gain_error} the applied inputs may leave the "
+                    "range where the column model can be integrated."
+                    if gain is not None
+                    else "."
+                )
+            ) from None
         t, z, u, d = (np.asarray(a) for a in (sol.ts, sol.zs, sol.us, sol.ds))
         cumulative, total = float(sol.cumulative_objective), float(sol.total_objective)
     else:

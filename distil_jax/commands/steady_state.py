@@ -8,14 +8,16 @@ __all__ = ["register"]
 
 
 def _floats(text: str, n: int, what: str) -> list[float]:
+    import math
+
     from ..errors import UserInputError
 
     try:
         vals = [float(v) for v in text.split(",")]
     except ValueError:
         vals = []
-    if len(vals) != n:
-        raise UserInputError(f"{what} must be {n} comma-separated numbers; got {text!r}.")
+    if len(vals) != n or not all(math.isfinite(v) for v in vals):
+        raise UserInputError(f"{what} must be {n} comma-separated finite numbers; got {text!r}.")
     return vals
 
 
@@ -36,11 +38,30 @@ def run(args) -> int:
     import numpy as np
 
     from ..column import Column
+    from ..disturbances import check_disturbance_values
+    from ..errors import UserInputError
 
     col = Column(n_stages=args.n_stages, feed_stage=args.feed_stage)
     u = None if args.u is None else _floats(args.u, 2, "--u")
     d = None if args.d is None else _floats(args.d, 3, "--d")
-    z = np.asarray(col.steady_state(u, d))
+    if u is not None:
+        lo, hi = col.u_min.tolist(), col.u_max.tolist()
+        if not all(lo[i] < u[i] <= hi[i] for i in range(2)):
+            raise UserInputError(
+                f"--u {args.u}: L_T must lie in ({lo[0]}, {hi[0]}] and V_B in ({lo[1]}, {hi[1]}]."
+            )
+    if d is not None:
+        try:
+            check_disturbance_values(np.asarray(d), "--d")
+        except ValueError as err:
+            raise UserInputError(str(err)) from None
+    try:
+        z = np.asarray(col.steady_state(u, d))
+    except Exception as err:  # the solver's loud failure (no steady state, not physical)
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise UserInputError(
+            f"no steady state found at u = {u or 'nominal'}, d = {d or 'nominal'}: {first}"
+        ) from None
     n = col.n_stages
     T = np.asarray(col.temperatures(z))
     print(

@@ -9,8 +9,9 @@
 
 The policy is saved as ``OUT.eqx`` + ``OUT.json`` (:mod:`distil_jax.policy_io`); the checkpoint
 is ``OUT.ckpt`` (every ``--checkpoint-every`` iterations, atomic); ``--resume`` continues from
-it. An existing policy is never overwritten without ``--force`` (checked before training). The
-last stdout line is a JSON summary.
+it. An existing policy, or the checkpoint of an unfinished run (without ``--resume``), is never
+overwritten without ``--force`` (checked before training). The last stdout line is a JSON
+summary.
 """
 
 from __future__ import annotations
@@ -44,7 +45,9 @@ def register(sub) -> None:
     p.add_argument("--learning-rate", type=float, default=None, help="RMSProp step size")
     p.add_argument("--checkpoint-every", type=int, default=100, metavar="N")
     p.add_argument("--resume", action="store_true", help="continue from OUT.ckpt")
-    p.add_argument("--force", action="store_true", help="overwrite an existing policy")
+    p.add_argument(
+        "--force", action="store_true", help="overwrite an existing policy or checkpoint"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -94,6 +97,7 @@ def run(args) -> int:
     from ..errors import UserInputError
     from ..policy_io import policy_paths, save_training_result
     from ..training import open_loop_states, preset, train
+    from .simulate import check_seed
 
     config = preset(args.preset)
     overrides = {}
@@ -108,12 +112,26 @@ def run(args) -> int:
         if v is not None and v < 1:
             raise UserInputError(f"--{name} must be a positive integer; got {v}.")
     config = config.with_overrides(iterations=args.iterations, batch=args.batch, **overrides)
+    if args.checkpoint_every < 1:
+        raise UserInputError(
+            "--checkpoint-every must be a positive number of iterations; got "
+            f"{args.checkpoint_every}."
+        )
+    check_seed(args.seed)
     leaves, meta = policy_paths(args.out)
+    base = os.path.basename(leaves[: -len(".eqx")])  # policy_paths: stem + ".eqx"
+    if not base or base in (".", ".."):
+        raise UserInputError(f"--out must name a policy file (PATH); got {args.out!r}.")
     if not args.force and (os.path.exists(leaves) or os.path.exists(meta)):
         raise FileExistsError(f"refusing to overwrite the existing policy {leaves}; pass --force.")
-    ckpt = os.path.splitext(leaves)[0] + ".ckpt"
+    ckpt = leaves[: -len(".eqx")] + ".ckpt"
     if args.resume and not os.path.exists(ckpt):
         raise UserInputError(f"--resume: no checkpoint at {ckpt}.")
+    if not args.resume and not args.force and os.path.exists(ckpt):
+        raise FileExistsError(
+            f"a checkpoint of an unfinished run exists at {ckpt}: continue it with --resume, or "
+            "pass --force to start afresh (the checkpoint is then overwritten)."
+        )
     column = Column()
     if args.region is not None:
         states, noise = load_region_file(args.region, column)

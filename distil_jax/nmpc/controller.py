@@ -40,7 +40,10 @@ bounds, before the first successful solve), the failure is counted and recorded 
 
 from __future__ import annotations
 
+import contextlib
 import math
+import signal
+import threading
 import time
 from collections import Counter
 from dataclasses import asdict, dataclass
@@ -55,6 +58,36 @@ from .model import casadi_rhs, casadi_stage_cost
 __all__ = ["NMPC", "NMPCSolveRecord", "NMPCPrediction"]
 
 _CONFIGURATION_ERRORS = ("Invalid_Option", "Invalid_Problem_Definition")
+
+
+@contextlib.contextmanager
+def _interrupts_reach_the_caller():
+    """Ctrl-C during an IPOPT solve stops the run instead of failing one solve.
+
+    CasADi turns the KeyboardInterrupt raised in its signal check into an IPOPT exception
+    (status ``NonIpopt_Exception_Thrown``), which would count as a failed solve and let the run
+    go on. Under Python's default SIGINT handler (main thread only) the signal is recorded and
+    re-raised once the solve returns; any other handler is left alone.
+    """
+    if (
+        threading.current_thread() is not threading.main_thread()
+        or signal.getsignal(signal.SIGINT) is not signal.default_int_handler
+    ):
+        yield
+        return
+    seen = []
+
+    def handler(signum, frame):
+        seen.append(signum)
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    if seen:
+        raise KeyboardInterrupt
 
 
 @dataclass(frozen=True)
@@ -305,9 +338,10 @@ class NMPC:
         w0 = self._initial_guess(z)
         start = time.perf_counter()
         try:
-            sol = self._solver(
-                x0=w0, p=np.concatenate([z, d]), lbx=self._lbw, ubx=self._ubw, lbg=0.0, ubg=0.0
-            )
+            with _interrupts_reach_the_caller():
+                sol = self._solver(
+                    x0=w0, p=np.concatenate([z, d]), lbx=self._lbw, ubx=self._ubw, lbg=0.0, ubg=0.0
+                )
             st = self._solver.stats()
             status = str(st.get("return_status", "unknown"))
             success = bool(st.get("success", False))
