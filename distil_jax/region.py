@@ -664,10 +664,13 @@ def load_region(path, column: Column | None = None) -> OperatingRegion:
         if data[key].ndim != ndim:
             bad(f"{key} must be {ndim}-D; got shape {data[key].shape}.")
     X, eta = data["initial_states"], data["noise"]
+    n = data["T_mean"].shape[0]  # the fit's stage count sets every other shape
     N, nz = X.shape
-    n = nz // 2
-    if nz % 2 or n < 3:
-        bad(f"initial_states must have shape (N, 2n); got {X.shape}.")
+    if n < 3 or nz != 2 * n:
+        bad(
+            f"initial_states must have shape (N, 2n) = (N, {2 * n}) for the fitted {n}-stage "
+            f"column (T_mean); got {X.shape}."
+        )
     checks = {
         "noise": (N, n + 5),
         "T_mean": (n,),

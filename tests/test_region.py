@@ -295,6 +295,10 @@ def test_load_region_errors(region, tmp_path):
         load_region(variant("b.npz", metadata=np.array(json.dumps({**meta, "format_version": 99}))))
     with pytest.raises(UserInputError, match=r"noise must have shape \(1000, 30\)"):
         load_region(variant("c.npz", noise=data["noise"][:, :29]))
+    with pytest.raises(
+        UserInputError, match=r"initial_states must have shape \(N, 2n\) = \(N, 50\)"
+    ):
+        load_region(variant("e.npz", initial_states=data["initial_states"][:, :49]))
     bad = data["initial_states"].copy()
     bad[0, 0] = np.nan
     with pytest.raises(UserInputError, match="initial_states contains non-finite"):
