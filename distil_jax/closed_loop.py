@@ -31,14 +31,16 @@ rtol 1e-6, atol 1e-8. The fastest liquid mode (≈ −33 min⁻¹) holds every e
 ≈ 0.06–0.1 min almost whatever the tolerance, so the cheapest evaluations per unit of time win:
 Bosh3 takes ≈ 310 steps of 3 evaluations for 20 min where Tsit5 takes ≈ 210 of 6 (Tsit5's larger
 steps do not make up for twice the evaluations). Gradient of one trajectory over 20 min in the two
-latest suite runs (the committed one first, the one before in brackets): Bosh3 13.2 ms [13.0], Tsit5
-26.6 [18.1], Dopri5 29.2 [16.0], Kvaerno5 67.0 [51.2], Kvaerno3 101 [177] (implicit solvers take far
-fewer steps but each costs Newton iterations with the policy inside the Jacobian); a minibatch of
-64, Bosh3 168 ms [163] vs Tsit5 245 [268]; the 64 trajectories of the 557-minute test sequence (the
-set-up of ``benchmarks/bench_forward.py``) 0.78 s vs 0.97 s in one side-by-side run. Bosh3 is chosen
-for the training horizon: at 200 min the runs disagree (Bosh3 281 ms [173], Tsit5 184 [246],
-Kvaerno3 187 [260]; Bosh3's ≈ 2850 steps exceed the 1024 default checkpoints there, so part of the
-solve is recomputed), and for long horizons Tsit5 is as good a choice. Bosh3's gradients agree with
+latest suite runs (the committed one first, the one before in brackets): Bosh3 12.7 ms [13.2],
+Tsit5 13.9 [18.9], Dopri5 18.0 [17.1], Kvaerno5 73.2 [64.4], Kvaerno3 151 [112] (implicit solvers
+take far fewer steps but each costs Newton iterations with the policy inside the Jacobian); a
+minibatch of 64, Bosh3 182 ms [163] vs Tsit5 211 [282]; the 64 trajectories of the 557-minute
+test sequence (the set-up of ``benchmarks/bench_forward.py``) 0.78 s vs 0.97 s in one
+side-by-side run. Bosh3 is chosen for the training horizon. At 200 min the choices are within the
+machine's noise of each other (Bosh3 226 ms [177], Tsit5 242 [187], Kvaerno3 169 [261]; the
+previous session's runs ranked them differently; Bosh3's ≈ 2850 steps exceed the 1024 default
+checkpoints there, so part of the solve is recomputed), so for long horizons Tsit5 or Kvaerno3
+are as good a choice. Bosh3's gradients agree with
 a Tsit5 1e-8/1e-10 reference to 5e-8 (Tsit5's to 6e-9) and the objective to ≈ 1e-7, well inside the
 tolerance; second-order pairs (Heun, Midpoint, Ralston) are accuracy-limited and ran out of steps.
 For much tighter tolerances pass a higher-order pair (``SolverOptions(solver=diffrax.Tsit5(),
@@ -60,7 +62,7 @@ of B values and the policy's layers are plain matrix products; the same vector f
 for a minibatch of 64 over 20 min in one run). The
 alternative, ``"vmap"``, vmaps whole solves, each member with its own steps. Measured on one
 gradient of a minibatch-64 training loss (20 min, 2 cores; ``benchmarks/bench_solvers.py``):
-joint 168 ms [163], vmap 421 ms [332] (forward 28 [25] vs 72 [64] ms), because a vmapped
+joint 182 ms [163], vmap 330 ms [368] (forward 24 [29] vs 41 [52] ms), because a vmapped
 adaptive loop runs
 all members' bookkeeping (step-size control, checkpoint writes at per-member indices) masked until
 the slowest member finishes, whereas the members here take nearly the same steps anyway (the
@@ -118,8 +120,8 @@ __all__ = [
 #: the checkpoints. Memory ≈ 3 × B × (2n + 2) float64 per checkpoint (≈ 70 MB at B = 64 and
 #: 864 checkpoints for the 25-stage column). Measured on one minibatch-64 gradient (Bosh3, 20 min,
 #: ≈ 320 steps; ``benchmarks/bench_solvers.py``, committed run [the one before]): checkpoint at
-#: every step 168 ms [163], 256 checkpoints 172 ms [179], diffrax's default √(2·max_steps) ≈ 42
-#: checkpoints 269 ms [250]; one trajectory 13.2 ms [13.0] against 43.1 ms [21.5] with 256.
+#: every step 182 ms [163], 256 checkpoints 176 ms [207], diffrax's default √(2·max_steps) ≈ 42
+#: checkpoints 200 ms [252]; one trajectory 12.7 ms [13.2] against 20.0 ms [20.5] with 256.
 MAX_DEFAULT_CHECKPOINTS = 1024
 
 
