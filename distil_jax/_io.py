@@ -57,14 +57,13 @@ def check_output_file(
     *,
     what: str = "--out",
     force: bool = False,
-    make_dirs: bool = False,
     protect: tuple[str | os.PathLike, ...] = (),
-) -> str:
-    """Check, before any work, that ``path`` can be written as a new file; returns it.
+) -> None:
+    """Check, before any work, that ``path`` can be written as a new file.
 
     Refused (ValueError / FileExistsError / FileNotFoundError, naming ``what``): an empty file
     name or one ending in a separator, a name longer than the file system allows, an existing
-    directory, a missing parent directory (unless ``make_dirs``), an existing file unless
+    directory, a missing parent directory, an existing file unless
     ``force``, and — even with ``force`` — any of the ``protect`` paths (inputs of the run) or a
     file of a saved policy (``X.eqx`` or ``X.json`` with its partner beside it).
     """
@@ -81,7 +80,7 @@ def check_output_file(
         raise ValueError(f"{what}: the file name is longer than {name_max} bytes.")
     if os.path.isdir(p):
         raise ValueError(f"{what} {p} is a directory; give a file name.")
-    if not make_dirs and not os.path.isdir(directory):
+    if not os.path.isdir(directory):
         raise FileNotFoundError(f"{what}: output directory {directory} does not exist.")
     real = os.path.realpath(p)
     for q in protect:
@@ -93,4 +92,3 @@ def check_output_file(
         raise FileExistsError(f"{what} {p} is part of a saved policy; it is never overwritten.")
     if os.path.exists(p) and not force:
         raise FileExistsError(f"refusing to overwrite the existing file {p}; pass --force.")
-    return p

@@ -337,7 +337,6 @@ def _check_common(column, z0, noise, gain):
         )
     if gain is not None and jnp.shape(gain) != (2,):
         raise ValueError(f"gain_error must have shape (2,) = [g_L, g_V]; got {jnp.shape(gain)}.")
-    _check_values(column, z0, noise, gain)
 
 
 def _defaults(column, noise, gain):
@@ -483,28 +482,22 @@ def _simulate_batch_jit(
     return jax.vmap(one)(z0s, noises, gains, d_in)
 
 
-def _check_time(value, name: str) -> float:
-    """A finite time in minutes (float), or ValueError naming it."""
+def _check_time(value, name: str, *, infinite_ok: bool = False) -> float:
+    """A time in minutes (float): finite, or also ±inf if ``infinite_ok``; else ValueError."""
     try:
         t = float(value)
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be a number of minutes; got {value!r}.") from None
-    if not math.isfinite(t):
-        raise ValueError(f"{name} must be finite (minutes); got {value!r}.")
+    if math.isnan(t) or not (infinite_ok or math.isfinite(t)):
+        raise ValueError(
+            f"{name} must be {'a' if infinite_ok else 'a finite'} time in minutes; got {value!r}."
+        )
     return t
 
 
 def _check_cost_start(cost_start):
-    """None (count from t0), a time, or ±inf; NaN or a non-number is refused."""
-    if cost_start is None:
-        return None
-    try:
-        t = float(cost_start)
-    except (TypeError, ValueError):
-        raise ValueError(f"cost_start must be None or minutes; got {cost_start!r}.") from None
-    if math.isnan(t):
-        raise ValueError("cost_start must be None or a time in minutes; got nan.")
-    return t
+    """None (count from t0) or a time, ±inf allowed (never / always counted)."""
+    return None if cost_start is None else _check_time(cost_start, "cost_start", infinite_ok=True)
 
 
 def _check_ts(ts, t0):
@@ -538,7 +531,8 @@ def _raise_failures(ok, result, what: str, joint: bool = False) -> None:
     raise SolverFailure(
         f"{what}: solve failed for {bad.size} of {ok_np.size} trajectories (batch indices "
         f"{bad[:10].tolist()}{'...' if bad.size > 10 else ''}): {'; '.join(msgs)}.{hint} Pass "
-        "throw=False to get per-trajectory `ok` flags instead."
+        "throw=False to get per-trajectory `ok` flags instead.",
+        reasons=tuple(msgs),
     )
 
 
@@ -684,6 +678,7 @@ def trajectory_objective(
     if not horizon > 0:
         raise ValueError(f"the horizon must be > 0 minutes; got {horizon}.")
     _check_common(column, z0, noise, gain_error)
+    _check_values(column, z0, noise, gain_error)
     noise, gain = _defaults(column, noise, gain_error)
     max_steps = opts.max_steps or default_max_steps(horizon)
     dist = _as_sequence(d, 0.0, horizon)
@@ -733,6 +728,8 @@ def batch_objective(
             f"and {jnp.shape(ds)}."
         )
     _check_common(column, z0s[0], noises[0], gain_error)
+    _check_values(column, z0s, noises, gain_error)
+    check_disturbance_values(ds, "ds")
 
     def one(z0, eta, d):
         return trajectory_objective(
@@ -886,6 +883,7 @@ def simulate_sampled(
     opts = SolverOptions() if options is None else options
     z0 = jnp.asarray(z0, jnp.float64)
     _check_common(column, z0, noise, gain_error)
+    _check_values(column, z0, noise, gain_error)
     noise, gain = _defaults(column, noise, gain_error)
     if t_end is None:
         if not isinstance(disturbances, DisturbanceSequence):

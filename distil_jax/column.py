@@ -274,16 +274,14 @@ class Column(eqx.Module):
         if np.any(bad):
             raise ValueError(f"{what} must be finite; state {int(np.argmax(bad))} is not.")
         x, M = arr[:, :n], arr[:, n:]
-        for cond, msg in (
-            ((x < 0) | (x > 1), "compositions x_1..x_n must lie in [0, 1]"),
-            (M <= 0, "holdups M_1..M_n must be > 0"),
+        for values, bad, symbol, rule in (
+            (x, (x < 0) | (x > 1), "x", "compositions x_1..x_n must lie in [0, 1]"),
+            (M, M <= 0, "M", "holdups M_1..M_n must be > 0"),
         ):
-            if np.any(cond):
-                k, i = np.argwhere(cond)[0]
-                value = float((x if "compositions" in msg else M)[k, i])
+            if np.any(bad):
+                k, i = np.argwhere(bad)[0]
                 raise ValueError(
-                    f"{what}: {msg}; state {k} has {'x' if 'compositions' in msg else 'M'}_{i + 1}"
-                    f" = {value!r}."
+                    f"{what}: {rule}; state {k} has {symbol}_{i + 1} = {float(values[k, i])!r}."
                 )
 
     def rhs(

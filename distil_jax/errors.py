@@ -8,4 +8,9 @@ class UserInputError(ValueError):
 
 
 class SolverFailure(RuntimeError):
-    """A numerical solver failed (the message says which run and why)."""
+    """A numerical solver failed (the message says which run and why; ``reasons``: the solver's
+    own messages, when known)."""
+
+    def __init__(self, message: str, reasons: tuple[str, ...] = ()):
+        super().__init__(message)
+        self.reasons = tuple(reasons)

@@ -266,21 +266,21 @@ def truncated_normal_marginals(
     """
     mean = np.asarray(mean, dtype=float)
     std = np.asarray(std, dtype=float)
+    # Standardised bounds: ±truncation, cut at a limit that lies inside them (σ > 0 only: a
+    # zero σ gives the mean whatever the bounds).
+    live = std > 0
+    safe = np.where(live, std, 1.0)
     a = np.full(mean.shape, -float(truncation))
     b = np.full(mean.shape, float(truncation))
-    safe = np.where(std > 0, std, 1.0)
     if lower is not None:
-        a = np.where(mean - truncation * std < lower, np.maximum(a, (lower - mean) / safe), a)
+        a = np.where(live, np.maximum(a, (lower - mean) / safe), a)
     if upper is not None:
-        b = np.where(mean + truncation * std > upper, np.minimum(b, (upper - mean) / safe), b)
+        b = np.where(live, np.minimum(b, (upper - mean) / safe), b)
     if np.any(a >= b):
         raise ValueError(
             "a coordinate's mean lies outside its limits [lower, upper]: nothing to sample."
         )
-    if np.all(a == -truncation) and np.all(b == truncation):
-        z = stats.truncnorm.ppf(u, -truncation, truncation)
-    else:
-        z = stats.truncnorm.ppf(u, a[None, :], b[None, :])
+    z = stats.truncnorm.ppf(u, a[None, :], b[None, :])
     return mean[None, :] + std[None, :] * z
 
 

@@ -355,14 +355,13 @@ def test_other_commands_name_bad_values(capsys, argv, match):
 def test_simulate_reports_a_failed_integration_in_its_own_terms(
     tmp_path, seq_csv, capsys, column, monkeypatch
 ):
-    from distil_jax import closed_loop
-    from distil_jax.errors import SolverFailure
+    import diffrax
 
-    def fails(*args, **kwargs):
-        raise SolverFailure(
-            "simulate: solve failed for 1 of 1 trajectories (batch indices [0]): The maximum "
-            "number of solver steps was reached. Pass throw=False to get per-trajectory `ok` "
-            "flags instead."
+    from distil_jax import closed_loop
+
+    def fails(*args, **kwargs):  # the failure simulate raises when the solver runs out of steps
+        closed_loop._raise_failures(
+            np.array([False]), np.array([diffrax.RESULTS.max_steps_reached._value]), "simulate"
         )
 
     monkeypatch.setattr(closed_loop, "simulate", fails)

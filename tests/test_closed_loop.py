@@ -330,8 +330,8 @@ def test_unphysical_inputs_are_named_before_the_solve(column, policy):
         ({"d": jnp.array([1.0, jnp.nan, 1.0])}, "zF = nan"),
         ({"noise": jnp.zeros(30).at[2].set(jnp.inf)}, "noise must be finite"),
         ({"gain_error": jnp.array([1.1, 0.0])}, "gain_error must be finite and > 0"),
-        ({"cost_start": float("nan")}, "cost_start must be None or a time"),
-        ({"t0": float("nan")}, "t0 must be finite"),
+        ({"cost_start": float("nan")}, "cost_start must be a time in minutes; got nan"),
+        ({"t0": float("nan")}, "t0 must be a finite time in minutes"),
     ):
         with pytest.raises(ValueError, match=match):
             run(**kw)
@@ -345,6 +345,12 @@ def test_unphysical_inputs_are_named_before_the_solve(column, policy):
         simulate_sampled(column, policy, jnp.array([1.0, 1.5, 1.0]), z0, 1.0)
     with pytest.raises(ValueError, match="z0 must be finite"):
         trajectory_objective(column, policy, z0.at[0].set(jnp.nan), jnp.zeros(30), d, 1.0)
+    # Every member of a batch is checked, not only the first.
+    z0s, etas, ds = jnp.stack([z0, z0.at[3].set(1.2)]), jnp.zeros((2, 30)), jnp.stack([d, d])
+    with pytest.raises(ValueError, match="z0: compositions .*state 1 has x_4"):
+        batch_objective(column, policy, z0s, etas, ds, 1.0)
+    with pytest.raises(ValueError, match=r"ds: zF = 1.5 \(row 1\)"):
+        batch_objective(column, policy, z0s.at[1].set(z0), etas, ds.at[1, 1].set(1.5), 1.0)
     # Traced inputs are not checked (training's jitted loss): the solve reports the failure.
     J, ok = jax.jit(lambda z: trajectory_objective(column, policy, z, jnp.zeros(30), d, 1.0))(
         z0.at[0].set(jnp.nan)

@@ -23,7 +23,9 @@ import json
 import os
 import sys
 
-__all__ = ["register", "run", "parse_controller", "check_seed"]
+from ._args import check_seed, floats
+
+__all__ = ["register", "run", "parse_controller"]
 
 DT = 0.5  # minutes between rows (and NMPC samples)
 
@@ -46,29 +48,6 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def _floats(text: str, n: int, what: str) -> list[float]:
-    import math
-
-    from ..errors import UserInputError
-
-    try:
-        vals = [float(v) for v in text.split(",")]
-    except ValueError:
-        vals = []
-    if len(vals) != n or not all(math.isfinite(v) for v in vals):
-        raise UserInputError(f"{what} must be {n} comma-separated finite numbers; got {text!r}.")
-    return vals
-
-
-def check_seed(seed: int, flag: str = "--seed") -> int:
-    """A seed the random-number generators take: an integer in [0, 2**63)."""
-    from ..errors import UserInputError
-
-    if not 0 <= seed < 2**63:
-        raise UserInputError(f"{flag} must be an integer in [0, 2**63); got {seed}.")
-    return seed
-
-
 def parse_controller(spec: str, column):
     """``(kind, controller)`` for a ``--controller`` value; kind is mpc, constant or policy."""
     from ..controllers import ConstantController
@@ -84,7 +63,7 @@ def parse_controller(spec: str, column):
             ) from None
         return "mpc", NMPC(column)
     if spec.startswith("constant:"):
-        u = _floats(spec[len("constant:") :], 2, "--controller constant:LT,VB")
+        u = floats(spec[len("constant:") :], 2, "--controller constant:LT,VB")
         lo, hi = column.u_min.tolist(), column.u_max.tolist()
         if not all(lo[i] <= u[i] <= hi[i] for i in range(2)):
             raise UserInputError(
@@ -131,7 +110,7 @@ def run(args) -> int:
             f"t = {float(seq.t_end):g} min, marks the end of the run); give --t-end <= "
             f"{float(seq.t_end):g} or extend the sequence."
         )
-    gain = None if args.gain_error is None else _floats(args.gain_error, 2, "--gain-error")
+    gain = None if args.gain_error is None else floats(args.gain_error, 2, "--gain-error")
     if gain is not None and not all(g > 0 for g in gain):
         raise UserInputError(f"--gain-error factors must be > 0; got {args.gain_error}.")
     kind, controller = parse_controller(args.controller, column)
@@ -150,7 +129,7 @@ def run(args) -> int:
                 column, controller, z0, seq, ts, noise=noise, gain_error=gain, cost_start=15.0
             )
         except SolverFailure as err:  # say it in the command line's terms
-            reason = str(err).split("): ", 1)[-1].split(". Pass throw=False")[0]
+            reason = "; ".join(err.reasons) or str(err)
             raise SolverFailure(
                 f"the closed loop could not be integrated to t = {t_end:g} min ({reason})"
                 + (

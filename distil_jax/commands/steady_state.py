@@ -4,21 +4,9 @@ from __future__ import annotations
 
 import json
 
+from ._args import floats
+
 __all__ = ["register"]
-
-
-def _floats(text: str, n: int, what: str) -> list[float]:
-    import math
-
-    from ..errors import UserInputError
-
-    try:
-        vals = [float(v) for v in text.split(",")]
-    except ValueError:
-        vals = []
-    if len(vals) != n or not all(math.isfinite(v) for v in vals):
-        raise UserInputError(f"{what} must be {n} comma-separated finite numbers; got {text!r}.")
-    return vals
 
 
 def register(sub) -> None:
@@ -42,8 +30,8 @@ def run(args) -> int:
     from ..errors import UserInputError
 
     col = Column(n_stages=args.n_stages, feed_stage=args.feed_stage)
-    u = None if args.u is None else _floats(args.u, 2, "--u")
-    d = None if args.d is None else _floats(args.d, 3, "--d")
+    u = None if args.u is None else floats(args.u, 2, "--u")
+    d = None if args.d is None else floats(args.d, 3, "--d")
     if u is not None:
         lo, hi = col.u_min.tolist(), col.u_max.tolist()
         if not all(lo[i] < u[i] <= hi[i] for i in range(2)):

@@ -20,6 +20,8 @@ import json
 import os
 import sys
 
+from ._args import check_seed
+
 __all__ = ["register", "run", "load_region_file"]
 
 
@@ -97,7 +99,6 @@ def run(args) -> int:
     from ..errors import UserInputError
     from ..policy_io import policy_paths, save_training_result
     from ..training import open_loop_states, preset, train
-    from .simulate import check_seed
 
     config = preset(args.preset)
     overrides = {}
@@ -119,12 +120,12 @@ def run(args) -> int:
         )
     check_seed(args.seed)
     leaves, meta = policy_paths(args.out)
-    base = os.path.basename(leaves[: -len(".eqx")])  # policy_paths: stem + ".eqx"
-    if not base or base in (".", ".."):
+    stem = leaves[: -len(".eqx")]  # policy_paths: stem + ".eqx"
+    if os.path.basename(stem) in ("", ".", ".."):
         raise UserInputError(f"--out must name a policy file (PATH); got {args.out!r}.")
     if not args.force and (os.path.exists(leaves) or os.path.exists(meta)):
         raise FileExistsError(f"refusing to overwrite the existing policy {leaves}; pass --force.")
-    ckpt = leaves[: -len(".eqx")] + ".ckpt"
+    ckpt = stem + ".ckpt"
     if args.resume and not os.path.exists(ckpt):
         raise UserInputError(f"--resume: no checkpoint at {ckpt}.")
     if not args.resume and not args.force and os.path.exists(ckpt):
