@@ -13,6 +13,16 @@ The machine's limit is measured in the same run: float64 matrix–matrix product
 (``jnp.dot`` of 1024 × 1024 matrices, 2n³ flops), on all cores — the best this CPU does with
 float64. "Ratio" = measured time / (flops / peak). It is a bound no ODE solver reaches (its work
 is tiny, sequential vector operations), reported to show how far the run is from it.
+
+Where the time goes (second table): the minibatch's forward solve and its gradient (the training
+loss, reverse mode) per solver step, against the same solve — the same solver, step-size
+controller, adjoint, tolerances, batch layout and state shape — of a *linear* vector field
+``dy/dt = θ·λ ⊙ y`` whose rates span the column's spectrum (slowest to fastest real part of the
+Jacobian at the first initial state), so that it too is held to steps at the explicit solver's
+stability limit. Its cost per step is the integrator's own work (stage combinations, error norm,
+step-size control, checkpoint writes, and in reverse mode the recomputation and transposition of
+all of them), which no change to the model or the policy can remove; the rest of the closed
+loop's cost per step is its vector field and its derivatives.
 """
 
 from __future__ import annotations
@@ -24,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks import Figure, Result, time_calls, training_setup
+from benchmarks import Figure, Result, time_alternating, time_calls, training_setup
 
 ITEM = 6
 TITLE = "Flop count of one forward trajectory vs measured time"
@@ -71,6 +81,116 @@ def rk_update_flops(tableau, n: int) -> tuple[int, float]:
     flops += 2 * int(np.count_nonzero(np.asarray(tableau.b_error))) * n  # error estimate
     flops += 7 * n  # PID: scale = atol + rtol·max(|y0|, |y1|), error / scale, RMS
     return evals, flops
+
+
+def _spectrum_extremes(column, z) -> tuple[float, float]:
+    """(slowest, fastest) decay rate, min and max |Re λ| over the nonzero eigenvalues of the
+    column's Jacobian at state ``z`` and nominal inputs (1/min)."""
+    jac = jax.jacfwd(lambda v: column.rhs(v, column.u_nominal, column.d_nominal))(jnp.asarray(z))
+    rates = np.abs(np.linalg.eigvals(np.asarray(jac)).real)
+    rates = rates[rates > 1e-12]
+    return float(rates.min()), float(rates.max())
+
+
+def time_breakdown(setup, z0s, noises, ds, horizon: float, repeats: int) -> dict:
+    """Forward and gradient of the minibatch's training loss vs the integrator alone (module
+    doc): wall times (alternating, medians), solver steps and times per step."""
+    import diffrax
+    import equinox as eqx
+
+    from distil_jax import closed_loop
+
+    col, opts, B = setup.column, setup.options, z0s.shape[0]
+    params, static = eqx.partition(setup.policy, eqx.is_inexact_array)
+    z0s, noises, ds = (jnp.asarray(a) for a in (z0s, noises, ds))
+
+    def loss(p):
+        J, _ = closed_loop.batch_objective(
+            col, eqx.combine(p, static), z0s, noises, ds, horizon, options=opts
+        )
+        return jnp.mean(J)
+
+    slow, fast = _spectrum_extremes(col, z0s[0])
+    n_aug = col.n_states + 2
+    rates = -jnp.asarray(np.geomspace(slow, fast, n_aug))[:, None]
+    y0 = jnp.concatenate([z0s.T, jnp.full((2, B), 0.5)])
+    term = diffrax.ODETerm(lambda t, y, theta: theta * rates * y)
+    max_steps = opts.max_steps or closed_loop.default_max_steps(horizon)
+
+    def linear(theta):
+        sol = closed_loop._solve(
+            term,
+            y0,
+            theta,
+            0.0,
+            horizon,
+            diffrax.SaveAt(t1=True),
+            closed_loop._pid(opts, joint=B > 1),
+            opts,
+            max_steps,
+        )
+        return jnp.mean(sol.ys[-1]), sol.stats["num_steps"]
+
+    fns = {
+        "closed loop, forward": jax.jit(loss),
+        "closed loop, gradient": jax.jit(jax.grad(loss)),
+        "integrator only, forward": jax.jit(linear),
+        "integrator only, gradient": jax.jit(jax.grad(lambda th: linear(th)[0])),
+    }
+    args = {k: (params if k.startswith("closed") else jnp.asarray(1.0)) for k in fns}
+    timings = time_alternating(
+        {k: (lambda k=k: jax.block_until_ready(fns[k](args[k]))) for k in fns}, repeats
+    )
+    sol = closed_loop.simulate_batch(
+        col,
+        setup.policy,
+        z0s,
+        ds,
+        np.array([horizon]),
+        noise=noises,
+        cost_start=None,
+        options=opts,
+    )
+    steps = {
+        "closed loop": int(np.max(np.asarray(sol.num_steps))),
+        "integrator only": int(fns["integrator only, forward"](jnp.asarray(1.0))[1]),
+    }
+    per_step = {k: t.median / steps[k.split(",")[0]] for k, t in timings.items()}
+    share = {
+        mode: per_step[f"integrator only, {mode}"] / per_step[f"closed loop, {mode}"]
+        for mode in ("forward", "gradient")
+    }
+    return {
+        "batch": B,
+        "median_s": {k: t.median for k, t in timings.items()},
+        "steps": steps,
+        "per_step_s": per_step,
+        "integrator_share": share,
+        "rates_per_min": (slow, fast),
+    }
+
+
+def _breakdown_note(parts: dict) -> str:
+    med, steps, per = parts["median_s"], parts["steps"], parts["per_step_s"]
+
+    def side(what: str) -> str:
+        fwd, grad = f"{what}, forward", f"{what}, gradient"
+        return (
+            f"{what} {steps[what]} steps, forward {med[fwd] * 1e3:.1f} ms "
+            f"({per[fwd] * 1e6:.0f} µs/step), gradient {med[grad] * 1e3:.1f} ms "
+            f"({per[grad] * 1e6:.0f} µs/step)"
+        )
+
+    slow, fast = parts["rates_per_min"]
+    share = parts["integrator_share"]
+    return (
+        f"Where the time goes (minibatch {parts['batch']}, the training loss and its gradient; "
+        f"module doc): {side('closed loop')}; {side('integrator only')} (linear vector field, "
+        f"rates {slow:.3g}–{fast:.3g} /min). The integrator's own work is "
+        f"{share['forward']:.0%} of the closed loop's time per step forward and "
+        f"{share['gradient']:.0%} in the gradient; the rest is the vector field and its "
+        "derivatives."
+    )
 
 
 def run(quick: bool = False) -> Result:
@@ -132,8 +252,19 @@ def run(quick: bool = False) -> Result:
             "flops": flops,
             "ratio": ratio,
         }
+    parts = time_breakdown(setup, z0s, noises, ds, horizon, repeats)
+    for mode in ("forward", "gradient"):
+        figures.append(
+            Figure(
+                f"integrator's share of the time per step, {mode}, batch {big}",
+                100 * parts["integrator_share"][mode],
+                "",
+                "%",
+            )
+        )
     data.update(
         {
+            "breakdown": parts,
             "vf_flops": f_vf,
             "vf_transcendentals": f_tr,
             "rk_update_flops": f_rk,
@@ -155,6 +286,7 @@ def run(quick: bool = False) -> Result:
             else "in a vmapped batch every member pays for the slowest member's steps (the flop "
             "count uses each member's own)."
         ),
+        _breakdown_note(parts),
     ]
     return Result(
         name="flops",

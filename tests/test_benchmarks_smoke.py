@@ -121,6 +121,21 @@ def test_flops_benchmark_tiny():
     assert bench_flops.rk_update_flops(diffrax.Tsit5.tableau, 52)[0] == 6  # FSAL, 7 stages
     assert bench_flops.rk_update_flops(diffrax.Heun.tableau, 52)[0] == 2  # not FSAL
     assert r.data["peak_flops"] > 0
+    parts = r.data["breakdown"]
+    assert parts["batch"] == 4 and all(v > 0 for v in parts["steps"].values())
+    assert all(0 < v < 10 for v in parts["integrator_share"].values())
+    slow, fast = parts["rates_per_min"]
+    assert 0 < slow < 0.1 and 25 < fast < 40  # the column's modes: ~0.008 to ~33 /min
+
+
+def test_flops_benchmark_spectrum_of_the_spec_column():
+    """The integrator-only field spans the column's own rates (SPEC: fastest ≈ −33 /min)."""
+    import distil_jax as dj
+    from benchmarks import bench_flops
+
+    col = dj.Column()
+    slow, fast = bench_flops._spectrum_extremes(col, col.steady_state())
+    assert 30 < fast < 36 and 0 < slow < 0.05
 
 
 def test_runner_renders_and_writes(tmp_path, monkeypatch):
