@@ -234,6 +234,25 @@ class TrainingSetup:
         self.state = new_state
         return float(loss), info
 
+    def forward(self, z0s, noises, ds):
+        """The closed loop of members ``z0s``/``noises``/``ds`` over the training horizon as
+        :func:`distil_jax.simulate_batch` solves it (objective from the start, saved at the
+        end), for its solver statistics."""
+        import numpy as np
+
+        from distil_jax.closed_loop import simulate_batch
+
+        return simulate_batch(
+            self.column,
+            self.policy,
+            z0s,
+            ds,
+            np.array([float(self.config.horizon)]),
+            noise=noises,
+            cost_start=None,
+            options=self.options,
+        )
+
     def samples(self, key, batch: int):
         from distil_jax import training
 

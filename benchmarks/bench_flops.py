@@ -141,16 +141,7 @@ def time_breakdown(setup, z0s, noises, ds, horizon: float, repeats: int) -> dict
     timings = time_alternating(
         {k: (lambda k=k: jax.block_until_ready(fns[k](args[k]))) for k in fns}, repeats
     )
-    sol = closed_loop.simulate_batch(
-        col,
-        setup.policy,
-        z0s,
-        ds,
-        np.array([horizon]),
-        noise=noises,
-        cost_start=None,
-        options=opts,
-    )
+    sol = setup.forward(z0s, noises, ds)
     steps = {
         "closed loop": int(np.max(np.asarray(sol.num_steps))),
         "integrator only": int(fns["integrator only, forward"](jnp.asarray(1.0))[1]),
@@ -194,8 +185,6 @@ def _breakdown_note(parts: dict) -> str:
 
 
 def run(quick: bool = False) -> Result:
-    from distil_jax.closed_loop import simulate_batch
-
     horizon = 2.0 if quick else 20.0
     big = 4 if quick else 64
     repeats = 1 if quick else 5
@@ -215,17 +204,7 @@ def run(quick: bool = False) -> Result:
         out = {}
 
         def forward(b=batch, out=out):
-            sol = simulate_batch(
-                col,
-                policy,
-                z0s[:b],
-                ds[:b],
-                np.array([horizon]),
-                noise=noises[:b],
-                cost_start=None,
-                options=setup.options,
-            )
-            out["sol"] = jax.block_until_ready(sol)
+            out["sol"] = jax.block_until_ready(setup.forward(z0s[:b], noises[:b], ds[:b]))
 
         timing = time_calls(forward, repeats)
         steps = np.asarray(out["sol"].num_steps)

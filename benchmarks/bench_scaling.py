@@ -23,7 +23,6 @@ TITLE = "Scaling with column size: training-step time vs number of stages"
 
 def run(quick: bool = False) -> Result:
     import distil_jax as dj
-    from distil_jax.closed_loop import simulate_batch
 
     sizes = (9, 13) if quick else (25, 41, 81)
     horizon = 2.0 if quick else 20.0
@@ -35,16 +34,7 @@ def run(quick: bool = False) -> Result:
         setup = training_setup(col, initial_states="equimolar", n_states=4, horizon=horizon)
         timing = time_calls(lambda s=setup: s.step(key, 1), repeats)
         z0s, noises, ds = setup.samples(key, 1)
-        sol = simulate_batch(
-            col,
-            setup.policy,
-            z0s,
-            ds,
-            np.array([horizon]),
-            noise=noises,
-            cost_start=None,
-            options=setup.options,
-        )
+        sol = setup.forward(z0s, noises, ds)
         n_steps = int(np.asarray(sol.num_steps)[0])
         times.append(timing.median)
         steps.append(n_steps)
