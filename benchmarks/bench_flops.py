@@ -175,10 +175,12 @@ def _breakdown_note(parts: dict) -> str:
     slow, fast = parts["rates_per_min"]
     share = parts["integrator_share"]
     return (
-        f"Where the time goes (minibatch {parts['batch']}, the training loss and its gradient; "
-        f"module doc): {side('closed loop')}; {side('integrator only')} (linear vector field, "
-        f"rates {slow:.3g}–{fast:.3g} /min). The integrator's own work is "
-        f"{share['forward']:.0%} of the closed loop's time per step forward and "
+        f"Where the time goes (minibatch {parts['batch']}, the training loss and its gradient): "
+        f"{side('closed loop')}; {side('integrator only')}. 'Integrator only' is the same solve "
+        "(solver, step-size controller, adjoint, tolerances, joint batch, state shape) of a linear "
+        f"vector field θ·λ⊙y with rates λ from −{slow:.3g} to −{fast:.3g} /min (the column's "
+        "Jacobian at the first initial state), so its cost per step is the integrator's own work. "
+        f"That is {share['forward']:.0%} of the closed loop's time per step forward and "
         f"{share['gradient']:.0%} in the gradient; the rest is the vector field and its "
         "derivatives."
     )
