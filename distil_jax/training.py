@@ -247,9 +247,7 @@ def _check_states(column: Column, states, what: str) -> jnp.ndarray:
         raise ValueError(f"{what} must have shape (N, {n}); got shape {np.shape(arr)}.")
     if arr.shape[0] == 0:
         raise ValueError(f"{what} is empty; give at least one state (N >= 1).")
-    if not np.all(np.isfinite(np.asarray(arr))):
-        raise ValueError(f"{what} contains non-finite values.")
-    column.check_state_values(arr, what)  # x in [0, 1], M > 0
+    column.check_state_values(arr, what)  # finite, x in [0, 1], M > 0
     return jnp.asarray(arr, jnp.float64)
 
 

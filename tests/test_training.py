@@ -329,7 +329,7 @@ def test_bad_inputs_raise(column, states):
         tr.train(column, tr.preset("all"), np.zeros((4, 49)), progress=False)
     with pytest.raises(ValueError, match=r"initial_states must have shape \(N, 50\)"):
         tr.train(column, tr.preset("all"), np.zeros(50), progress=False)
-    with pytest.raises(ValueError, match="non-finite"):
+    with pytest.raises(ValueError, match=r"initial_states must be finite; state 0 is not"):
         tr.train(column, tr.preset("all"), np.full((2, 50), np.nan), progress=False)
     unphysical = np.asarray(states).copy()
     unphysical[:, 25:] = -0.5
