@@ -92,15 +92,17 @@ def _spectrum_extremes(column, z) -> tuple[float, float]:
     return float(rates.min()), float(rates.max())
 
 
-def time_breakdown(setup, z0s, noises, ds, horizon: float, repeats: int) -> dict:
-    """Forward and gradient of the minibatch's training loss vs the integrator alone (module
-    doc): wall times (alternating, medians), solver steps and times per step."""
+def time_breakdown(setup, z0s, noises, ds, repeats: int) -> dict:
+    """Forward and gradient of the minibatch's training loss over the set-up's horizon vs the
+    integrator alone (module doc): wall times (alternating, medians), solver steps and times
+    per step."""
     import diffrax
     import equinox as eqx
 
     from distil_jax import closed_loop
 
     col, opts, B = setup.column, setup.options, z0s.shape[0]
+    horizon = float(setup.config.horizon)
     params, static = eqx.partition(setup.policy, eqx.is_inexact_array)
     z0s, noises, ds = (jnp.asarray(a) for a in (z0s, noises, ds))
 
@@ -233,7 +235,7 @@ def run(quick: bool = False) -> Result:
             "flops": flops,
             "ratio": ratio,
         }
-    parts = time_breakdown(setup, z0s, noises, ds, horizon, repeats)
+    parts = time_breakdown(setup, z0s, noises, ds, repeats)
     for mode in ("forward", "gradient"):
         figures.append(
             Figure(
