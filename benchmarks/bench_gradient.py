@@ -44,7 +44,7 @@ def _compare(quick: bool) -> dict:
 
     horizon = 2.0 if quick else 20.0
     batches = (2,) if quick else (1, 64)
-    repeats = 1 if quick else 5
+    repeats = 1 if quick else 9
     rows, ratios, data = [], {}, {}
     cores = process_info()["cores"]
     for batch in batches:
