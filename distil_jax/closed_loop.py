@@ -31,16 +31,18 @@ rtol 1e-6, atol 1e-8. The fastest liquid mode (≈ −33 min⁻¹) holds every e
 ≈ 0.06–0.1 min almost whatever the tolerance, so the cheapest evaluations per unit of time win:
 Bosh3 takes ≈ 310 steps of 3 evaluations for 20 min where Tsit5 takes ≈ 210 of 6 (Tsit5's larger
 steps do not make up for twice the evaluations). Gradient of one trajectory over 20 min in the two
-latest suite runs (the committed one first, the one before in brackets): Bosh3 12.7 ms [13.2],
-Tsit5 13.9 [18.9], Dopri5 18.0 [17.1], Kvaerno5 73.2 [64.4], Kvaerno3 151 [112] (implicit solvers
-take far fewer steps but each costs Newton iterations with the policy inside the Jacobian); a
-minibatch of 64, Bosh3 182 ms [163] vs Tsit5 211 [282]; the 64 trajectories of the 557-minute
-test sequence (the set-up of ``benchmarks/bench_forward.py``) 0.78 s vs 0.97 s in one
-side-by-side run. Bosh3 is chosen for the training horizon. At 200 min the choices are within the
-machine's noise of each other (Bosh3 226 ms [177], Tsit5 242 [187], Kvaerno3 169 [261]; the
-previous session's runs ranked them differently; Bosh3's ≈ 2850 steps exceed the 1024 default
-checkpoints there, so part of the solve is recomputed), so for long horizons Tsit5 or Kvaerno3
-are as good a choice. Bosh3's gradients agree with
+latest committed suite runs (2026-12-15, and in brackets 2026-12-12; medians of 3 calls, so
+expect ±30 %): Bosh3 19.6 ms [13.3], Tsit5 14.4 [15.5], Dopri5 14.7 [15.8], Kvaerno5 57.0 [46.5],
+Kvaerno3 145 [130] (implicit solvers take far fewer steps but each costs Newton iterations with the
+policy inside the Jacobian) — for one trajectory the explicit pairs are within the noise of each
+other. For a minibatch of 64, what training solves: Bosh3 154 ms [276] vs Tsit5 227 [221], and in
+in-process A/Bs with alternating calls (the steadier measure) Tsit5 ran at 0.84 (one core) and 0.91
+(two cores) of Bosh3's speed; the 64 trajectories of the 557-minute test sequence (the set-up of
+``benchmarks/bench_forward.py``) 0.78 s vs 0.97 s in one side-by-side run. Bosh3 is chosen for
+the training horizon. At 200 min the choices are within the machine's noise of each other (Bosh3
+157 ms [205], Tsit5 172 [242], Kvaerno3 174 [265]; earlier runs ranked them differently; Bosh3's
+≈ 2850 steps exceed the 1024 default checkpoints there, so part of the solve is recomputed), so
+for long horizons Tsit5 or Kvaerno3 are as good a choice. Bosh3's gradients agree with
 a Tsit5 1e-8/1e-10 reference to 5e-8 (Tsit5's to 6e-9) and the objective to ≈ 1e-7, well inside the
 tolerance; second-order pairs (Heun, Midpoint, Ralston) are accuracy-limited and ran out of steps.
 For much tighter tolerances pass a higher-order pair (``SolverOptions(solver=diffrax.Tsit5(),
@@ -61,8 +63,9 @@ of B values and the policy's layers are plain matrix products; the same vector f
 ``jax.vmap`` over member rows took 1.4–1.6× the time (forward 41 → 25 ms, gradient 240 → 176 ms
 for a minibatch of 64 over 20 min in one run). The
 alternative, ``"vmap"``, vmaps whole solves, each member with its own steps. Measured on one
-gradient of a minibatch-64 training loss (20 min, 2 cores; ``benchmarks/bench_solvers.py``):
-joint 182 ms [163], vmap 330 ms [368] (forward 24 [29] vs 41 [52] ms), because a vmapped
+gradient of a minibatch-64 training loss (20 min, 2 cores; ``benchmarks/bench_solvers.py``, the
+two latest committed runs as above): joint 154 ms [276], vmap 298 ms [453] (forward 26.5 [28.5]
+vs 41.9 [49.4] ms), because a vmapped
 adaptive loop runs
 all members' bookkeeping (step-size control, checkpoint writes at per-member indices) masked until
 the slowest member finishes, whereas the members here take nearly the same steps anyway (the
@@ -119,9 +122,10 @@ __all__ = [
 #: (``max_steps`` = 864 there), so reverse mode recomputes nothing; longer solves recompute from
 #: the checkpoints. Memory ≈ 3 × B × (2n + 2) float64 per checkpoint (≈ 70 MB at B = 64 and
 #: 864 checkpoints for the 25-stage column). Measured on one minibatch-64 gradient (Bosh3, 20 min,
-#: ≈ 320 steps; ``benchmarks/bench_solvers.py``, committed run [the one before]): checkpoint at
-#: every step 182 ms [163], 256 checkpoints 176 ms [207], diffrax's default √(2·max_steps) ≈ 42
-#: checkpoints 200 ms [252]; one trajectory 12.7 ms [13.2] against 20.0 ms [20.5] with 256.
+#: ≈ 325 steps; ``benchmarks/bench_solvers.py``, the two latest committed runs as in the module
+#: doc): checkpoint at every step 154 ms [276], 256 checkpoints 169 ms [222], diffrax's default
+#: √(2·max_steps) ≈ 42 checkpoints 201 ms [234]; one trajectory 19.6 ms [13.3] against 17.6 ms
+#: [23.3] with 256 (within that noise).
 MAX_DEFAULT_CHECKPOINTS = 1024
 
 
