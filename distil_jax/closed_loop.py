@@ -120,10 +120,12 @@ __all__ = [
 #: None)``) a solve is differentiated with ``RecursiveCheckpointAdjoint(checkpoints=min(max_steps,
 #: MAX_DEFAULT_CHECKPOINTS))``: every step of a 20-minute training trajectory is a checkpoint
 #: (``max_steps`` = 864 there), so reverse mode recomputes nothing; longer solves recompute from
-#: the checkpoints. Memory ≈ 3 × B × (2n + 2) float64 per checkpoint (≈ 70 MB at B = 64 and
-#: 864 checkpoints for the 25-stage column). Measured on one minibatch-64 gradient (Bosh3, 20 min,
-#: ≈ 325 steps; ``benchmarks/bench_solvers.py``, the two latest committed runs as in the module
-#: doc): checkpoint at every step 154 ms [276], 256 checkpoints 169 ms [222], diffrax's default
+#: the checkpoints. Memory ≈ 2 × B × (2n + 2) float64 per checkpoint, the state and Bosh3's
+#: first-same-as-last derivative (≈ 46 MB at B = 64 and 864 checkpoints for the 25-stage column:
+#: two such buffers in the compiled step, and 11 420 pages faulted in per minibatch-64 step).
+#: Measured on one minibatch-64 gradient (Bosh3, 20 min, ≈ 325 steps;
+#: ``benchmarks/bench_solvers.py``, the two latest committed runs as in the module doc):
+#: checkpoint at every step 154 ms [276], 256 checkpoints 169 ms [222], diffrax's default
 #: √(2·max_steps) ≈ 42 checkpoints 201 ms [234]; one trajectory 19.6 ms [13.3] against 17.6 ms
 #: [23.3] with 256 (within that noise).
 MAX_DEFAULT_CHECKPOINTS = 1024
