@@ -4,7 +4,10 @@
 only imported by :mod:`distil_jax.nmpc`; ``dj.NMPC`` imports it on first use.
 """
 
-from . import _numerics  # noqa: F401  (enables float64 before any array is made)
+from . import (
+    _numerics,  # noqa: F401  (enables float64 before any array is made)
+    parallel,
+)
 from ._version import __version__
 from .closed_loop import (
     ClosedLoopSolution,
@@ -76,6 +79,7 @@ __all__ = [
     "iman_conover",
     "load_policy",
     "load_region",
+    "parallel",
     "plot_disturbances",
     "plot_region_violin",
     "preset",

@@ -50,6 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
+        args.argv = list(sys.argv[1:] if argv is None else argv)  # e.g. to start workers
         command = args.command
         if args.command is None:
             parser.print_help()

@@ -39,14 +39,16 @@ loss and the replicated parameters can be read on any process.
 ``SolverOptions(batching="vmap")`` (every member its own steps), not the single-device default
 ``"joint"``: a joint batch shares one error norm over all members, which sharded means a
 cross-device reduction inside every solver step. Measured on 2 forced CPU devices, minibatch 64,
-20 min (``benchmarks/bench_sharding.py``, two runs on the shared 2-core machine): joint
-180–228 ms on one device but 636–814 ms sharded; vmap 439–491 ms on one device and 338–430 ms
-sharded (each device runs its half of the members on its own core).
+20 min (``benchmarks/bench_sharding.py``, the committed runs of 2026-12-12 to 12-15 on shared 2-core
+machines): joint 173–228 ms on one device but 607–814 ms sharded; vmap 300–491 ms on one device
+and 250–430 ms sharded (each device runs its half of the members).
 
 **Forcing devices on a CPU**: ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` must be set
 before JAX is imported. It gives the same results to round-off (tested); on this 2-core machine
-it is no faster than the single-device joint batching (the single-device program already uses
-both cores), so it is for testing the multi-device path, not for speed.
+it is no faster than the single-device joint batching, so it is for testing the multi-device
+path, not for speed. To use a CPU's cores for training, split the minibatch over processes
+instead (:mod:`distil_jax.parallel`, ``distil-jax train --processes N``): each process solves
+its share as one joint ODE on its own core, which halved the minibatch-64 step on two cores.
 """
 
 from __future__ import annotations

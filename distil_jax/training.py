@@ -37,6 +37,9 @@ Choices where the paper and SPEC are silent (a process-control reading of the pa
 * **Randomness.** One seed: ``PRNGKey(seed)`` splits into the initial-policy key and the training
   key; iteration ``i`` of phase ``p`` uses ``fold_in(fold_in(train_key, p), i)``, so a resumed
   run draws exactly the samples an uninterrupted run would.
+* **Processes.** Under ``jax.distributed`` (:mod:`distil_jax.parallel`, ``distil-jax train
+  --processes N``) each minibatch is split equally between the processes
+  (:func:`data_parallel_step`): the same draws, the members solved in N groups.
 * **Trust.** A step whose loss or gradient is non-finite, or in which any trajectory's solve fails,
   leaves parameters and optimiser state untouched and is counted (``n_skipped``; failed
   trajectories in ``n_failed_trajectories``, per iteration in the history). Checkpoints (one file:
@@ -55,6 +58,7 @@ from typing import Any
 
 import equinox as eqx
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -75,6 +79,7 @@ __all__ = [
     "TrainingData",
     "TrainingResult",
     "TrainState",
+    "data_parallel_step",
     "disturbance_levels",
     "elastic_net",
     "evaluate",
@@ -428,7 +433,7 @@ _RMSPROP = optax.inject_hyperparams(optax.rmsprop)(
 )
 
 
-_TRACE_COUNT = {"make_step": 0}
+_TRACE_COUNT = {"make_step": 0, "data_parallel_step": 0}
 
 
 def make_step(
@@ -497,6 +502,10 @@ def _train_step(state, static, column, batch, horizon, l1, l2_mix, optim, opts):
     (loss, (J, ok)), grads = eqx.filter_value_and_grad(_loss, has_aux=True)(
         state.params, static, column, batch, horizon, l1, l2_mix, opts
     )
+    return _guarded_update(state, loss, grads, J, ok, optim)
+
+
+def _guarded_update(state, loss, grads, J, ok, optim):
     grads_finite = jnp.all(
         jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree_util.tree_leaves(grads)])
     )
@@ -516,6 +525,92 @@ def _train_step(state, static, column, batch, horizon, l1, l2_mix, optim, opts):
         n_failed_trajectories=state.n_failed_trajectories + jnp.sum(~ok),
     )
     return new_state, loss, {"J": J, "ok": ok, "skipped": ~good}
+
+
+# --------------------------------------------------------------------------- data parallel
+def data_parallel_step(
+    state: TrainState,
+    static,
+    column: Column,
+    data: TrainingData,
+    key: PRNGKeyArray,
+    batch_size: int,
+    horizon: float,
+    l1,
+    l2_mix,
+    replace: bool,
+    optim: optax.GradientTransformation,
+    opts: SolverOptions,
+):
+    """:func:`make_step` with the minibatch split over the processes of a ``jax.distributed``
+    run (:mod:`distil_jax.parallel`): every process draws the same minibatch from ``key``,
+    solves and differentiates its own contiguous ``batch_size / process_count()`` members (one
+    joint solve, on its own device), the per-process losses, gradients and per-member results
+    are gathered to every process in one collective, and every process applies the same
+    guarded update to the same averaged gradient, so the replicated state stays identical.
+
+    Same arguments and return value as :func:`make_step`. The members are solved in
+    ``process_count()`` groups instead of one, so the step equals the single-process step to
+    the solver tolerance, not to round-off. ``batch_size`` must be a multiple of the number of
+    processes (ValueError otherwise).
+    """
+    from jax.experimental import multihost_utils
+
+    n_proc, rank = jax.process_count(), jax.process_index()
+    if batch_size % n_proc:
+        raise ValueError(
+            f"the minibatch size ({batch_size}) must be a multiple of the number of processes "
+            f"({n_proc}) to split it between them."
+        )
+    l1 = jnp.asarray(l1, jnp.float64)
+    l2_mix = jnp.asarray(l2_mix, jnp.float64)
+    local = _local_loss_and_grads(
+        state.params,
+        static,
+        column,
+        data,
+        key,
+        int(batch_size),
+        float(horizon),
+        l1,
+        l2_mix,
+        bool(replace),
+        opts,
+        rank,
+        n_proc,
+    )
+    gathered = multihost_utils.process_allgather(local)  # (n_proc, L), NumPy, on every process
+    return _apply_gathered(state, jnp.asarray(gathered), int(batch_size) // n_proc, optim)
+
+
+@eqx.filter_jit
+def _local_loss_and_grads(
+    params, static, column, data, key, batch_size, horizon, l1, l2_mix, replace, opts, rank, n_proc
+):
+    """This process's share of :func:`data_parallel_step`: ``[loss, gradient, J, ok]`` flat."""
+    _TRACE_COUNT["data_parallel_step"] += 1
+    b = batch_size // n_proc
+    batch = tuple(
+        a[rank * b : (rank + 1) * b] for a in sample_batch(key, data, batch_size, replace)
+    )
+    (loss, (J, ok)), grads = eqx.filter_value_and_grad(_loss, has_aux=True)(
+        params, static, column, batch, horizon, l1, l2_mix, opts
+    )
+    flat, _ = jax.flatten_util.ravel_pytree(grads)
+    return jnp.concatenate([loss[None], flat, J, ok.astype(jnp.float64)])
+
+
+@eqx.filter_jit
+def _apply_gathered(state, gathered, b, optim):
+    _, unravel = jax.flatten_util.ravel_pytree(state.params)
+    n = gathered.shape[1] - 1 - 2 * b
+    # Equal shares: the mean of the shares' losses (each mean J plus the same penalty) and
+    # gradients is the whole minibatch's.
+    loss = jnp.mean(gathered[:, 0])
+    grads = unravel(jnp.mean(gathered[:, 1 : 1 + n], axis=0))
+    J = gathered[:, 1 + n : 1 + n + b].reshape(-1)
+    ok = gathered[:, 1 + n + b :].reshape(-1) > 0.5
+    return _guarded_update(state, loss, grads, J, ok, optim)
 
 
 #: The update for a given minibatch ``(z0s, noises, ds)``, jitted: the guarded RMSProp step of
@@ -672,6 +767,12 @@ def train(
     from this policy instead of the seed's :class:`MLPPolicy` (any :class:`AbstractPolicy`;
     the κ_reg retrain needs an MLPPolicy); ``config.names`` (and, for an MLPPolicy,
     ``config.width``) are then replaced by the policy's own in the result's config.
+
+    In a ``jax.distributed`` run of several processes (:mod:`distil_jax.parallel`) every
+    process calls ``train`` with the same arguments; each step is then
+    :func:`data_parallel_step` (every minibatch size must be a multiple of the number of
+    processes), every process returns the same result, and only process 0 shows progress and
+    writes the checkpoint (``callback`` is called on every process).
     """
     if not isinstance(seed, int) or isinstance(seed, bool):
         raise ValueError(f"seed must be an integer; got {seed!r}.")
@@ -680,11 +781,20 @@ def train(
     opts = SolverOptions(rtol=config.rtol, atol=config.atol) if options is None else options
     data = make_training_data(column, config, initial_states, noise_set, noise_model)
     N = data.initial_states.shape[0]
+    n_proc = jax.process_count()
     for _, b in config.schedule:
         if not config.replace and b > N:
             raise ValueError(
                 f"batch size {b} exceeds the {N} initial states; cannot sample without replacement."
             )
+        if b % n_proc:
+            raise ValueError(
+                f"batch size {b} is not a multiple of the {n_proc} processes of this "
+                "jax.distributed run; the minibatch is split equally between them."
+            )
+    step_fn = make_step if n_proc == 1 else data_parallel_step
+    # A data-parallel run keeps identical state on every process; one of them writes.
+    writer = jax.process_index() == 0
     if policy is None:
         init = initial_policy(column, config, seed)
     elif not isinstance(policy, AbstractPolicy):
@@ -742,7 +852,7 @@ def train(
         policy = eqx.combine(state.params, static)
 
     bar = None
-    if progress:
+    if progress and writer:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=n_phases * config.iterations, desc=f"train {config.preset}", unit="it")
@@ -762,7 +872,7 @@ def train(
                 key = jax.random.fold_in(phase_key, i)
                 if config.final_learning_rate is not None:
                     state = _with_learning_rate(state, learning_rate_at(config, i))
-                state, loss, info = make_step(
+                state, loss, info = step_fn(
                     state,
                     static,
                     column,
@@ -790,7 +900,8 @@ def train(
                         skipped=int(state.n_skipped),
                     )
                 done = i + 1
-                if ckpt is not None and (done % checkpoint_every == 0 or done == config.iterations):
+                due = done % checkpoint_every == 0 or done == config.iterations
+                if ckpt is not None and writer and due:
                     pen = (
                         None
                         if penalised_policy is None

@@ -12,6 +12,11 @@ is ``OUT.ckpt`` (every ``--checkpoint-every`` iterations, atomic); ``--resume`` 
 it. An existing policy, or the checkpoint of an unfinished run (without ``--resume``), is never
 overwritten without ``--force`` (checked before training). The last stdout line is a JSON
 summary.
+
+``--processes N`` (N > 1) checks the arguments, then starts N workers of the same command that
+split every minibatch between them (:mod:`distil_jax.parallel`; each minibatch size must be a
+multiple of N); worker 0 shows progress, writes the checkpoint and the policy (its metadata
+records ``processes``) and prints the summary.
 """
 
 from __future__ import annotations
@@ -51,6 +56,13 @@ def register(sub) -> None:
         "--force", action="store_true", help="overwrite an existing policy or checkpoint"
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--processes",
+        type=int,
+        default=1,
+        metavar="N",
+        help="data-parallel over N local processes, one core each (distil_jax.parallel)",
+    )
     p.set_defaults(func=run)
 
 
@@ -93,6 +105,11 @@ def load_region_file(path: str, column) -> tuple:
 
 
 def run(args) -> int:
+    from .. import parallel
+
+    # A worker of a `--processes N` run joins the others before any JAX work.
+    worker = parallel.initialize()
+
     import jax
 
     from ..column import Column
@@ -133,15 +150,27 @@ def run(args) -> int:
             f"a checkpoint of an unfinished run exists at {ckpt}: continue it with --resume, or "
             "pass --force to start afresh (the checkpoint is then overwritten)."
         )
+    if args.processes < 1:
+        raise UserInputError(f"--processes must be a positive integer; got {args.processes}.")
+    if args.processes > 1 and not worker:
+        bad = sorted({b for _, b in config.schedule if b % args.processes})
+        if bad:
+            raise UserInputError(
+                f"--processes {args.processes}: the minibatch size(s) {bad} are not multiples "
+                "of the number of processes (each process takes an equal share); set --batch."
+            )
+        return parallel.launch(["-m", "distil_jax.cli", *args.argv], args.processes)
+    rank0 = jax.process_index() == 0
     column = Column()
     if args.region is not None:
         states, noise = load_region_file(args.region, column)
     else:
-        print(
-            "distil-jax train: no --region given; using 200 states of short open-loop runs "
-            "around the steady state as initial states.",
-            file=sys.stderr,
-        )
+        if rank0:
+            print(
+                "distil-jax train: no --region given; using 200 states of short open-loop runs "
+                "around the steady state as initial states.",
+                file=sys.stderr,
+            )
         states, noise = open_loop_states(column, jax.random.PRNGKey(args.seed + 7919), 200), None
     result = train(
         column,
@@ -154,9 +183,15 @@ def run(args) -> int:
         resume=args.resume,
         progress=not args.no_progress,
     )
+    if not rank0:  # the same result as process 0's, which saves it
+        return 0
     summary = result.summary()
     paths = save_training_result(
-        args.out, result, column=column, extra={"region": args.region}, force=args.force
+        args.out,
+        result,
+        column=column,
+        extra={"region": args.region, "processes": jax.process_count()},
+        force=args.force,
     )
     print(
         json.dumps(

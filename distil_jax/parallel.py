@@ -1,0 +1,163 @@
+"""Data-parallel training over several processes (``jax.distributed``), on one host or many.
+
+A training step's minibatch members are independent closed loops, so N processes can each solve
+and differentiate ``B / N`` of them and average the gradients
+(:func:`distil_jax.training.data_parallel_step`; :func:`distil_jax.training.train` uses it
+whenever ``jax.process_count() > 1``). Every process draws the same minibatch from the same key
+and takes its contiguous share; one collective per step gathers the shares' losses, gradients and
+per-member results; every process then applies the same update, so the policy and optimiser
+state stay identical on all of them, and only process 0 shows progress and writes checkpoints.
+
+**Why on a CPU.** XLA's CPU thread pool cannot spread one small ODE step over several cores: on
+the project's 2-core machine the minibatch-64 gradient ran no faster on two cores than on one,
+whereas two one-core processes with 32 members each ran side by side in the time of one
+(``benchmarks/bench_gradient.py`` measures it). So on a multi-core CPU the cores are used by
+processes, one per core.
+
+**One host, from the command line**::
+
+    distil-jax train --preset all --batch 64 --processes 2 --out runs/all
+
+starts two worker processes of the same command (each pinned to its own core when there are
+enough cores; the coordinator on a free local port), waits for them, and ends all of them if one
+fails or on Ctrl-C. Process 0 writes the policy, the checkpoint and the summary.
+
+**From Python**, start the same script N times and call, before any other JAX work::
+
+    from distil_jax import parallel
+    parallel.initialize(num_processes=2, process_id=i, coordinator="127.0.0.1:8476")
+    result = dj.train(column, config, states, ...)   # identical result on every process
+
+or let :func:`launch` start the N processes of a script. **Several hosts**: call
+``jax.distributed.initialize(...)`` as on any JAX cluster (on SLURM/Open MPI without arguments)
+and run the same script on every host; nothing else changes.
+
+What to expect: the members are solved in N groups instead of one joint ODE, so a step equals
+the single-process step to the solver tolerance, not to round-off (a resumed run still ends
+bit-identical to an uninterrupted one with the same number of processes). Every minibatch size of
+the schedule must be a multiple of N (checked before any work). The collective is a few
+kilobytes per step (gloo over TCP on CPU: ≈ 1 ms).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+
+__all__ = ["ENV_COORDINATOR", "ENV_NUM_PROCESSES", "ENV_PROCESS_ID", "initialize", "launch"]
+
+#: Environment variables :func:`launch` gives each worker (read by :func:`initialize`).
+ENV_COORDINATOR = "DISTIL_JAX_COORDINATOR"
+ENV_NUM_PROCESSES = "DISTIL_JAX_NUM_PROCESSES"
+ENV_PROCESS_ID = "DISTIL_JAX_PROCESS_ID"
+
+
+def _check_count(n, what: str) -> int:
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+        raise ValueError(f"{what} must be a positive integer; got {n!r}.")
+    return n
+
+
+def initialize(
+    num_processes: int | None = None,
+    process_id: int | None = None,
+    coordinator: str | None = None,
+    *,
+    pin_core: bool = True,
+) -> bool:
+    """Join a data-parallel run of ``num_processes`` processes on this host (or several).
+
+    Arguments default to the environment variables :func:`launch` sets; without them and without
+    arguments nothing happens and ``False`` is returned (a plain single-process run). With
+    ``pin_core`` and at least ``num_processes`` usable cores, process ``i`` is restricted to the
+    ``i``-th of them, so that XLA sizes its thread pool to one core. Must be called before any
+    JAX computation (``jax.distributed.initialize``'s rule). Returns ``True`` once joined.
+    """
+    env = os.environ
+    if num_processes is None and process_id is None and coordinator is None:
+        if ENV_NUM_PROCESSES not in env:
+            return False
+        num_processes = int(env[ENV_NUM_PROCESSES])
+        process_id = int(env[ENV_PROCESS_ID])
+        coordinator = env[ENV_COORDINATOR]
+    _check_count(num_processes, "num_processes")
+    if not isinstance(process_id, int) or not 0 <= process_id < num_processes:
+        raise ValueError(f"process_id must be in [0, {num_processes}); got {process_id!r}.")
+    if not isinstance(coordinator, str) or ":" not in coordinator:
+        raise ValueError(f"coordinator must be 'host:port'; got {coordinator!r}.")
+    if pin_core and hasattr(os, "sched_setaffinity"):
+        cores = sorted(os.sched_getaffinity(0))
+        if len(cores) >= num_processes:
+            os.sched_setaffinity(0, {cores[process_id]})
+    import jax
+
+    jax.distributed.initialize(
+        coordinator_address=coordinator, num_processes=num_processes, process_id=process_id
+    )
+    return True
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def launch(python_args: Sequence[str], num_processes: int, *, poll: float = 0.2) -> int:
+    """Run ``python *python_args`` (e.g. ``["script.py", ...]`` or ``["-m", "pkg", ...]``) as
+    ``num_processes`` workers of one data-parallel run on this host, each calling
+    :func:`initialize` without arguments, and wait for them; returns the first non-zero exit
+    code (the other workers are then ended) or 0. Worker 0 keeps this process's stdout; the
+    others' stdout is discarded (their stderr is kept, so that an error in any of them is
+    seen). Ctrl-C is passed on to the workers and 130 returned."""
+    _check_count(num_processes, "num_processes")
+    coordinator = f"127.0.0.1:{_free_port()}"
+    procs = []
+    for i in range(num_processes):
+        env = dict(
+            os.environ,
+            **{
+                ENV_COORDINATOR: coordinator,
+                ENV_NUM_PROCESSES: str(num_processes),
+                ENV_PROCESS_ID: str(i),
+            },
+        )
+        procs.append(
+            subprocess.Popen(
+                [sys.executable, *python_args],
+                env=env,
+                stdout=None if i == 0 else subprocess.DEVNULL,
+            )
+        )
+    try:
+        while True:
+            codes = [p.poll() for p in procs]
+            failed = [c for c in codes if c not in (None, 0)]
+            if failed:
+                _end(procs)
+                return failed[0]
+            if all(c == 0 for c in codes):
+                return 0
+            time.sleep(poll)
+    except KeyboardInterrupt:
+        _end(procs, sig=signal.SIGINT, grace=10.0)
+        return 130
+
+
+def _end(procs, sig=signal.SIGTERM, grace: float = 5.0) -> None:
+    """Signal the workers still running, give them ``grace`` seconds, then kill the rest."""
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(sig)
+    deadline = time.monotonic() + grace
+    for p in procs:
+        try:
+            p.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
