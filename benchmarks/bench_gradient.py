@@ -124,11 +124,98 @@ def _compare(quick: bool) -> dict:
     }
 
 
+def _data_parallel_worker(quick: bool, out: str) -> None:
+    """One of the processes of :func:`_data_parallel` (started by ``parallel.launch``)."""
+    import json
+
+    from distil_jax import parallel
+
+    parallel.initialize()  # before any JAX work; pins this process to its own core
+    import jax.numpy as jnp
+    import torch
+    from jax.experimental import multihost_utils
+
+    from benchmarks import _torch_baseline as tb
+    from distil_jax import training
+
+    torch.set_num_threads(1)
+    horizon = 2.0 if quick else 20.0
+    batch = 4 if quick else 64
+    repeats = 1 if quick else 9
+    n, rank = jax.process_count(), jax.process_index()
+    setup = training_setup(
+        horizon=horizon,
+        n_states=8 if quick else 64,
+        initial_states="equimolar" if quick else "open_loop",
+    )
+    loop = tb.TorchClosedLoop(setup.column, setup.policy)
+    torch_step = tb.make_step(loop, learning_rate=setup.config.learning_rate, decay=0.9, eps=1e-8)
+    rtol, atol, c = setup.config.rtol, setup.config.atol, setup.config
+    share = slice(rank * batch // n, (rank + 1) * batch // n)
+    jax_times, torch_times, diffs = [], [], []
+    for i in range(repeats + 1):
+        key = jax.random.fold_in(jax.random.PRNGKey(100 + batch), i)
+        multihost_utils.sync_global_devices(f"jax {i}")
+        start = time.perf_counter()
+        state, loss, info = training.data_parallel_step(
+            setup.state, setup.static, setup.column, setup.data, key, batch, horizon,
+            jnp.asarray(c.l1), jnp.asarray(c.l2_mix), c.replace, setup.optim, setup.options,
+        )  # fmt: skip
+        jax.block_until_ready((state, loss))
+        jax_times.append(time.perf_counter() - start)
+        setup.state = state
+        if bool(info["skipped"]):
+            raise RuntimeError(f"data-parallel step {i} was skipped")
+        z0s, noises, ds = (np.asarray(a)[share] for a in setup.samples(key, batch))
+        multihost_utils.sync_global_devices(f"torch {i}")
+        start = time.perf_counter()
+        loss_t = torch_step(z0s.T, ds.T, noises.T, horizon, rtol=rtol, atol=atol)
+        mine = time.perf_counter() - start
+        # torch's data-parallel step ends with the slower process (its gradient exchange is
+        # not done, nor counted: in torch's favour)
+        times, losses = multihost_utils.process_allgather(np.array([mine, loss_t])).T
+        torch_times.append(float(np.max(times)))
+        diffs.append(abs(float(np.mean(losses)) - float(loss)) / abs(float(loss)))
+    if rank == 0:
+        with open(out, "w") as f:
+            json.dump({"jax": jax_times, "torch": torch_times, "diffs": diffs, "n": n}, f)
+
+
+def _data_parallel(quick: bool) -> dict:
+    """Minibatch 64 split over 2 processes of one core each, both sides (see run's notes)."""
+    import json
+    import tempfile
+
+    from distil_jax import parallel
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "dp.json")
+        code = (
+            f"import sys; sys.path.insert(0, {root!r})\n"
+            "from benchmarks.bench_gradient import _data_parallel_worker\n"
+            f"_data_parallel_worker({quick!r}, {out!r})\n"
+        )
+        if parallel.launch(["-c", code], 2) != 0:
+            raise RuntimeError("the data-parallel gradient benchmark's workers failed")
+        with open(out) as f:
+            r = json.load(f)
+    tj, tt = Timing(r["jax"][0], r["jax"][1:]), Timing(r["torch"][0], r["torch"][1:])
+    return {"distil_jax": tj.as_dict(), "torch": tt.as_dict(), "ratio": tt.median / tj.median,
+            "loss_rel_diff": r["diffs"], "processes": r["n"], "batch": 4 if quick else 64,
+            "row": [f"batch {4 if quick else 64}", f"{r['n']} × 1 (processes)",
+                    f"{tj.median * 1e3:.1f}", f"{tj.compile:.1f}", f"{tt.median * 1e3:.0f}", "",
+                    f"{tt.median / tj.median:.1f}", ">= 20" if not quick else "",
+                    f"{r['diffs'][0]:.1e}", "", ""]}  # fmt: skip
+
+
 def run(quick: bool = False) -> Result:
     full = _compare(quick)
     runs = [full]
+    dp = None
     if hasattr(os, "sched_setaffinity") and full["cores"] > 1:
         runs.append(run_in_child("benchmarks.bench_gradient:_compare", {"quick": quick}, cores=1))
+        dp = _data_parallel(quick)
     rows, figures = [], []
     for r in runs:
         rows += r["rows"]
@@ -141,6 +228,16 @@ def run(quick: bool = False) -> Result:
                     TARGETS.get(int(batch), ""),
                 )
             )
+    if dp is not None:
+        rows.append(dp.pop("row"))
+        figures.append(
+            Figure(
+                f"torchdiffeq / distil_jax, batch {dp['batch']}, both data-parallel over "
+                f"{dp['processes']} one-core processes",
+                dp["ratio"],
+                TARGETS.get(dp["batch"], ""),
+            )
+        )
     horizon, rtol, atol, repeats = (full[k] for k in ("horizon", "rtol", "atol", "repeats"))
     notes = [
         f"Horizon {horizon} min, rtol {rtol}, atol {atol}; medians of {repeats} steps after a "
@@ -155,6 +252,14 @@ def run(quick: bool = False) -> Result:
         "re-run in a child process restricted to one core (sched_setaffinity, as `taskset -c 0` "
         "does), so that XLA sizes its thread pool to 1 and its many small kernels need no "
         "hand-over between threads; torch's time hardly depends on it.",
+        "The 'processes' row: the minibatch split over 2 processes of one core each, both "
+        "sides. distil_jax: distil_jax.training.data_parallel_step (each process one joint "
+        "solve of its 32 members, the gradients gathered and averaged, the same update on "
+        "both; what `distil-jax train --processes 2` runs), timed in process 0. torch: each "
+        "process the torch step on its 32 members with 1 thread, side by side; its time is "
+        "the slower process's, without any gradient exchange (in torch's favour). 'loss rel. "
+        "diff': the mean of torch's two losses against distil_jax's (the torch processes "
+        "update their own parameters, so the two sides drift apart after the first step).",
     ]
     return Result(
         name="gradient",
@@ -175,5 +280,9 @@ def run(quick: bool = False) -> Result:
         ],
         rows=rows,
         notes=notes,
-        data={"all_cores": full, **({"one_core": runs[1]} if len(runs) > 1 else {})},
+        data={
+            "all_cores": full,
+            **({"one_core": runs[1]} if len(runs) > 1 else {}),
+            **({"data_parallel": dp} if dp is not None else {}),
+        },
     )

@@ -6,9 +6,11 @@ loss and its gradient (:func:`distil_jax.sharding.loss_and_grad`: the loss of
 :mod:`distil_jax.training`, reverse mode through the closed loop) are computed for one minibatch
 on one device and with the batch sharded over both devices, and the results compared.
 
-On a 2-core CPU the single-device program already uses both cores (XLA's intra-op threads), so the
-forced devices only split the same cores: expect no speed-up — the point is that a user with GPUs
-or several hosts gets data parallelism by configuration (see :mod:`distil_jax.sharding`).
+On a 2-core CPU the forced devices share one process and its cores: expect little or no
+speed-up — the point is that a user with GPUs or several hosts gets data parallelism by
+configuration (see :mod:`distil_jax.sharding`). Splitting the minibatch over one-core
+*processes* does pay on a CPU (:mod:`distil_jax.parallel`; measured by item 1,
+``benchmarks/bench_gradient.py``).
 """
 
 from __future__ import annotations

@@ -40,9 +40,12 @@ def test_gradient_benchmark_tiny():
     r = _check(bench_gradient.run(quick=True), "gradient")
     runs = r.data
     if hasattr(os, "sched_setaffinity") and runs["all_cores"]["cores"] > 1:
-        # The comparison is re-run in a child restricted to one core.
+        # The comparison is re-run in a child restricted to one core, and data-parallel.
         assert runs["one_core"]["cores"] == 1
-        assert len(r.rows) == 2 * len(runs["all_cores"]["rows"])
+        assert len(r.rows) == 2 * len(runs["all_cores"]["rows"]) + 1
+        dp = runs.pop("data_parallel")
+        assert dp["processes"] == 2 and dp["ratio"] > 0 and math.isfinite(dp["ratio"])
+        assert dp["loss_rel_diff"][0] < 1e-4  # the first step: same policy on both sides
     for run in runs.values():
         assert run["data"]
         for entry in run["data"].values():
