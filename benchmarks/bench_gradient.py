@@ -157,7 +157,7 @@ def _data_parallel_worker(quick: bool, out: str) -> None:
         key = jax.random.fold_in(jax.random.PRNGKey(100 + batch), i)
         multihost_utils.sync_global_devices(f"jax {i}")
         start = time.perf_counter()
-        state, loss, info = training.data_parallel_step(
+        state, loss, info = training.make_step(  # split: 2 processes
             setup.state, setup.static, setup.column, setup.data, key, batch, horizon,
             jnp.asarray(c.l1), jnp.asarray(c.l2_mix), c.replace, setup.optim, setup.options,
         )  # fmt: skip
@@ -253,13 +253,13 @@ def run(quick: bool = False) -> Result:
         "does), so that XLA sizes its thread pool to 1 and its many small kernels need no "
         "hand-over between threads; torch's time hardly depends on it.",
         "The 'processes' row: the minibatch split over 2 processes of one core each, both "
-        "sides. distil_jax: distil_jax.training.data_parallel_step (each process one joint "
-        "solve of its 32 members, the gradients gathered and averaged, the same update on "
-        "both; what `distil-jax train --processes 2` runs), timed in process 0. torch: each "
-        "process the torch step on its 32 members with 1 thread, side by side; its time is "
-        "the slower process's, without any gradient exchange (in torch's favour). 'loss rel. "
-        "diff': the mean of torch's two losses against distil_jax's (the torch processes "
-        "update their own parameters, so the two sides drift apart after the first step).",
+        "sides. distil_jax: distil_jax.training.make_step under jax.distributed (each process "
+        "one joint solve of its 32 members, the gradients gathered and averaged, the same "
+        "update on both; what `distil-jax train --processes 2` runs), timed in process 0. "
+        "torch: each process the torch step on its 32 members with 1 thread, side by side; its "
+        "time is the slower process's, without any gradient exchange (in torch's favour). "
+        "'loss rel. diff' there: the first step's, the mean of torch's two losses against "
+        "distil_jax's (the torch processes then update their own parameters apart).",
     ]
     return Result(
         name="gradient",

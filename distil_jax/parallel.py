@@ -2,8 +2,8 @@
 
 A training step's minibatch members are independent closed loops, so N processes can each solve
 and differentiate ``B / N`` of them and average the gradients
-(:func:`distil_jax.training.data_parallel_step`; :func:`distil_jax.training.train` uses it
-whenever ``jax.process_count() > 1``). Every process draws the same minibatch from the same key
+(:func:`distil_jax.training.make_step` does so whenever ``jax.process_count() > 1``, and
+:func:`distil_jax.training.train` with it). Every process draws the same minibatch from the same key
 and takes its contiguous share; one collective per step gathers the shares' losses, gradients and
 per-member results; every process then applies the same update, so the policy and optimiser
 state stay identical on all of them, and only process 0 shows progress and writes checkpoints.

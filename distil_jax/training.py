@@ -39,7 +39,7 @@ Choices where the paper and SPEC are silent (a process-control reading of the pa
   run draws exactly the samples an uninterrupted run would.
 * **Processes.** Under ``jax.distributed`` (:mod:`distil_jax.parallel`, ``distil-jax train
   --processes N``) each minibatch is split equally between the processes
-  (:func:`data_parallel_step`): the same draws, the members solved in N groups.
+  (:func:`make_step`): the same draws, the members solved in N groups.
 * **Trust.** A step whose loss or gradient is non-finite, or in which any trajectory's solve fails,
   leaves parameters and optimiser state untouched and is counted (``n_skipped``; failed
   trajectories in ``n_failed_trajectories``, per iteration in the history). Checkpoints (one file:
@@ -79,7 +79,6 @@ __all__ = [
     "TrainingData",
     "TrainingResult",
     "TrainState",
-    "data_parallel_step",
     "disturbance_levels",
     "elastic_net",
     "evaluate",
@@ -458,24 +457,26 @@ def make_step(
     (the elastic net's λ1, λ2) and the learning rate (in ``state.opt_state``) are traced.
     Returns ``(new_state, loss, info)`` where ``info`` has per-trajectory ``J`` and ``ok`` and the
     flag ``skipped`` (the update was not applied: non-finite loss/gradient or a failed solve).
+
+    **Several processes.** In a ``jax.distributed`` run (:mod:`distil_jax.parallel`) every
+    process calls ``make_step`` with the same arguments and the minibatch is split between them:
+    every process draws the same minibatch from ``key``, solves and differentiates its own
+    contiguous ``batch_size / process_count()`` members (one joint solve, on its own device),
+    the shares' losses, gradients and per-member results are gathered to every process in one
+    collective, and every process applies the same guarded update to the same averaged gradient,
+    so the state stays identical on all of them. The members are then solved in
+    ``process_count()`` groups instead of one, so the step equals the one-process step to the
+    solver tolerance, not to round-off. ``batch_size`` must be a multiple of the number of
+    processes (ValueError otherwise).
     """
     # Normalise the traced scalars so that a Python float and an array hit the same compilation.
     l1 = jnp.asarray(l1, jnp.float64)
     l2_mix = jnp.asarray(l2_mix, jnp.float64)
-    return _make_step(
-        state,
-        static,
-        column,
-        data,
-        key,
-        int(batch_size),
-        float(horizon),
-        l1,
-        l2_mix,
-        bool(replace),
-        optim,
-        opts,
-    )
+    args = (state, static, column, data, key, int(batch_size), float(horizon), l1, l2_mix)
+    args += (bool(replace), optim, opts)
+    if jax.process_count() == 1:
+        return _make_step(*args)
+    return _data_parallel_step(*args)
 
 
 @eqx.filter_jit
@@ -528,32 +529,8 @@ def _guarded_update(state, loss, grads, J, ok, optim):
 
 
 # --------------------------------------------------------------------------- data parallel
-def data_parallel_step(
-    state: TrainState,
-    static,
-    column: Column,
-    data: TrainingData,
-    key: PRNGKeyArray,
-    batch_size: int,
-    horizon: float,
-    l1,
-    l2_mix,
-    replace: bool,
-    optim: optax.GradientTransformation,
-    opts: SolverOptions,
-):
-    """:func:`make_step` with the minibatch split over the processes of a ``jax.distributed``
-    run (:mod:`distil_jax.parallel`): every process draws the same minibatch from ``key``,
-    solves and differentiates its own contiguous ``batch_size / process_count()`` members (one
-    joint solve, on its own device), the per-process losses, gradients and per-member results
-    are gathered to every process in one collective, and every process applies the same
-    guarded update to the same averaged gradient, so the replicated state stays identical.
-
-    Same arguments and return value as :func:`make_step`. The members are solved in
-    ``process_count()`` groups instead of one, so the step equals the single-process step to
-    the solver tolerance, not to round-off. ``batch_size`` must be a multiple of the number of
-    processes (ValueError otherwise).
-    """
+def _data_parallel_step(state, static, column, data, key, batch_size, *args):
+    """:func:`make_step` over the processes of a ``jax.distributed`` run (its doc)."""
     from jax.experimental import multihost_utils
 
     n_proc, rank = jax.process_count(), jax.process_index()
@@ -562,32 +539,20 @@ def data_parallel_step(
             f"the minibatch size ({batch_size}) must be a multiple of the number of processes "
             f"({n_proc}) to split it between them."
         )
-    l1 = jnp.asarray(l1, jnp.float64)
-    l2_mix = jnp.asarray(l2_mix, jnp.float64)
+    horizon, l1, l2_mix, replace, optim, opts = args
     local = _local_loss_and_grads(
-        state.params,
-        static,
-        column,
-        data,
-        key,
-        int(batch_size),
-        float(horizon),
-        l1,
-        l2_mix,
-        bool(replace),
-        opts,
-        rank,
-        n_proc,
-    )
+        state.params, static, column, data, key, batch_size, horizon, l1, l2_mix, replace, opts,
+        rank, n_proc,
+    )  # fmt: skip
     gathered = multihost_utils.process_allgather(local)  # (n_proc, L), NumPy, on every process
-    return _apply_gathered(state, jnp.asarray(gathered), int(batch_size) // n_proc, optim)
+    return _apply_gathered(state, jnp.asarray(gathered), batch_size // n_proc, optim)
 
 
 @eqx.filter_jit
 def _local_loss_and_grads(
     params, static, column, data, key, batch_size, horizon, l1, l2_mix, replace, opts, rank, n_proc
 ):
-    """This process's share of :func:`data_parallel_step`: ``[loss, gradient, J, ok]`` flat."""
+    """This process's share of a data-parallel step: ``[loss, gradient, J, ok]`` flat."""
     _TRACE_COUNT["data_parallel_step"] += 1
     b = batch_size // n_proc
     batch = tuple(
@@ -769,8 +734,8 @@ def train(
     ``config.width``) are then replaced by the policy's own in the result's config.
 
     In a ``jax.distributed`` run of several processes (:mod:`distil_jax.parallel`) every
-    process calls ``train`` with the same arguments; each step is then
-    :func:`data_parallel_step` (every minibatch size must be a multiple of the number of
+    process calls ``train`` with the same arguments; each step then splits the minibatch
+    between them (:func:`make_step`; every minibatch size must be a multiple of the number of
     processes), every process returns the same result, and only process 0 shows progress and
     writes the checkpoint (``callback`` is called on every process).
     """
@@ -792,7 +757,6 @@ def train(
                 f"batch size {b} is not a multiple of the {n_proc} processes of this "
                 "jax.distributed run; the minibatch is split equally between them."
             )
-    step_fn = make_step if n_proc == 1 else data_parallel_step
     # A data-parallel run keeps identical state on every process; one of them writes.
     writer = jax.process_index() == 0
     if policy is None:
@@ -872,7 +836,7 @@ def train(
                 key = jax.random.fold_in(phase_key, i)
                 if config.final_learning_rate is not None:
                     state = _with_learning_rate(state, learning_rate_at(config, i))
-                state, loss, info = step_fn(
+                state, loss, info = make_step(
                     state,
                     static,
                     column,

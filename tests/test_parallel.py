@@ -1,4 +1,4 @@
-"""Data-parallel training over processes (distil_jax.parallel, training.data_parallel_step).
+"""Data-parallel training over processes (distil_jax.parallel; training.make_step splits).
 
 The multi-process runs are real: two worker processes on this host joined by
 ``jax.distributed`` (gloo over local TCP), started with :func:`distil_jax.parallel.launch`.
