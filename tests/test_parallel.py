@@ -98,6 +98,74 @@ def test_two_processes_train_like_one_and_resume_exactly(tmp_path):
     assert resumed[0]["loss"] == two[0]["loss"]
 
 
+# A worker: one step whose minibatch has a NaN initial state in process 1's share only, then
+# a clean step; writes what each step did.
+NAN_WORKER = textwrap.dedent(
+    """
+    import json, sys
+    from distil_jax import parallel
+    parallel.initialize()
+    import equinox as eqx, jax, jax.numpy as jnp, numpy as np
+    import distil_jax as dj
+    from distil_jax import training as tr
+    from distil_jax.closed_loop import SolverOptions
+
+    col = dj.Column()
+    config = tr.preset("all", horizon=0.5)
+    clean = tr.make_training_data(col, config, tr.open_loop_states(col, jax.random.PRNGKey(11), 8))
+    poisoned = eqx.tree_at(
+        lambda d: d.initial_states, clean, clean.initial_states.at[4:, 3].set(jnp.nan)
+    )
+    params, static = eqx.partition(tr.initial_policy(col, config, 0), eqx.is_inexact_array)
+    optim = tr.make_optimizer(config)
+    state0 = tr.TrainState.initial(params, optim, config.learning_rate)
+    # a key whose two draws put a clean state first (process 0) and a NaN one second (process 1)
+    for k in range(100):
+        key = jax.random.PRNGKey(k)
+        rows = np.isnan(np.asarray(tr.sample_batch(key, poisoned, 2)[0][:, 3]))
+        if not rows[0] and rows[1]:
+            break
+    l1, l2 = jnp.asarray(0.0), jnp.asarray(0.99)
+    step = lambda st, data, key: tr.make_step(
+        st, static, col, data, key, 2, 0.5, l1, l2, True, optim, SolverOptions()
+    )
+    state1, loss1, info1 = step(state0, poisoned, key)
+    state2, loss2, info2 = step(state1, clean, key)
+    same = lambda a, b: all(
+        np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a),
+                                             jax.tree_util.tree_leaves(b))
+    )
+    flat = lambda st: np.concatenate(
+        [np.ravel(np.asarray(a)) for a in jax.tree_util.tree_leaves(st.params)]
+    ).tolist()
+    record = {
+        "skipped": [bool(info1["skipped"]), bool(info2["skipped"])],
+        "ok": np.asarray(info1["ok"]).tolist(),
+        "unchanged": same((state1.params, state1.opt_state), (state0.params, state0.opt_state)),
+        "counters": [int(state2.n_skipped), int(state2.n_failed_trajectories)],
+        "updated": not same(state2.params, state0.params),
+        "params": flat(state2),
+    }
+    with open(sys.argv[1] + f".{jax.process_index()}.json", "w") as f:
+        json.dump(record, f)
+    """
+)
+
+
+@pytest.mark.slow
+def test_a_failed_member_in_one_share_skips_the_step_on_every_process(tmp_path):
+    script = tmp_path / "nan_worker.py"
+    script.write_text(NAN_WORKER)
+    assert parallel.launch([str(script), str(tmp_path / "rec")], 2) == 0
+    recs = [json.loads((tmp_path / f"rec.{r}.json").read_text()) for r in range(2)]
+    for r in recs:
+        assert r["skipped"] == [True, False]  # the bad step is skipped, the next one is not
+        assert r["ok"] == [True, False]  # per member, in minibatch order (process 1's failed)
+        assert r["unchanged"] and r["updated"]
+        assert r["counters"] == [1, 1]
+    assert recs[0]["params"] == recs[1]["params"]
+
+
 def test_minibatch_must_split_equally_between_processes(tmp_path):
     recs = _run(tmp_path, 2, 3, "-", 0, 0)
     for r in recs:
