@@ -35,6 +35,13 @@ TITLE = "Closed-loop gradient step (20-min horizon): distil_jax vs PyTorch + tor
 TARGETS = {1: ">= 100", 64: ">= 20"}
 
 
+def _sizes(quick: bool) -> tuple[float, int, dict]:
+    """Horizon (min), timed steps after the first, and the set-up's arguments."""
+    if quick:
+        return 2.0, 1, {"horizon": 2.0, "n_states": 8, "initial_states": "equimolar"}
+    return 20.0, 9, {"horizon": 20.0, "n_states": 64, "initial_states": "open_loop"}
+
+
 def _compare(quick: bool) -> dict:
     """Both sides, alternately, for each minibatch size: table rows, ratios and raw data."""
     import torch
@@ -42,17 +49,12 @@ def _compare(quick: bool) -> dict:
     from benchmarks import _torch_baseline as tb
     from benchmarks import process_info
 
-    horizon = 2.0 if quick else 20.0
+    horizon, repeats, setup_args = _sizes(quick)
     batches = (2,) if quick else (1, 64)
-    repeats = 1 if quick else 9
     rows, ratios, data = [], {}, {}
     cores = process_info()["cores"]
     for batch in batches:
-        setup = training_setup(
-            horizon=horizon,
-            n_states=8 if quick else 64,
-            initial_states="equimolar" if quick else "open_loop",
-        )
+        setup = training_setup(**setup_args)
         loops = {m: tb.TorchClosedLoop(setup.column, setup.policy) for m in ("dopri5", "bosh3")}
         steps_torch = {
             m: tb.make_step(loop, learning_rate=setup.config.learning_rate, decay=0.9, eps=1e-8)
@@ -139,15 +141,10 @@ def _data_parallel_worker(quick: bool, out: str) -> None:
     from distil_jax import training
 
     torch.set_num_threads(1)
-    horizon = 2.0 if quick else 20.0
+    horizon, repeats, setup_args = _sizes(quick)
     batch = 4 if quick else 64
-    repeats = 1 if quick else 9
     n, rank = jax.process_count(), jax.process_index()
-    setup = training_setup(
-        horizon=horizon,
-        n_states=8 if quick else 64,
-        initial_states="equimolar" if quick else "open_loop",
-    )
+    setup = training_setup(**setup_args)
     loop = tb.TorchClosedLoop(setup.column, setup.policy)
     torch_step = tb.make_step(loop, learning_rate=setup.config.learning_rate, decay=0.9, eps=1e-8)
     rtol, atol, c = setup.config.rtol, setup.config.atol, setup.config
@@ -178,7 +175,9 @@ def _data_parallel_worker(quick: bool, out: str) -> None:
         diffs.append(abs(float(np.mean(losses)) - float(loss)) / abs(float(loss)))
     if rank == 0:
         with open(out, "w") as f:
-            json.dump({"jax": jax_times, "torch": torch_times, "diffs": diffs, "n": n}, f)
+            json.dump(
+                {"jax": jax_times, "torch": torch_times, "diffs": diffs, "n": n, "batch": batch}, f
+            )
 
 
 def _data_parallel(quick: bool) -> dict:
@@ -201,12 +200,19 @@ def _data_parallel(quick: bool) -> dict:
         with open(out) as f:
             r = json.load(f)
     tj, tt = Timing(r["jax"][0], r["jax"][1:]), Timing(r["torch"][0], r["torch"][1:])
-    return {"distil_jax": tj.as_dict(), "torch": tt.as_dict(), "ratio": tt.median / tj.median,
-            "loss_rel_diff": r["diffs"], "processes": r["n"], "batch": 4 if quick else 64,
-            "row": [f"batch {4 if quick else 64}", f"{r['n']} × 1 (processes)",
-                    f"{tj.median * 1e3:.1f}", f"{tj.compile:.1f}", f"{tt.median * 1e3:.0f}", "",
-                    f"{tt.median / tj.median:.1f}", ">= 20" if not quick else "",
-                    f"{r['diffs'][0]:.1e}", "", ""]}  # fmt: skip
+    ratio = tt.median / tj.median
+    row = [f"batch {r['batch']}", f"{r['n']} × 1 (processes)", f"{tj.median * 1e3:.1f}",
+           f"{tj.compile:.1f}", f"{tt.median * 1e3:.0f}", "", f"{ratio:.1f}",
+           TARGETS.get(r["batch"], ""), f"{r['diffs'][0]:.1e}", "", ""]  # fmt: skip
+    return {
+        "distil_jax": tj.as_dict(),
+        "torch": tt.as_dict(),
+        "ratio": ratio,
+        "loss_rel_diff": r["diffs"],
+        "processes": r["n"],
+        "batch": r["batch"],
+        "row": row,
+    }
 
 
 def run(quick: bool = False) -> Result:

@@ -49,7 +49,14 @@ import sys
 import time
 from collections.abc import Sequence
 
-__all__ = ["ENV_COORDINATOR", "ENV_NUM_PROCESSES", "ENV_PROCESS_ID", "initialize", "launch"]
+__all__ = [
+    "ENV_COORDINATOR",
+    "ENV_NUM_PROCESSES",
+    "ENV_PROCESS_ID",
+    "check_split",
+    "initialize",
+    "launch",
+]
 
 #: Environment variables :func:`launch` gives each worker (read by :func:`initialize`).
 ENV_COORDINATOR = "DISTIL_JAX_COORDINATOR"
@@ -61,6 +68,16 @@ def _check_count(n, what: str) -> int:
     if not isinstance(n, int) or isinstance(n, bool) or n < 1:
         raise ValueError(f"{what} must be a positive integer; got {n!r}.")
     return n
+
+
+def check_split(batch_sizes, num_processes: int) -> None:
+    """Raise ValueError unless every minibatch size splits equally between the processes."""
+    bad = sorted({int(b) for b in batch_sizes if int(b) % num_processes})
+    if bad:
+        raise ValueError(
+            f"minibatch size(s) {bad} are not multiples of the {num_processes} processes of this "
+            "data-parallel run (each process takes an equal share)."
+        )
 
 
 def initialize(

@@ -64,7 +64,10 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float, PRNGKeyArray
 
-from . import _numerics  # noqa: F401  (float64)
+from . import (
+    _numerics,  # noqa: F401  (float64)
+    parallel,
+)
 from ._io import atomic_write
 from ._version import __version__
 from .closed_loop import SolverOptions, batch_objective
@@ -534,11 +537,7 @@ def _data_parallel_step(state, static, column, data, key, batch_size, *args):
     from jax.experimental import multihost_utils
 
     n_proc, rank = jax.process_count(), jax.process_index()
-    if batch_size % n_proc:
-        raise ValueError(
-            f"the minibatch size ({batch_size}) must be a multiple of the number of processes "
-            f"({n_proc}) to split it between them."
-        )
+    parallel.check_split([batch_size], n_proc)
     horizon, l1, l2_mix, replace, optim, opts = args
     local = _local_loss_and_grads(
         state.params, static, column, data, key, batch_size, horizon, l1, l2_mix, replace, opts,
@@ -746,17 +745,12 @@ def train(
     opts = SolverOptions(rtol=config.rtol, atol=config.atol) if options is None else options
     data = make_training_data(column, config, initial_states, noise_set, noise_model)
     N = data.initial_states.shape[0]
-    n_proc = jax.process_count()
     for _, b in config.schedule:
         if not config.replace and b > N:
             raise ValueError(
                 f"batch size {b} exceeds the {N} initial states; cannot sample without replacement."
             )
-        if b % n_proc:
-            raise ValueError(
-                f"batch size {b} is not a multiple of the {n_proc} processes of this "
-                "jax.distributed run; the minibatch is split equally between them."
-            )
+    parallel.check_split([b for _, b in config.schedule], jax.process_count())
     # A data-parallel run keeps identical state on every process; one of them writes.
     writer = jax.process_index() == 0
     if policy is None:

@@ -53,6 +53,7 @@ WORKER = textwrap.dedent(
         record = {
             "params": np.concatenate([np.ravel(np.asarray(a)) for a in leaves]).tolist(),
             "loss": res.history["loss"].tolist(),
+            "traces": training._TRACE_COUNT["data_parallel_step"],
         }
     record.update(joined=joined, rank=rank, n=jax.process_count())
     with open(f"{out}.{rank}.json", "w") as f:
@@ -84,6 +85,7 @@ def test_two_processes_train_like_one_and_resume_exactly(tmp_path):
     assert [(r["rank"], r["n"]) for r in two] == [(0, 2), (1, 2)]
     # every process ends with the same policy, to the bit
     assert two[0]["params"] == two[1]["params"] and two[0]["loss"] == two[1]["loss"]
+    assert [r["traces"] for r in two] == [1, 1] and one[0]["traces"] == 0  # traced once
     # two groups of members instead of one joint solve: equal to the solver's tolerance
     np.testing.assert_allclose(two[0]["loss"], one[0]["loss"], rtol=1e-5)
     np.testing.assert_allclose(two[0]["params"], one[0]["params"], rtol=1e-5, atol=1e-6)
@@ -169,7 +171,7 @@ def test_a_failed_member_in_one_share_skips_the_step_on_every_process(tmp_path):
 def test_minibatch_must_split_equally_between_processes(tmp_path):
     recs = _run(tmp_path, 2, 3, "-", 0, 0)
     for r in recs:
-        assert "batch size 3 is not a multiple of the 2 processes" in r["error"]
+        assert "minibatch size(s) [3] are not multiples of the 2 processes" in r["error"]
 
 
 def test_launch_ends_the_others_when_one_worker_fails(tmp_path):
@@ -203,7 +205,7 @@ def test_cli_processes_bad_values_fail_before_any_launch(tmp_path, capsys):
     out = tmp_path / "p"
     argv = ["train", "--preset", "all", "--out", str(out), "--iterations", "2"]
     assert main([*argv, "--batch", "3", "--processes", "2"]) == 2
-    assert "minibatch size(s) [3] are not multiples" in capsys.readouterr().err
+    assert "minibatch size(s) [3] are not multiples of the 2" in capsys.readouterr().err
     assert main([*argv, "--processes", "0"]) == 2
     assert "--processes must be a positive integer" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())

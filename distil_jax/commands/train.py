@@ -153,12 +153,7 @@ def run(args) -> int:
     if args.processes < 1:
         raise UserInputError(f"--processes must be a positive integer; got {args.processes}.")
     if args.processes > 1 and not worker:
-        bad = sorted({b for _, b in config.schedule if b % args.processes})
-        if bad:
-            raise UserInputError(
-                f"--processes {args.processes}: the minibatch size(s) {bad} are not multiples "
-                "of the number of processes (each process takes an equal share); set --batch."
-            )
+        parallel.check_split([b for _, b in config.schedule], args.processes)
         return parallel.launch(["-m", "distil_jax.cli", *args.argv], args.processes)
     rank0 = jax.process_index() == 0
     column = Column()
