@@ -245,8 +245,16 @@ def run(quick: bool = False) -> Result:
                 "%",
             )
         )
+    # The integrator's own work per step (a linear field of the same shape), against the flop
+    # bound of a closed-loop step for the same minibatch: a floor on the flop ratio that no
+    # vector field, however cheap, can go below with this solver.
+    floor = parts["per_step_s"]["integrator only, forward"] / (big * per_step / peak)
+    figures.append(
+        Figure(f"integrator alone per step / flop bound per step, forward, batch {big}", floor, "")
+    )
     data.update(
         {
+            "integrator_floor_ratio": floor,
             "breakdown": parts,
             "vf_flops": f_vf,
             "vf_transcendentals": f_tr,
@@ -270,6 +278,9 @@ def run(quick: bool = False) -> Result:
             "count uses each member's own)."
         ),
         _breakdown_note(parts),
+        f"The integrator alone takes {floor:.1f}× the flop bound of one closed-loop step of the "
+        f"same minibatch ({big} × {per_step:.0f} flops at the peak): with this solver no vector "
+        "field, however cheap, would bring the forward solve's ratio below that.",
     ]
     return Result(
         name="flops",

@@ -43,6 +43,11 @@ ITEM = 3
 TITLE = "Online cost: policy evaluation vs warm-started NMPC solve"
 
 
+def _short(label: str) -> str:
+    """A row label without its 'NN policy, ' / 'no policy: ' prefix (for the ratio rows)."""
+    return label.removeprefix("NN policy, ").removeprefix("no policy: ")
+
+
 def _per_call(fn, inputs, repeats: int) -> float:
     """Median over ``repeats`` of the mean time of one call over ``inputs`` (fresh vectors)."""
     times = []
@@ -131,7 +136,12 @@ def _jit_forms(policy, inputs) -> dict:
 
     online = JitPolicy(policy)  # NumPy in, NumPy out
     y_dev = jnp.asarray(inputs[0])
-    return {"jit": online, "jit_dispatch": lambda _y: online._fn(y_dev)}
+    empty = jax.jit(lambda y: y[:2])  # no arithmetic: the floor of any jitted call
+    return {
+        "jit": online,
+        "jit_dispatch": lambda _y: online._fn(y_dev),
+        "floor": lambda y: np.array(empty(y)),
+    }
 
 
 def _time_forms(forms: dict, inputs, reference, repeats: int) -> dict[str, float]:
@@ -139,7 +149,7 @@ def _time_forms(forms: dict, inputs, reference, repeats: int) -> dict[str, float
     for name, fn in forms.items():
         if name.startswith("jit_dispatch"):
             jax.block_until_ready(fn(None))
-        else:
+        elif not name.startswith("floor"):
             _check_form(name, fn, inputs, reference)
         out[name] = _per_call(fn, inputs, repeats)
     return out
@@ -181,7 +191,9 @@ def run(quick: bool = False) -> Result:
     repeats = 3 if quick else 30
     pol, pol_notes = _policy_timings(policy, inputs, reference, repeats)
     sync = run_in_child("benchmarks.bench_online:_jit_child", {"repeats": repeats})
+    pol.pop("floor")  # the floor is reported with synchronous dispatch only
     pol = {"jit_sync": sync["jit_sync"], "jit_dispatch_sync": sync["jit_dispatch_sync"], **pol}
+    pol["floor_sync"] = sync["floor_sync"]
 
     # NMPC in closed loop: nominal steady state, F steps 1.0 → 1.2 at t = 1 min.
     n_solves = 4 if quick else 25
@@ -214,6 +226,8 @@ def run(quick: bool = False) -> Result:
         "numpy": "NN policy, distil_jax.online.NumpyPolicy",
         "casadi": "NN policy, to_casadi, CasADi FunctionBuffer",
         "c": f"NN policy, to_casadi → generated C ({pol_notes['c']} -O3), casadi.external",
+        "floor_sync": "no policy: an empty jitted call (y ↦ y[:2]), synchronous dispatch, "
+        "NumPy in → NumPy out",
     }
     rows = [[labels[k], f"{v * 1e6:.2f} µs", "", ""] for k, v in pol.items()]
     if "c" not in pol:
@@ -225,7 +239,7 @@ def run(quick: bool = False) -> Result:
     ]
     rows += [
         [
-            f"ratio NMPC median / {labels[k].removeprefix('NN policy, ')}",
+            f"ratio NMPC median / {_short(labels[k])}",
             f"{r:.3g}",
             "",
             ">= 1e4" if k == "jit_sync" else "",
@@ -245,6 +259,11 @@ def run(quick: bool = False) -> Result:
         "With the default asynchronous dispatch a computation XLA deems non-trivial (the policy's "
         "matrix–vector products) is handed to a worker thread, and fetching the result waits for "
         "that thread to wake up.",
+        f"The 10⁴× target needs a call of ≤ {median / 1e4 * 1e6:.1f} µs against this NMPC. "
+        f"An empty jitted call (no arithmetic, NumPy in and out, synchronous dispatch) took "
+        f"{pol['floor_sync'] * 1e6:.1f} µs here ({ratios['floor_sync']:.2g}×): JAX's per-call "
+        "overhead alone is above it, whatever the policy. The NumPy and generated-C forms "
+        "compute the same function without that overhead.",
     ]
     figures = [
         Figure(
@@ -255,6 +274,9 @@ def run(quick: bool = False) -> Result:
     ]
     if "c" in ratios:
         figures.append(Figure("NMPC solve / NN eval (generated C)", ratios["c"], ""))
+    figures.append(
+        Figure("NMPC solve / empty jitted call (sync, NumPy in/out)", ratios["floor_sync"], "")
+    )
     figures += [
         Figure("NMPC solve median", median * 1e3, "", "ms"),
         Figure("NMPC solve p95", p95 * 1e3, "", "ms"),

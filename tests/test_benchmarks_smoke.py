@@ -93,6 +93,9 @@ def test_online_benchmark_tiny():
     # The target form is timed in a child process with synchronous dispatch.
     assert 0 < r.data["policy_jit_sync_s"] < r.data["nmpc_median_s"]
     assert r.data["ratio_jit_sync"] == r.data["nmpc_median_s"] / r.data["policy_jit_sync_s"]
+    # JAX's floor (an empty jitted call) is measured in the same child, and only there.
+    assert 0 < r.data["policy_floor_sync_s"] < r.data["nmpc_median_s"]
+    assert "policy_floor_s" not in r.data
     assert r.data["nmpc_median_s"] <= r.data["nmpc_p95_s"]
 
 
@@ -127,6 +130,7 @@ def test_flops_benchmark_tiny():
     parts = r.data["breakdown"]
     assert parts["batch"] == 4 and all(v > 0 for v in parts["steps"].values())
     assert all(0 < v < 10 for v in parts["integrator_share"].values())
+    assert math.isfinite(r.data["integrator_floor_ratio"]) and r.data["integrator_floor_ratio"] > 0
     slow, fast = parts["rates_per_min"]
     assert 0 < slow < 0.1 and 25 < fast < 40  # the column's modes: ~0.008 to ~33 /min
 
