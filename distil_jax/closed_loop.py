@@ -25,33 +25,35 @@ their change times, and ``cost_start``, are given to the step-size controller as
 (``diffrax.ClipStepSizeController``) so the solver steps up to just before and restarts just after
 each discontinuity instead of rejecting steps to locate it.
 
-Solver defaults (measured with ``benchmarks/bench_solvers.py``, table in ``benchmarks/RESULTS.md``):
-Bosh3 (the 3(2) Bogacki–Shampine pair) with a PI step-size controller (pcoeff 0.4, icoeff 0.3) at
-rtol 1e-6, atol 1e-8. The fastest liquid mode (≈ −33 min⁻¹) holds every explicit solver to steps of
-≈ 0.06–0.1 min almost whatever the tolerance, so the cheapest evaluations per unit of time win:
-Bosh3 takes ≈ 310 steps of 3 evaluations for 20 min where Tsit5 takes ≈ 210 of 6 (Tsit5's larger
-steps do not make up for twice the evaluations). Gradient of one trajectory over 20 min in the two
-latest committed suite runs (2026-12-15 21:17, and in brackets 19:25; medians of 3 calls, so
-expect ±30 %): Bosh3 15.0 ms [19.6], Tsit5 17.5 [14.4], Dopri5 16.8 [14.7], Kvaerno5 55.0 [57.0],
-Kvaerno3 109 [145] (implicit solvers take far fewer steps but each costs Newton iterations with the
-policy inside the Jacobian) — for one trajectory the explicit pairs are within the noise of each
-other. For a minibatch of 64, what training solves: Bosh3 149 ms [154] vs Tsit5 207 [227], and in
-in-process A/Bs with alternating calls (the steadier measure) Tsit5 ran at 0.84 (one core) and 0.91
-(two cores) of Bosh3's speed; the 64 trajectories of the 557-minute test sequence (the set-up of
-``benchmarks/bench_forward.py``) 0.78 s vs 0.97 s in one side-by-side run. Bosh3 is chosen for
-the training horizon. At 200 min the choices are within the machine's noise of each other (Bosh3
-172 ms [157], Tsit5 169 [172], Kvaerno3 184 [174]; earlier runs ranked them differently; Bosh3's
-≈ 2850 steps exceed the 1024 default checkpoints there, so part of the solve is recomputed), so
-for long horizons Tsit5 or Kvaerno3 are as good a choice. Bosh3's gradients agree with
-a Tsit5 1e-8/1e-10 reference to 5e-8 (Tsit5's to 6e-9) and the objective to ≈ 1e-7, well inside the
-tolerance; second-order pairs (Heun, Midpoint, Ralston) are accuracy-limited and ran out of steps.
-For much tighter tolerances pass a higher-order pair (``SolverOptions(solver=diffrax.Tsit5(),
-rtol=1e-10, ...)``, as the tests' references do). The PI controller kept the rejected steps at ≈ 5 %
-where diffrax's default I controller rejected ≈ 20 % (measured with Tsit5). Any diffrax solver can
-be passed through :class:`SolverOptions`. ``RecursiveCheckpointAdjoint`` (exact gradients of the
+Solver defaults (measured with ``benchmarks/bench_solvers.py``, table in
+``benchmarks/RESULTS.md``): Bosh3 (the 3(2) Bogacki–Shampine pair) with a PI step-size controller
+(pcoeff 0.4, icoeff 0.3) at rtol 1e-6, atol 1e-8. The fastest liquid mode (≈ −33 min⁻¹) holds every
+explicit solver to steps of ≈ 0.06–0.1 min almost whatever the tolerance, so the cheapest
+evaluations per unit of time win: Bosh3 takes ≈ 310 steps of 3 evaluations for 20 min where Tsit5
+takes ≈ 210 of 6 (Tsit5's larger steps do not make up for twice the evaluations). Gradient of one
+trajectory over 20 min in the two latest committed suite runs (2026-12-16 03:16, and in brackets
+2026-12-15 21:17; medians of 3 calls, so expect ±30 %): Bosh3 16.7 ms [15.0], Tsit5 24.7 [17.5],
+Dopri5 15.5 [16.8], Kvaerno5 58.7 [55.0], Kvaerno3 98.1 [109] (implicit solvers take far fewer
+steps but each costs Newton iterations with the policy inside the Jacobian) — for one trajectory
+the explicit pairs are within the noise of each other (the latest run's Tsit5 row is its outlier:
+the same pair at the tighter reference tolerances took 15.6 ms in that run). For a minibatch of 64,
+what training solves: Bosh3 151 ms [149] vs Tsit5 220 [207], and in in-process A/Bs with
+alternating calls (the steadier measure) Tsit5 ran at 0.84 (one core) and 0.91 (two cores) of
+Bosh3's speed; the 64 trajectories of the 557-minute test sequence (the set-up of
+``benchmarks/bench_forward.py``) 0.78 s vs 0.97 s in one side-by-side run. Bosh3 is chosen for the
+training horizon. At 200 min the choices are within the machine's noise of each other (Bosh3 171 ms
+[172], Tsit5 170 [169], Kvaerno3 207 [184]; earlier runs ranked them differently; Bosh3's ≈ 2850
+steps exceed the 1024 default checkpoints there, so part of the solve is recomputed), so for long
+horizons Tsit5 or Kvaerno3 are as good a choice. Bosh3's gradients agree with a Tsit5 1e-8/1e-10
+reference to 5e-8 (Tsit5's to 6e-9) and the objective to ≈ 1e-7, well inside the tolerance;
+second-order pairs (Heun, Midpoint, Ralston) are accuracy-limited and ran out of steps. For much
+tighter tolerances pass a higher-order pair (``SolverOptions(solver=diffrax.Tsit5(), rtol=1e-10,
+...)``, as the tests' references do). The PI controller kept the rejected steps at ≈ 5 % where
+diffrax's default I controller rejected ≈ 20 % (measured with Tsit5). Any diffrax solver can be
+passed through :class:`SolverOptions`. ``RecursiveCheckpointAdjoint`` (exact gradients of the
 discretised solve; BacksolveAdjoint's differed from them by 100 % here) with a checkpoint at every
-step (up to :data:`MAX_DEFAULT_CHECKPOINTS`) is the default adjoint. ``max_steps`` defaults to
-``64 + 40·(t1 − t0)`` (≈ 2.7× the default solver's step count).
+step (up to :data:`MAX_DEFAULT_CHECKPOINTS`) is the default adjoint. ``max_steps`` defaults to ``64
++ 40·(t1 − t0)`` (≈ 2.7× the default solver's step count).
 
 Batching (:class:`SolverOptions` ``batching``). A batch — the training minibatch,
 :func:`simulate_batch`'s members — is by default ONE ODE whose state holds the members as
@@ -64,8 +66,8 @@ of B values and the policy's layers are plain matrix products; the same vector f
 for a minibatch of 64 over 20 min in one run). The
 alternative, ``"vmap"``, vmaps whole solves, each member with its own steps. Measured on one
 gradient of a minibatch-64 training loss (20 min, 2 cores; ``benchmarks/bench_solvers.py``, the
-two latest committed runs as above): joint 149 ms [154], vmap 357 ms [298] (forward 23.5 [26.5]
-vs 41.5 [41.9] ms), because a vmapped
+two latest committed runs as above): joint 151 ms [149], vmap 401 ms [357] (forward 30.9 [23.5]
+vs 41.6 [41.5] ms), because a vmapped
 adaptive loop runs
 all members' bookkeeping (step-size control, checkpoint writes at per-member indices) masked until
 the slowest member finishes, whereas the members here take nearly the same steps anyway (the

@@ -39,8 +39,8 @@ loss and the replicated parameters can be read on any process.
 ``SolverOptions(batching="vmap")`` (every member its own steps), not the single-device default
 ``"joint"``: a joint batch shares one error norm over all members, which sharded means a
 cross-device reduction inside every solver step. Measured on 2 forced CPU devices, minibatch 64,
-20 min (``benchmarks/bench_sharding.py``, the committed runs of 2026-12-12 to 12-15 on shared 2-core
-machines): joint 173–228 ms on one device but 607–814 ms sharded; vmap 300–491 ms on one device
+20 min (``benchmarks/bench_sharding.py``, the committed runs of 2026-12-12 to 12-16 on shared 2-core
+machines): joint 162–228 ms on one device but 607–814 ms sharded; vmap 300–491 ms on one device
 and 250–430 ms sharded (each device runs its half of the members).
 
 **Forcing devices on a CPU**: ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` must be set
