@@ -92,6 +92,48 @@ def _spectrum_extremes(column, z) -> tuple[float, float]:
     return float(rates.min()), float(rates.max())
 
 
+def minimal_loop(column, static, solver, z0s, noises, ds, horizon: float, n_steps: int):
+    """The closed loop's joint vector field in a *minimal* fixed-step loop, as a probe.
+
+    ``lax.fori_loop`` over ``n_steps`` equal steps of ``solver``'s own Butcher tableau (the
+    stages its solution uses), without error estimate, step-size control, checkpoints or
+    saving: what the vector field costs per step with next to no integrator around it. Returns
+    ``f(params) -> mean J`` over the members. A measurement probe of this benchmark, not a solver
+    of the project: it has no error control, so its J differs from the adaptive solve's by the
+    fixed-step error (reported).
+    """
+    import equinox as eqx
+
+    from distil_jax import closed_loop
+
+    tab = solver.tableau
+    b = np.asarray(tab.b_sol)
+    stages = int(np.max(np.nonzero(b)[0])) + 1
+    a = [np.asarray(row) for row in tab.a_lower]
+    c = np.asarray(tab.c)
+    term = closed_loop._joint_policy_term(column, d_shared=False)
+    B, n = z0s.shape[0], column.n_states
+    y0 = jnp.concatenate([jnp.asarray(z0s).T, jnp.zeros((2, B))])
+    dt = horizon / n_steps
+
+    noises_t, ds_t, gains = jnp.asarray(noises).T, jnp.asarray(ds).T, jnp.ones((2, B))
+
+    def run(p):
+        args = (eqx.combine(p, static), noises_t, ds_t, gains, -jnp.inf)
+
+        def step(i, y):
+            t = i * dt
+            ks = [term.vf(t, y, args)]
+            for j in range(1, stages):
+                yj = y + dt * sum(float(w) * k for w, k in zip(a[j - 1], ks, strict=False) if w)
+                ks.append(term.vf(t + float(c[j - 1]) * dt, yj, args))
+            return y + dt * sum(float(w) * k for w, k in zip(b[:stages], ks, strict=True) if w)
+
+        return jnp.mean(jax.lax.fori_loop(0, n_steps, step, y0)[n])
+
+    return run
+
+
 def time_breakdown(setup, z0s, noises, ds, repeats: int) -> dict:
     """Forward and gradient of the minibatch's training loss over the set-up's horizon vs the
     integrator alone (module doc): wall times (alternating, medians), solver steps and times
@@ -133,21 +175,27 @@ def time_breakdown(setup, z0s, noises, ds, repeats: int) -> dict:
         )
         return jnp.mean(sol.ys[-1]), sol.stats["num_steps"]
 
+    sol = setup.forward(z0s, noises, ds)
+    n_closed = int(np.max(np.asarray(sol.num_steps)))
+    minimal = minimal_loop(col, static, opts.solver, z0s, noises, ds, horizon, n_closed)
     fns = {
         "closed loop, forward": jax.jit(loss),
         "closed loop, gradient": jax.jit(jax.grad(loss)),
         "integrator only, forward": jax.jit(linear),
         "integrator only, gradient": jax.jit(jax.grad(lambda th: linear(th)[0])),
+        "minimal loop, forward": jax.jit(minimal),
     }
-    args = {k: (params if k.startswith("closed") else jnp.asarray(1.0)) for k in fns}
+    args = {k: (jnp.asarray(1.0) if k.startswith("integrator") else params) for k in fns}
     timings = time_alternating(
         {k: (lambda k=k: jax.block_until_ready(fns[k](args[k]))) for k in fns}, repeats
     )
-    sol = setup.forward(z0s, noises, ds)
     steps = {
-        "closed loop": int(np.max(np.asarray(sol.num_steps))),
+        "closed loop": n_closed,
         "integrator only": int(fns["integrator only, forward"](jnp.asarray(1.0))[1]),
+        "minimal loop": n_closed,
     }
+    J_adaptive = float(fns["closed loop, forward"](params))
+    J_minimal = float(fns["minimal loop, forward"](params))
     per_step = {k: t.median / steps[k.split(",")[0]] for k, t in timings.items()}
     share = {
         mode: per_step[f"integrator only, {mode}"] / per_step[f"closed loop, {mode}"]
@@ -159,6 +207,7 @@ def time_breakdown(setup, z0s, noises, ds, repeats: int) -> dict:
         "steps": steps,
         "per_step_s": per_step,
         "integrator_share": share,
+        "minimal_loop_rel_diff_J": abs(J_minimal - J_adaptive) / abs(J_adaptive),
         "rates_per_min": (slow, fast),
     }
 
@@ -184,7 +233,12 @@ def _breakdown_note(parts: dict) -> str:
         "Jacobian at the first initial state), so its cost per step is the integrator's own work. "
         f"That is {share['forward']:.0%} of the closed loop's time per step forward and "
         f"{share['gradient']:.0%} in the gradient; the rest is the vector field and its "
-        "derivatives."
+        "derivatives. 'Minimal loop': the closed loop's vector field in a fixed-step "
+        "lax.fori_loop of the same tableau's stages with the closed loop's step count and no "
+        "error estimate, step-size control or checkpoints (a probe, not a solver: its mean J "
+        f"differs from the adaptive solve's by {parts['minimal_loop_rel_diff_J']:.1e} relative), "
+        f"forward {med['minimal loop, forward'] * 1e3:.1f} ms "
+        f"({per['minimal loop, forward'] * 1e6:.0f} µs/step)."
     )
 
 
@@ -248,13 +302,17 @@ def run(quick: bool = False) -> Result:
     # The integrator's own work per step (a linear field of the same shape), against the flop
     # bound of a closed-loop step for the same minibatch: a floor on the flop ratio that no
     # vector field, however cheap, can go below with this solver.
-    floor = parts["per_step_s"]["integrator only, forward"] / (big * per_step / peak)
-    figures.append(
-        Figure(f"integrator alone per step / flop bound per step, forward, batch {big}", floor, "")
-    )
+    step_bound = big * per_step / peak
+    floor = parts["per_step_s"]["integrator only, forward"] / step_bound
+    minimal = parts["per_step_s"]["minimal loop, forward"] / step_bound
+    figures += [
+        Figure(f"integrator alone per step / flop bound per step, forward, batch {big}", floor, ""),
+        Figure(f"minimal fixed-step loop / flop bound, forward, batch {big}", minimal, ""),
+    ]
     data.update(
         {
             "integrator_floor_ratio": floor,
+            "minimal_loop_ratio": minimal,
             "breakdown": parts,
             "vf_flops": f_vf,
             "vf_transcendentals": f_tr,
@@ -280,7 +338,10 @@ def run(quick: bool = False) -> Result:
         _breakdown_note(parts),
         f"The integrator alone takes {floor:.1f}× the flop bound of one closed-loop step of the "
         f"same minibatch ({big} × {per_step:.0f} flops at the peak): with this solver no vector "
-        "field, however cheap, would bring the forward solve's ratio below that.",
+        "field, however cheap, would bring the forward solve's ratio below that. The closed "
+        f"loop's vector field in a minimal fixed-step loop (no integrator work to speak of) takes "
+        f"{minimal:.1f}× the bound per step: the vector field alone, as XLA compiles it for this "
+        f"CPU, is {'above' if minimal > 3 else 'within'} the 3× target.",
     ]
     return Result(
         name="flops",

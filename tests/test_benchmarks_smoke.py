@@ -131,6 +131,10 @@ def test_flops_benchmark_tiny():
     assert parts["batch"] == 4 and all(v > 0 for v in parts["steps"].values())
     assert all(0 < v < 10 for v in parts["integrator_share"].values())
     assert math.isfinite(r.data["integrator_floor_ratio"]) and r.data["integrator_floor_ratio"] > 0
+    assert math.isfinite(r.data["minimal_loop_ratio"]) and r.data["minimal_loop_ratio"] > 0
+    # The probe integrates the same closed loop: its J is the adaptive solve's to the
+    # fixed-step error of a 2-minute horizon.
+    assert parts["minimal_loop_rel_diff_J"] < 1e-2
     slow, fast = parts["rates_per_min"]
     assert 0 < slow < 0.1 and 25 < fast < 40  # the column's modes: ~0.008 to ~33 /min
 
