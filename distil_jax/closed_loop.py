@@ -31,18 +31,18 @@ Solver defaults (measured with ``benchmarks/bench_solvers.py``, table in
 explicit solver to steps of ≈ 0.06–0.1 min almost whatever the tolerance, so the cheapest
 evaluations per unit of time win: Bosh3 takes ≈ 310 steps of 3 evaluations for 20 min where Tsit5
 takes ≈ 210 of 6 (Tsit5's larger steps do not make up for twice the evaluations). Gradient of one
-trajectory over 20 min in the two latest committed suite runs (2026-12-16 03:16, and in brackets
-2026-12-15 21:17; medians of 3 calls, so expect ±30 %): Bosh3 16.7 ms [15.0], Tsit5 24.7 [17.5],
-Dopri5 15.5 [16.8], Kvaerno5 58.7 [55.0], Kvaerno3 98.1 [109] (implicit solvers take far fewer
-steps but each costs Newton iterations with the policy inside the Jacobian) — for one trajectory
-the explicit pairs are within the noise of each other (the latest run's Tsit5 row is its outlier:
-the same pair at the tighter reference tolerances took 15.6 ms in that run). For a minibatch of 64,
-what training solves: Bosh3 151 ms [149] vs Tsit5 220 [207], and in in-process A/Bs with
-alternating calls (the steadier measure) Tsit5 ran at 0.84 (one core) and 0.91 (two cores) of
-Bosh3's speed; the 64 trajectories of the 557-minute test sequence (the set-up of
+trajectory over 20 min in the two latest committed suite runs (2026-12-16 03:47, and in brackets
+03:16; medians of 3 calls, so expect ±30 %, more under load): Bosh3 15.1 ms [16.7], Tsit5 18.7
+[24.7], Dopri5 19.5 [15.5], Kvaerno5 52.0 [58.7], Kvaerno3 189 [98.1] (implicit solvers take far
+fewer steps but each costs Newton iterations with the policy inside the Jacobian) — for one
+trajectory the explicit pairs are within the noise of each other (the 03:16 run's Tsit5 row is its
+outlier: the same pair at the tighter reference tolerances took 15.6 ms in that run). For a
+minibatch of 64, what training solves: Bosh3 157 ms [151] vs Tsit5 200 [220], and in in-process
+A/Bs with alternating calls (the steadier measure) Tsit5 ran at 0.84 (one core) and 0.91 (two
+cores) of Bosh3's speed; the 64 trajectories of the 557-minute test sequence (the set-up of
 ``benchmarks/bench_forward.py``) 0.78 s vs 0.97 s in one side-by-side run. Bosh3 is chosen for the
-training horizon. At 200 min the choices are within the machine's noise of each other (Bosh3 171 ms
-[172], Tsit5 170 [169], Kvaerno3 207 [184]; earlier runs ranked them differently; Bosh3's ≈ 2850
+training horizon. At 200 min the choices are within the machine's noise of each other (Bosh3 352 ms
+[171], Tsit5 260 [170], Kvaerno3 174 [207]; earlier runs ranked them differently; Bosh3's ≈ 2850
 steps exceed the 1024 default checkpoints there, so part of the solve is recomputed), so for long
 horizons Tsit5 or Kvaerno3 are as good a choice. Bosh3's gradients agree with a Tsit5 1e-8/1e-10
 reference to 5e-8 (Tsit5's to 6e-9) and the objective to ≈ 1e-7, well inside the tolerance;
@@ -66,8 +66,8 @@ of B values and the policy's layers are plain matrix products; the same vector f
 for a minibatch of 64 over 20 min in one run). The
 alternative, ``"vmap"``, vmaps whole solves, each member with its own steps. Measured on one
 gradient of a minibatch-64 training loss (20 min, 2 cores; ``benchmarks/bench_solvers.py``, the
-two latest committed runs as above): joint 151 ms [149], vmap 401 ms [357] (forward 30.9 [23.5]
-vs 41.6 [41.5] ms), because a vmapped
+two latest committed runs as above): joint 157 ms [151], vmap 358 ms [401] (forward 31.7 [30.9]
+vs 41.4 [41.6] ms), because a vmapped
 adaptive loop runs
 all members' bookkeeping (step-size control, checkpoint writes at per-member indices) masked until
 the slowest member finishes, whereas the members here take nearly the same steps anyway (the
