@@ -23,6 +23,12 @@ stability limit. Its cost per step is the integrator's own work (stage combinati
 step-size control, checkpoint writes, and in reverse mode the recomputation and transposition of
 all of them), which no change to the model or the policy can remove; the rest of the closed
 loop's cost per step is its vector field and its derivatives.
+
+Two floors on the forward flop ratio, each measured against the flop bound of one closed-loop step
+of the minibatch: the integrator alone per step (above: what no vector field can go below with
+this solver), and the closed loop's vector field in a *minimal* fixed-step loop
+(:func:`minimal_loop`: the solver's stages in a ``lax.fori_loop``, no error control — what no
+integrator can go below with this vector field as XLA compiles it).
 """
 
 from __future__ import annotations
@@ -299,9 +305,9 @@ def run(quick: bool = False) -> Result:
                 "%",
             )
         )
-    # The integrator's own work per step (a linear field of the same shape), against the flop
-    # bound of a closed-loop step for the same minibatch: a floor on the flop ratio that no
-    # vector field, however cheap, can go below with this solver.
+    # The two floors (module doc), per step against the flop bound of a closed-loop step of the
+    # same minibatch: the integrator alone (a linear field of the same shape) and the vector
+    # field in a minimal fixed-step loop.
     step_bound = big * per_step / peak
     floor = parts["per_step_s"]["integrator only, forward"] / step_bound
     minimal = parts["per_step_s"]["minimal loop, forward"] / step_bound

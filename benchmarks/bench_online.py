@@ -12,7 +12,10 @@ two inputs must be back on the host before the next call. Forms timed:
   process: the call then runs inline instead of handing the work to a thread and waiting for it).
   The synchronous form is the target figure;
 * the same with the input already a device array and the output left on the device (JAX's
-  dispatch alone: the floor of any jitted call), in both dispatch modes;
+  dispatch alone), in both dispatch modes;
+* an *empty* jitted function (``y ↦ y[:2]``, no arithmetic) called like :class:`JitPolicy`,
+  NumPy in and out, with synchronous dispatch: the floor of any jitted call, against which the
+  10⁴× target can be judged;
 * :class:`distil_jax.online.NumpyPolicy` (NumPy only, weights folded);
 * :func:`distil_jax.online.to_casadi` evaluated through a CasADi ``FunctionBuffer``; and, if a C
   compiler is found, the C code CasADi generates from it, compiled and loaded with
@@ -136,12 +139,7 @@ def _jit_forms(policy, inputs) -> dict:
 
     online = JitPolicy(policy)  # NumPy in, NumPy out
     y_dev = jnp.asarray(inputs[0])
-    empty = jax.jit(lambda y: y[:2])  # no arithmetic: the floor of any jitted call
-    return {
-        "jit": online,
-        "jit_dispatch": lambda _y: online._fn(y_dev),
-        "floor": lambda y: np.array(empty(y)),
-    }
+    return {"jit": online, "jit_dispatch": lambda _y: online._fn(y_dev)}
 
 
 def _time_forms(forms: dict, inputs, reference, repeats: int) -> dict[str, float]:
@@ -161,7 +159,9 @@ def _jit_child(repeats: int) -> dict[str, float]:
 
     use_synchronous_dispatch()  # raises if JAX had already started here
     _, policy, inputs, reference = _policy_and_inputs()
-    times = _time_forms(_jit_forms(policy, inputs), inputs, reference, repeats)
+    empty = jax.jit(lambda y: y[:2])  # no arithmetic: the floor of any jitted call
+    forms = {**_jit_forms(policy, inputs), "floor": lambda y: np.array(empty(y))}
+    times = _time_forms(forms, inputs, reference, repeats)
     return {f"{name}_sync": t for name, t in times.items()}
 
 
@@ -191,7 +191,6 @@ def run(quick: bool = False) -> Result:
     repeats = 3 if quick else 30
     pol, pol_notes = _policy_timings(policy, inputs, reference, repeats)
     sync = run_in_child("benchmarks.bench_online:_jit_child", {"repeats": repeats})
-    pol.pop("floor")  # the floor is reported with synchronous dispatch only
     pol = {"jit_sync": sync["jit_sync"], "jit_dispatch_sync": sync["jit_dispatch_sync"], **pol}
     pol["floor_sync"] = sync["floor_sync"]
 
@@ -262,8 +261,12 @@ def run(quick: bool = False) -> Result:
         f"The 10⁴× target needs a call of ≤ {median / 1e4 * 1e6:.1f} µs against this NMPC. "
         f"An empty jitted call (no arithmetic, NumPy in and out, synchronous dispatch) took "
         f"{pol['floor_sync'] * 1e6:.1f} µs here ({ratios['floor_sync']:.2g}×): JAX's per-call "
-        "overhead alone is above it, whatever the policy. The NumPy and generated-C forms "
-        "compute the same function without that overhead.",
+        + (
+            "overhead alone is above it, whatever the policy."
+            if ratios["floor_sync"] < 1e4
+            else "overhead alone is within it; the rest is the policy's compiled work."
+        )
+        + " The NumPy and generated-C forms compute the same function without that overhead.",
     ]
     figures = [
         Figure(
