@@ -15,7 +15,15 @@ def test_there_are_notebooks():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+@pytest.mark.parametrize(
+    "path",
+    [
+        # the results notebook reads the session's quick study: on its worker (test_reproduce)
+        pytest.param(p, marks=pytest.mark.xdist_group("quick_study")) if "results" in p.stem else p
+        for p in NOTEBOOKS
+    ],
+    ids=[p.stem for p in NOTEBOOKS],
+)
 def test_notebook_executes(path, tmp_path, monkeypatch, request):
     monkeypatch.setenv("MPLBACKEND", "Agg")
     if "results" in path.stem:  # reads a study directory: the session's quick study

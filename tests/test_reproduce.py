@@ -11,7 +11,9 @@ import pytest
 
 from distil_jax.reproduce import POLICY_NAMES
 
-pytestmark = pytest.mark.slow
+# One worker under pytest-xdist (--dist loadgroup) runs every user of the session's quick study,
+# so that it is computed once.
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("quick_study")]
 
 CONTROLLERS = ("mpc", *POLICY_NAMES)
 NN_STUDIES = ("no_noise", "one_noise", "mean_noise", "extreme_mean", "extreme_worst", "gain_error")
