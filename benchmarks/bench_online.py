@@ -147,7 +147,7 @@ def _time_forms(forms: dict, inputs, reference, repeats: int) -> dict[str, float
     for name, fn in forms.items():
         if name.startswith("jit_dispatch"):
             jax.block_until_ready(fn(None))
-        elif not name.startswith("floor"):
+        else:
             _check_form(name, fn, inputs, reference)
         out[name] = _per_call(fn, inputs, repeats)
     return out
@@ -159,9 +159,9 @@ def _jit_child(repeats: int) -> dict[str, float]:
 
     use_synchronous_dispatch()  # raises if JAX had already started here
     _, policy, inputs, reference = _policy_and_inputs()
+    times = _time_forms(_jit_forms(policy, inputs), inputs, reference, repeats)
     empty = jax.jit(lambda y: y[:2])  # no arithmetic: the floor of any jitted call
-    forms = {**_jit_forms(policy, inputs), "floor": lambda y: np.array(empty(y))}
-    times = _time_forms(forms, inputs, reference, repeats)
+    times["floor"] = _per_call(lambda y: np.array(empty(y)), inputs, repeats)
     return {f"{name}_sync": t for name, t in times.items()}
 
 

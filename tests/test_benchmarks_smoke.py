@@ -139,6 +139,40 @@ def test_flops_benchmark_tiny():
     assert 0 < slow < 0.1 and 25 < fast < 40  # the column's modes: ~0.008 to ~33 /min
 
 
+def test_minimal_loop_probe_is_the_fixed_step_solve_of_the_closed_loop():
+    # The flop benchmark's probe must integrate the very closed loop diffrax does: with equal
+    # fixed steps of the same tableau it equals diffrax's constant-step solve to round-off.
+    import diffrax
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from benchmarks import bench_flops, training_setup
+    from distil_jax import closed_loop
+
+    setup = training_setup(n_states=8, horizon=1.0)
+    col, B, n_steps = setup.column, 3, 20
+    z0s, noises, ds = (jnp.asarray(a) for a in setup.samples(jax.random.PRNGKey(5), B))
+    params, static = eqx.partition(setup.policy, eqx.is_inexact_array)
+    probe = bench_flops.minimal_loop(col, static, diffrax.Bosh3(), z0s, noises, ds, 1.0, n_steps)(
+        params
+    )
+    sol = diffrax.diffeqsolve(
+        closed_loop._joint_policy_term(col, d_shared=False),
+        diffrax.Bosh3(),
+        0.0,
+        1.0,
+        1.0 / n_steps,
+        jnp.concatenate([z0s.T, jnp.zeros((2, B))]),
+        args=(setup.policy, noises.T, ds.T, jnp.ones((2, B)), -jnp.inf),
+        stepsize_controller=diffrax.ConstantStepSize(),
+        saveat=diffrax.SaveAt(t1=True),
+    )
+    assert int(sol.stats["num_steps"]) == n_steps
+    np.testing.assert_allclose(float(probe), float(jnp.mean(sol.ys[-1][col.n_states])), rtol=1e-12)
+
+
 def test_flops_benchmark_spectrum_of_the_spec_column():
     """The integrator-only field spans the column's own rates (SPEC: fastest ≈ −33 /min)."""
     import distil_jax as dj
