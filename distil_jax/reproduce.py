@@ -24,18 +24,23 @@ RMSProp's noise floor (largest 0.000994 < 0.001, W0 ≈ 5e-4: a constant control
 is selected, for either output-bias initialisation. With λ1 = 0.001 five measurements stand
 clear of the floor (|H| 0.1–0.6 against < 0.001) and the rest collapse, which is the
 behaviour the paper describes; with λ1 = 1e-4, 21 survive. The study therefore runs κ_reg with
-λ1 = 0.001 (``ReproducePreset.reg_l1``) at the 2000 + 750 iterations it was calibrated
-with (``reg_schedule``: with 5000 + 1000 penalised iterations the penalty pruned all but one
-measurement, T9, and the ratio to κ_mpc rose from 3.1 to 15) and says so in results.md;
-``distil-jax train --preset reg`` keeps SPEC's 0.01 (``--l1`` overrides it).
+λ1 = 0.001 (``ReproducePreset.reg_l1``) in a penalised phase of the 2000 + 750 iterations it
+was calibrated with (``reg_schedule``: with 5000 + 1000 penalised iterations the penalty pruned
+all but one measurement, T9, and the ratio to κ_mpc rose from 3.1 to 15) and says so in
+results.md; ``distil-jax train --preset reg`` keeps SPEC's 0.01 (``--l1`` overrides it). The
+unpenalised retrain on the selected measurements then runs the preset's ``schedule``, like every
+other policy: retrained for 2000 + 750 iterations too, the same seven measurements gave a ratio
+to κ_mpc of 3.06 with the loss still falling; retrained for 5000 + 1000, 1.29.
 
-**Presets.** ``full`` is the paper's study: 100-change sequences, 5000 + 1000 iterations with
+**Presets.** ``full`` is the paper's study: 100-change sequences, 10000 + 2000 iterations with
 minibatches of 4, then 8 (one batched solve each) and the step size decaying from 1e-3 to 1e-4
-over the last 1000 iterations (the paper's variance-reducing stage), κ_reg run twice, ≥ 100
-noise and 20 extreme-noise realisations. The paper stopped "where the objective stopped
-improving" (2000 + 750 at n_s = 1, 2); with that schedule our losses were still falling (see
-``figures/training_loss.png`` of such a run), and in trial runs on the test sequence the ratio
-to κ_mpc was 1.48 for κ_all^no-noise at n_s = 1, 2 and 1.13–1.20 for κ_all at n_s = 4, 8.
+over the last 2000 iterations (the paper's variance-reducing stage), κ_reg run twice (penalised,
+then retrained), ≥ 100 noise and 20 extreme-noise realisations. The paper stopped "where the
+objective stopped improving" (2000 + 750 at n_s = 1, 2); with that schedule our losses were
+still falling (see ``figures/training_loss.png`` of such a run). In trial runs on the test
+sequence the ratio to κ_mpc was 1.48 for κ_all^no-noise at 2000 + 750, n_s = 1, 2, and 1.13–1.20
+for κ_all at n_s = 4, 8; at 5000 + 1000 it was 1.08 for κ_all and 1.27 for κ_sel, and κ_sel's
+loss was still falling: at 10000 + 2000 κ_sel gave 1.19.
 ``quick`` (for CI and a first look, labelled as such in every output) uses 8-change sequences,
 a 300-point region and 40 + 10 training iterations.
 """
@@ -70,14 +75,15 @@ class ReproducePreset:
     name: str
     n_changes: int = 100
     region_points: int = 1000
-    schedule: tuple[tuple[int, int], ...] = ((5000, 4), (1000, 8))
+    schedule: tuple[tuple[int, int], ...] = ((10000, 4), (2000, 8))
     final_learning_rate: float | None = 1e-4
     n_noise: int = 100
     n_extreme: int = 20
     horizon: float | None = None  # None: the training preset's default
     reg_l1: float = 1e-3  # κ_reg's λ1 (SPEC: 0.01; see the module doc)
-    # κ_reg's schedule (both phases); None = ``schedule``. λ1 and the length of the penalised
-    # phase set the sparsity together; λ1 = 1e-3 was calibrated at 2000 + 750 iterations.
+    # κ_reg's penalised phase; None = ``schedule``. λ1 and the length of the penalised phase set
+    # the sparsity together; λ1 = 1e-3 was calibrated at 2000 + 750 iterations. The unpenalised
+    # retrain runs ``schedule`` (module doc).
     reg_schedule: tuple[tuple[int, int], ...] | None = ((2000, 4), (750, 8))
 
     def to_json(self) -> dict:
@@ -203,16 +209,10 @@ def _region(out: str, column: Column, preset: ReproducePreset, train_seq, seed: 
     return region
 
 
-def _train_policy(out, column, name, preset, region, seed, progress):
-    from .policy_io import load_policy, policy_paths, save_training_result
+def training_config(name: str, preset: ReproducePreset):
+    """The :class:`~distil_jax.training.TrainingConfig` the study trains policy ``name`` with."""
     from .training import preset as training_preset
-    from .training import train
 
-    path = os.path.join(out, "policies", name)
-    leaves, meta = policy_paths(path)
-    if os.path.exists(leaves) and os.path.exists(meta):
-        policy, metadata = load_policy(path, column)
-        return policy, metadata
     overrides: dict[str, Any] = {"schedule": preset.schedule}
     if preset.horizon is not None:
         overrides["horizon"] = preset.horizon
@@ -222,9 +222,26 @@ def _train_policy(out, column, name, preset, region, seed, progress):
         overrides["l1"] = preset.reg_l1
         if preset.reg_schedule is not None:
             overrides["schedule"] = preset.reg_schedule
-    config = training_preset(name, **overrides)
+            overrides["retrain_schedule"] = preset.schedule
+    return training_preset(name, **overrides)
+
+
+def _train_policy(out, column, name, preset, region, seed, progress):
+    from .policy_io import load_policy, policy_paths, save_training_result
+    from .training import train
+
+    path = os.path.join(out, "policies", name)
+    leaves, meta = policy_paths(path)
+    if os.path.exists(leaves) and os.path.exists(meta):
+        policy, metadata = load_policy(path, column)
+        return policy, metadata
+    config = training_config(name, preset)
     ckpt = path + ".ckpt"
-    _log(f"training {name} ({config.iterations} iterations per phase)")
+    if config.penalised and config.retrain:
+        its = f"{config.iterations} penalised + {sum(s[0] for s in config.phase_schedule(1))}"
+        _log(f"training {name} ({its} retrain iterations)")
+    else:
+        _log(f"training {name} ({config.iterations} iterations)")
     tic = time.perf_counter()
     result = train(
         column,

@@ -33,7 +33,10 @@ Choices where the paper and SPEC are silent (a process-control reading of the pa
   function as a zero, frozen H entry (its W0 column then multiplies 0). Its W0 (selected columns),
   b0, W1, b1 are reset to their initial values; the selected H entries keep their trained values
   (H is not part of θ in the paper's "θ reset to its initial guess") and stay trainable. The
-  retrain uses the same schedule, without the penalty.
+  retrain runs without the penalty, on ``retrain_schedule`` if one is given, else on the same
+  schedule. They can differ because the two phases do different jobs: λ1 and the *penalised*
+  phase's length set the sparsity together, while the retrain is an ordinary unpenalised
+  training of the smaller policy, which gains from as many iterations as any other policy.
 * **Randomness.** One seed: ``PRNGKey(seed)`` splits into the initial-policy key and the training
   key; iteration ``i`` of phase ``p`` uses ``fold_in(fold_in(train_key, p), i)``, so a resumed
   run draws exactly the samples an uninterrupted run would.
@@ -105,6 +108,7 @@ class TrainingConfig:
     """Everything that defines a training run (saved with the policy and in checkpoints).
 
     ``schedule``: ((iterations, n_s), ...) run in order — the paper's ((2000, 1), (750, 2)).
+    ``retrain_schedule``: the κ_reg retrain's schedule (None = ``schedule``; see module doc).
     ``names``: measurement names the policy reads (None = all). ``noise``: train with η.
     ``l1``/``l2_mix``: elastic net λ1, λ2 (``l1 = 0``: no penalty). ``select_threshold``: |H|
     below which a measurement is dropped after a penalised run (then retrained, ``retrain``).
@@ -123,6 +127,7 @@ class TrainingConfig:
     select_threshold: float = 1e-3
     retrain: bool = True
     schedule: tuple[tuple[int, int], ...] = ((2000, 1), (750, 2))
+    retrain_schedule: tuple[tuple[int, int], ...] | None = None
     horizon: float = 20.0
     learning_rate: float = 1e-3
     final_learning_rate: float | None = None
@@ -138,18 +143,9 @@ class TrainingConfig:
             raise ValueError(f"the training horizon must be a finite number; got {self.horizon!r}.")
         if self.horizon <= 0:
             raise ValueError(f"the training horizon must be > 0 minutes; got {self.horizon}.")
-        if not self.schedule:
-            raise ValueError("the training schedule is empty; give ((iterations, batch), ...).")
-        for stage in self.schedule:
-            if (
-                len(stage) != 2
-                or not all(isinstance(v, int) and not isinstance(v, bool) for v in stage)
-                or stage[0] < 0
-                or stage[1] < 1
-            ):
-                raise ValueError(
-                    f"each schedule stage must be (iterations >= 0, batch size >= 1); got {stage}."
-                )
+        _check_schedule("training schedule", self.schedule)
+        if self.retrain_schedule is not None:
+            _check_schedule("retrain schedule", self.retrain_schedule)
         if not (self.l1 >= 0 and 0 <= self.l2_mix <= 1):
             raise ValueError(f"need λ1 >= 0 and 0 <= λ2 <= 1; got {self.l1}, {self.l2_mix}.")
         if not self.learning_rate > 0:
@@ -170,10 +166,26 @@ class TrainingConfig:
                 )
             object.__setattr__(self, "names", tuple(self.names))
         object.__setattr__(self, "schedule", tuple(tuple(s) for s in self.schedule))
+        if self.retrain_schedule is not None:
+            object.__setattr__(
+                self, "retrain_schedule", tuple(tuple(s) for s in self.retrain_schedule)
+            )
 
     @property
     def iterations(self) -> int:
+        """Iterations of the (first) run; κ_reg's retrain: ``phase_schedule(1)``."""
         return sum(s[0] for s in self.schedule)
+
+    def phase_schedule(self, phase: int) -> tuple[tuple[int, int], ...]:
+        """The schedule of ``phase``: 0 the (penalised) run, 1 κ_reg's retrain."""
+        if phase == 1 and self.retrain_schedule is not None:
+            return self.retrain_schedule
+        return self.schedule
+
+    @property
+    def batch_sizes(self) -> list[int]:
+        """Every minibatch size the run uses (both phases)."""
+        return [b for p in (0, 1) for _, b in self.phase_schedule(p)]
 
     @property
     def penalised(self) -> bool:
@@ -183,13 +195,18 @@ class TrainingConfig:
         d = dataclasses.asdict(self)
         d["names"] = None if self.names is None else list(self.names)
         d["schedule"] = [list(s) for s in self.schedule]
+        if self.retrain_schedule is not None:
+            d["retrain_schedule"] = [list(s) for s in self.retrain_schedule]
         return d
 
     @classmethod
     def from_json(cls, d: dict) -> TrainingConfig:
+        """The config of :meth:`to_json` (also of files written before a field existed)."""
         d = dict(d)
         d["names"] = None if d.get("names") is None else tuple(d["names"])
         d["schedule"] = tuple(tuple(s) for s in d["schedule"])
+        if d.get("retrain_schedule") is not None:
+            d["retrain_schedule"] = tuple(tuple(s) for s in d["retrain_schedule"])
         return cls(**d)
 
     def with_overrides(
@@ -197,19 +214,40 @@ class TrainingConfig:
     ) -> TrainingConfig:
         """A copy with the schedule rescaled/replaced (CLI ``--iterations``/``--batch``).
 
-        ``iterations`` N: one stage of N iterations (at ``batch`` or the last stage's batch);
-        ``batch`` alone: every stage at that batch size.
+        ``iterations`` N: one stage of N iterations (at ``batch`` or the last stage's batch),
+        for the retrain too; ``batch`` alone: every stage, of both phases, at that batch size.
         """
-        sched = self.schedule
-        if iterations is not None:
-            if not isinstance(iterations, int) or iterations < 1:
-                raise ValueError(f"iterations must be a positive integer; got {iterations!r}.")
-            sched = ((iterations, batch if batch is not None else sched[-1][1]),)
-        elif batch is not None:
-            sched = tuple((it, batch) for it, _ in sched)
         if batch is not None and (not isinstance(batch, int) or batch < 1):
             raise ValueError(f"batch must be a positive integer; got {batch!r}.")
-        return dataclasses.replace(self, schedule=sched, **kw)
+        if iterations is not None and (not isinstance(iterations, int) or iterations < 1):
+            raise ValueError(f"iterations must be a positive integer; got {iterations!r}.")
+
+        def rescale(sched):
+            if sched is None:
+                return None
+            if iterations is not None:
+                return ((iterations, batch if batch is not None else sched[-1][1]),)
+            if batch is not None:
+                return tuple((it, batch) for it, _ in sched)
+            return sched
+
+        kw.setdefault("retrain_schedule", rescale(self.retrain_schedule))
+        return dataclasses.replace(self, schedule=rescale(self.schedule), **kw)
+
+
+def _check_schedule(what: str, schedule) -> None:
+    if not schedule:
+        raise ValueError(f"the {what} is empty; give ((iterations, batch), ...).")
+    for stage in schedule:
+        if (
+            len(stage) != 2
+            or not all(isinstance(v, int) and not isinstance(v, bool) for v in stage)
+            or stage[0] < 0
+            or stage[1] < 1
+        ):
+            raise ValueError(
+                f"each {what} stage must be (iterations >= 0, batch size >= 1); got {stage}."
+            )
 
 
 PRESETS: dict[str, TrainingConfig] = {
@@ -404,13 +442,15 @@ class TrainState(eqx.Module):
         return cls(params, opt_state._replace(hyperparams=hyper), zero, zero)
 
 
-def learning_rate_at(config: TrainingConfig, i: int) -> float:
-    """The step size of iteration ``i`` (0-based) of a phase (see ``final_learning_rate``)."""
+def learning_rate_at(config: TrainingConfig, i: int, phase: int = 0) -> float:
+    """The step size of iteration ``i`` (0-based) of ``phase`` (see ``final_learning_rate``)."""
     lr0, lr1 = config.learning_rate, config.final_learning_rate
-    start = config.iterations - config.schedule[-1][0]
+    schedule = config.phase_schedule(phase)
+    last = schedule[-1][0]
+    start = sum(s[0] for s in schedule) - last
     if lr1 is None or i < start:
         return lr0
-    frac = (i - start) / max(1, config.schedule[-1][0] - 1)
+    frac = (i - start) / max(1, last - 1)
     return float(lr0 * (lr1 / lr0) ** frac)
 
 
@@ -640,6 +680,14 @@ def _read_checkpoint_header(path: str) -> tuple[dict, bytes]:
     return header, raw[off + 8 + n :]
 
 
+def _saved_config(header: dict) -> dict | None:
+    """The checkpoint's config as this version writes it (fields added since get defaults)."""
+    try:
+        return TrainingConfig.from_json(header["config"]).to_json()
+    except (KeyError, TypeError, ValueError):
+        return header.get("config")
+
+
 def _deserialise(payload: bytes, template, path: str):
     try:
         return eqx.tree_deserialise_leaves(io.BytesIO(payload), template)
@@ -745,12 +793,12 @@ def train(
     opts = SolverOptions(rtol=config.rtol, atol=config.atol) if options is None else options
     data = make_training_data(column, config, initial_states, noise_set, noise_model)
     N = data.initial_states.shape[0]
-    for _, b in config.schedule:
+    for b in config.batch_sizes:
         if not config.replace and b > N:
             raise ValueError(
                 f"batch size {b} exceeds the {N} initial states; cannot sample without replacement."
             )
-    parallel.check_split([b for _, b in config.schedule], jax.process_count())
+    parallel.check_split(config.batch_sizes, jax.process_count())
     # A data-parallel run keeps identical state on every process; one of them writes.
     writer = jax.process_index() == 0
     if policy is None:
@@ -783,8 +831,8 @@ def train(
         if not os.path.exists(ckpt):
             raise FileNotFoundError(f"no checkpoint to resume from at {ckpt}.")
         header, payload = _read_checkpoint_header(ckpt)
-        if header.get("config") != config.to_json() or header.get("seed") != seed:
-            saved = dict(header.get("config") or {}, seed=header.get("seed"))
+        if _saved_config(header) != config.to_json() or header.get("seed") != seed:
+            saved = dict(_saved_config(header) or {}, seed=header.get("seed"))
             now = dict(config.to_json(), seed=seed)
             diff = [
                 f"{k}: {saved.get(k)!r} there, {now.get(k)!r} now"
@@ -813,8 +861,9 @@ def train(
     if progress and writer:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=n_phases * config.iterations, desc=f"train {config.preset}", unit="it")
-        bar.update(phase * config.iterations + it0)
+        lengths = [sum(s[0] for s in config.phase_schedule(p)) for p in range(n_phases)]
+        bar = tqdm(total=sum(lengths), desc=f"train {config.preset}", unit="it")
+        bar.update(sum(lengths[:phase]) + it0)
 
     try:
         while phase < n_phases:
@@ -823,13 +872,15 @@ def train(
             if state is None:
                 state = TrainState.initial(params, optim, config.learning_rate)
             phase_key = _phase_iteration_keys(seed, phase)
-            boundaries = np.cumsum([s[0] for s in config.schedule])
+            schedule = config.phase_schedule(phase)
+            boundaries = np.cumsum([s[0] for s in schedule])
+            n_iter = int(boundaries[-1])
             running = None
-            for i in range(it0, config.iterations):
-                b = config.schedule[int(np.searchsorted(boundaries, i, side="right"))][1]
+            for i in range(it0, n_iter):
+                b = schedule[int(np.searchsorted(boundaries, i, side="right"))][1]
                 key = jax.random.fold_in(phase_key, i)
                 if config.final_learning_rate is not None:
-                    state = _with_learning_rate(state, learning_rate_at(config, i))
+                    state = _with_learning_rate(state, learning_rate_at(config, i, phase))
                 state, loss, info = make_step(
                     state,
                     static,
@@ -858,7 +909,7 @@ def train(
                         skipped=int(state.n_skipped),
                     )
                 done = i + 1
-                due = done % checkpoint_every == 0 or done == config.iterations
+                due = done % checkpoint_every == 0 or done == n_iter
                 if ckpt is not None and writer and due:
                     pen = (
                         None

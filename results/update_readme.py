@@ -57,8 +57,8 @@ study and the findings: [`results/paper/results.md`](results/paper/results.md).
   realisations, fraction of the input span, ratio {noise["ratio"]:.2f}): **{noise["verdict"]}**.
 * **Training runs tried** (ratios on the same test sequence): the paper's 2000 + 750 iterations
   at minibatch 1 → 2 gave 1.48 (κ_all^no-noise); at 4 → 8, 1.13–1.20 (κ_all), 1.38–1.59 (κ_sel),
-  3.06 (κ_reg) with the losses still falling; this run: {schedule} (κ_reg: {reg_schedule},
-  see above).
+  3.06 (κ_reg) with the losses still falling; this run: {schedule} (κ_reg: the penalised
+  phase {reg_schedule}, see above, then the retrain on the selected measurements as the others).
 
 {figures}
 

@@ -169,3 +169,18 @@ def test_bad_out_is_refused(tmp_path):
     f.write_text("x")
     proc = _cli("reproduce", "--quick", "--out", str(f), "--no-progress")
     assert proc.returncode == 2 and "not a directory" in proc.stderr
+
+
+def test_the_full_study_trains_reg_with_a_short_penalty_and_a_full_retrain():
+    from distil_jax.reproduce import PRESETS, training_config
+
+    full = PRESETS["full"]
+    reg = training_config("reg", full)
+    assert reg.l1 == full.reg_l1 and reg.schedule == full.reg_schedule
+    assert reg.phase_schedule(1) == full.schedule
+    for name in ("all", "all_nonoise", "sel"):
+        cfg = training_config(name, full)
+        assert cfg.schedule == full.schedule and cfg.l1 == 0
+        assert cfg.final_learning_rate == full.final_learning_rate
+    quick = training_config("reg", PRESETS["quick"])
+    assert quick.phase_schedule(0) == quick.phase_schedule(1) == PRESETS["quick"].schedule

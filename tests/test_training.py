@@ -1,6 +1,7 @@
 """Training: presets, the jitted step, skipping bad steps, elastic net + retrain, resume."""
 
 import glob
+import json
 import os
 
 import equinox as eqx
@@ -305,11 +306,86 @@ def test_kill_and_resume_is_bit_identical(column, states, tmp_path):
         )
 
 
-def test_kill_and_resume_in_the_reg_retrain_phase(column, states, tmp_path):
-    config = tr.preset("reg", horizon=0.5, schedule=((4, 2),), learning_rate=1e-2)
+@pytest.mark.parametrize("retrain_schedule", [None, ((6, 1),)])
+def test_kill_and_resume_in_the_reg_retrain_phase(column, states, tmp_path, retrain_schedule):
+    config = tr.preset(
+        "reg",
+        horizon=0.5,
+        schedule=((4, 2),),
+        retrain_schedule=retrain_schedule,
+        learning_rate=1e-2,
+    )
     full, resumed = _resume_case(column, states, tmp_path, config, interrupt_at=(1, 2))
     assert resumed.selected_names == full.selected_names
     assert _leaves_equal(resumed.penalised_policy, full.penalised_policy)
+    n_retrain = 4 if retrain_schedule is None else 6
+    np.testing.assert_array_equal(full.history["phase"], [0] * 4 + [1] * n_retrain)
+
+
+def test_reg_retrain_runs_its_own_schedule(column, states, tmp_path):
+    config = tr.preset(
+        "reg",
+        horizon=0.5,
+        schedule=((3, 2),),
+        retrain_schedule=((4, 1), (2, 2)),
+        learning_rate=1e-2,
+        final_learning_rate=1e-4,
+    )
+    assert config.phase_schedule(0) == ((3, 2),)
+    assert config.phase_schedule(1) == ((4, 1), (2, 2))
+    assert config.batch_sizes == [2, 1, 2]
+    assert tr.TrainingConfig.from_json(config.to_json()) == config
+    # The step size decays over each phase's own last stage.
+    assert tr.learning_rate_at(config, 0, 0) == 1e-2
+    np.testing.assert_allclose(tr.learning_rate_at(config, 2, 0), 1e-4)
+    assert tr.learning_rate_at(config, 3, 1) == 1e-2
+    np.testing.assert_allclose(tr.learning_rate_at(config, 5, 1), 1e-4)
+    res = tr.train(column, config, states, seed=3, progress=False)
+    np.testing.assert_array_equal(res.history["phase"], [0] * 3 + [1] * 6)
+    assert res.config.retrain_schedule == ((4, 1), (2, 2))
+    # --batch rescales both phases; --iterations gives each one stage of N.
+    assert config.with_overrides(batch=3).batch_sizes == [3, 3, 3]
+    one = config.with_overrides(iterations=5)
+    assert one.phase_schedule(0) == ((5, 2),) and one.phase_schedule(1) == ((5, 2),)
+    # The retrain's stages are checked like the first run's, before any work.
+    with pytest.raises(ValueError, match="each retrain schedule stage must be"):
+        tr.preset("reg", retrain_schedule=((10, 0),))
+    with pytest.raises(ValueError, match="the retrain schedule is empty"):
+        tr.preset("reg", retrain_schedule=())
+    too_big = tr.preset("reg", schedule=((1, 2),), retrain_schedule=((1, 9),), replace=False)
+    with pytest.raises(ValueError, match="batch size 9 exceeds the 8 initial states"):
+        tr.train(column, too_big, states, progress=False)
+
+
+def test_a_checkpoint_written_before_retrain_schedule_existed_resumes(column, states, tmp_path):
+    config = tr.preset("all", horizon=0.5, schedule=((4, 2),), learning_rate=1e-2)
+    ckpt = tmp_path / "old.ckpt"
+
+    def stop(phase, i, loss):
+        if i == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        tr.train(
+            column,
+            config,
+            states,
+            seed=1,
+            progress=False,
+            checkpoint_path=ckpt,
+            checkpoint_every=2,
+            callback=stop,
+        )
+    # Rewrite its header as version 0.1.0 wrote it: no retrain_schedule field.
+    header, payload = tr._read_checkpoint_header(str(ckpt))
+    del header["config"]["retrain_schedule"]
+    head = json.dumps(header).encode()
+    ckpt.write_bytes(tr.CHECKPOINT_MAGIC + len(head).to_bytes(8, "little") + head + payload)
+    resumed = tr.train(
+        column, config, states, seed=1, progress=False, checkpoint_path=ckpt, resume=True
+    )
+    full = tr.train(column, config, states, seed=1, progress=False)
+    assert _leaves_equal(resumed.policy, full.policy)
 
 
 def test_bad_inputs_raise(column, states):

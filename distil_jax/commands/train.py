@@ -153,7 +153,7 @@ def run(args) -> int:
     if args.processes < 1:
         raise UserInputError(f"--processes must be a positive integer; got {args.processes}.")
     if args.processes > 1 and not worker:
-        parallel.check_split([b for _, b in config.schedule], args.processes)
+        parallel.check_split(config.batch_sizes, args.processes)
         return parallel.launch(["-m", "distil_jax.cli", *args.argv], args.processes)
     rank0 = jax.process_index() == 0
     column = Column()
