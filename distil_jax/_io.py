@@ -9,7 +9,9 @@ import tempfile
 from collections.abc import Iterator
 from typing import BinaryIO
 
-__all__ = ["atomic_file", "atomic_write", "check_output_file"]
+from .errors import UserInputError
+
+__all__ = ["atomic_file", "atomic_write", "check_output_file", "check_output_dir"]
 
 
 @contextlib.contextmanager
@@ -92,3 +94,18 @@ def check_output_file(
         raise FileExistsError(f"{what} {p} is part of a saved policy; it is never overwritten.")
     if os.path.exists(p) and not force:
         raise FileExistsError(f"refusing to overwrite the existing file {p}; pass --force.")
+
+
+def check_output_dir(path: str | os.PathLike, *, what: str = "--out") -> None:
+    """Check, before any work, that the directory ``path`` exists or can be made: neither it nor
+    the nearest existing path on the way to it is a file (UserInputError naming ``what``)."""
+    p = os.path.abspath(os.fspath(path))
+    if os.path.exists(p) and not os.path.isdir(p):
+        raise UserInputError(f"{what} {os.fspath(path)} exists and is not a directory.")
+    q = p
+    while not os.path.exists(q) and os.path.dirname(q) != q:
+        q = os.path.dirname(q)
+    if not os.path.isdir(q):
+        raise UserInputError(
+            f"{what} {os.fspath(path)} cannot be made: {q} is a file, not a directory."
+        )

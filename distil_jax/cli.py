@@ -21,8 +21,15 @@ __all__ = ["main"]
 COMMANDS = ("simulate", "train", "region", "reproduce", "steady-state")
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse's parser, but a usage error is one line (the subcommands' parsers are too)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="distil-jax",
         description=(
             "Closed-loop training of output-feedback NN controllers for a 25-stage distillation "
@@ -49,7 +56,10 @@ def main(argv: list[str] | None = None) -> int:
     command = "?"
     try:
         parser = build_parser()
-        args = parser.parse_args(argv)
+        try:
+            args = parser.parse_args(argv)
+        except SystemExit as stop:  # --help, --version, or a usage error (one line, see _Parser)
+            return stop.code if isinstance(stop.code, int) else 0
         args.argv = list(sys.argv[1:] if argv is None else argv)  # e.g. to start workers
         command = args.command
         if args.command is None:

@@ -25,7 +25,10 @@ def _check_scalar(name: str, value, *, low=None, low_open=False, high=None) -> N
     """Raise ValueError if a concrete scalar parameter lies outside its valid range."""
     if not is_concrete(value):
         return
-    arr = np.asarray(value, dtype=float)
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"Column parameter {name!r} must be a number; got {value!r}.") from None
     bad = ~np.isfinite(arr)
     if low is not None:
         bad |= (arr <= low) if low_open else (arr < low)
@@ -34,8 +37,8 @@ def _check_scalar(name: str, value, *, low=None, low_open=False, high=None) -> N
     if np.any(bad):
         lo = "" if low is None else (f"> {low}" if low_open else f">= {low}")
         hi = "" if high is None else f"<= {high}"
-        rng = " and ".join(s for s in (lo, hi) if s)
-        raise ValueError(f"Column parameter {name!r} must be finite and {rng}; got {value!r}.")
+        rng = "".join(f" and {s}" for s in (lo, hi) if s)
+        raise ValueError(f"Column parameter {name!r} must be finite{rng}; got {value!r}.")
 
 
 class Column(eqx.Module):
@@ -413,6 +416,13 @@ class Column(eqx.Module):
         d = self.d_nominal if d is None else jnp.asarray(d, dtype=jnp.float64)
         z0 = self.equimolar_state() if z_guess is None else jnp.asarray(z_guess, jnp.float64)
         self._check_shapes(z0, u, d)
+        from .disturbances import check_disturbance_values
+
+        check_disturbance_values(d, "steady_state")
+        if is_concrete(u) and not np.all(np.isfinite(np.asarray(u)) & (np.asarray(u) > 0)):
+            raise ValueError(
+                f"steady_state: u = [L_T, V_B] must be finite and > 0; got {np.asarray(u)}."
+            )
         return _steady_state(self, z0, u, d, rtol, atol)
 
 

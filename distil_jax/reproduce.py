@@ -58,10 +58,10 @@ from typing import Any
 
 import numpy as np
 
-from ._io import atomic_file, atomic_write
+from ._io import atomic_file, atomic_write, check_output_dir
 from ._version import __version__
 from .column import Column
-from .errors import UserInputError
+from .errors import UserInputError, check_seed
 
 __all__ = ["ReproducePreset", "PRESETS", "reproduce", "POLICY_NAMES"]
 
@@ -114,8 +114,7 @@ def _log(msg: str) -> None:
 
 def _prepare_dir(out: str, preset: ReproducePreset, seed: int, force: bool) -> dict:
     """Create/validate DIR; handle --force by moving earlier contents aside. Returns the state."""
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise UserInputError(f"--out {out} exists and is not a directory.")
+    check_output_dir(out)
     state_path = os.path.join(out, "reproduce.json")
     finished = os.path.exists(os.path.join(out, "results.json"))
     state = None
@@ -237,11 +236,9 @@ def _train_policy(out, column, name, preset, region, seed, progress):
         return policy, metadata
     config = training_config(name, preset)
     ckpt = path + ".ckpt"
-    if config.penalised and config.retrain:
-        its = f"{config.iterations} penalised + {sum(s[0] for s in config.phase_schedule(1))}"
-        _log(f"training {name} ({its} retrain iterations)")
-    else:
-        _log(f"training {name} ({config.iterations} iterations)")
+    its = config.phase_lengths
+    what = f"{its[0]} penalised + {its[1]} retrain" if len(its) == 2 else f"{its[0]}"
+    _log(f"training {name} ({what} iterations)")
     tic = time.perf_counter()
     result = train(
         column,
@@ -311,8 +308,7 @@ def reproduce(
     from .report import LABELS, draw_policy_figures, findings, results_markdown
     from .studies import PAPER_SELECTION, PAPER_TABLE5, evaluate_mpc, evaluate_policy, ratios_to_mpc
 
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise UserInputError(f"--seed must be a non-negative integer; got {seed!r}.")
+    check_seed(seed, "--seed")
     preset = PRESETS["quick" if quick else "full"]
     if not os.fspath(out).strip():
         raise UserInputError("--out must name the study's directory; got an empty path.")

@@ -43,10 +43,11 @@ Choices where the paper and SPEC are silent (a process-control reading of the pa
 * **Processes.** Under ``jax.distributed`` (:mod:`distil_jax.parallel`, ``distil-jax train
   --processes N``) each minibatch is split equally between the processes
   (:func:`make_step`): the same draws, the members solved in N groups.
-* **Trust.** A step whose loss or gradient is non-finite, or in which any trajectory's solve fails,
-  leaves parameters and optimiser state untouched and is counted (``n_skipped``; failed
-  trajectories in ``n_failed_trajectories``, per iteration in the history). Checkpoints (one file:
-  header JSON + serialised leaves) are written to a temporary file and renamed.
+* **Trust.** A step whose loss or gradient is non-finite, in which any trajectory's solve fails,
+  or whose update would make a parameter non-finite, leaves parameters and optimiser state
+  untouched and is counted (``n_skipped``; failed trajectories in ``n_failed_trajectories``, per
+  iteration in the history). Checkpoints (one file: header JSON + serialised leaves) are written
+  to a temporary file and renamed.
 """
 
 from __future__ import annotations
@@ -65,7 +66,7 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import Array, Bool, Float, PRNGKeyArray
 
 from . import (
     _numerics,  # noqa: F401  (float64)
@@ -75,7 +76,7 @@ from ._io import atomic_write
 from ._version import __version__
 from .closed_loop import SolverOptions, batch_objective
 from .column import Column
-from .errors import UserInputError
+from .errors import UserInputError, check_seed
 from .measurements import NoiseModel
 from .policy import AbstractPolicy, MLPPolicy
 
@@ -92,6 +93,7 @@ __all__ = [
     "learning_rate_at",
     "make_optimizer",
     "make_step",
+    "checkpoint_progress",
     "open_loop_states",
     "preset",
     "sample_batch",
@@ -146,13 +148,16 @@ class TrainingConfig:
         _check_schedule("training schedule", self.schedule)
         if self.retrain_schedule is not None:
             _check_schedule("retrain schedule", self.retrain_schedule)
-        if not (self.l1 >= 0 and 0 <= self.l2_mix <= 1):
-            raise ValueError(f"need λ1 >= 0 and 0 <= λ2 <= 1; got {self.l1}, {self.l2_mix}.")
-        if not self.learning_rate > 0:
-            raise ValueError(f"the learning rate must be > 0; got {self.learning_rate}.")
-        if self.final_learning_rate is not None and not self.final_learning_rate > 0:
+        if not (0 <= self.l1 < math.inf and 0 <= self.l2_mix <= 1):
             raise ValueError(
-                f"the final learning rate must be > 0 or None; got {self.final_learning_rate}."
+                f"need a finite λ1 >= 0 and 0 <= λ2 <= 1; got {self.l1}, {self.l2_mix}."
+            )
+        if not 0 < self.learning_rate < math.inf:
+            raise ValueError(f"the learning rate must be finite and > 0; got {self.learning_rate}.")
+        if self.final_learning_rate is not None and not 0 < self.final_learning_rate < math.inf:
+            raise ValueError(
+                "the final learning rate must be finite and > 0, or None; got "
+                f"{self.final_learning_rate}."
             )
         if self.disturbances not in ("levels", "nominal"):
             raise ValueError(
@@ -183,9 +188,19 @@ class TrainingConfig:
         return self.schedule
 
     @property
+    def n_phases(self) -> int:
+        """2 for the κ_reg procedure (penalised run, then retrain), else 1."""
+        return 2 if (self.penalised and self.retrain) else 1
+
+    @property
+    def phase_lengths(self) -> list[int]:
+        """The iterations of each phase."""
+        return [sum(s[0] for s in self.phase_schedule(p)) for p in range(self.n_phases)]
+
+    @property
     def batch_sizes(self) -> list[int]:
         """Every minibatch size the run uses (both phases)."""
-        return [b for p in (0, 1) for _, b in self.phase_schedule(p)]
+        return [b for p in range(self.n_phases) for _, b in self.phase_schedule(p)]
 
     @property
     def penalised(self) -> bool:
@@ -549,16 +564,20 @@ def _train_step(state, static, column, batch, horizon, l1, l2_mix, optim, opts):
     return _guarded_update(state, loss, grads, J, ok, optim)
 
 
+def _all_finite(tree) -> Bool[Array, ""]:
+    leaves = jax.tree_util.tree_leaves(eqx.filter(tree, eqx.is_inexact_array))
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
 def _guarded_update(state, loss, grads, J, ok, optim):
-    grads_finite = jnp.all(
-        jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree_util.tree_leaves(grads)])
-    )
-    good = jnp.isfinite(loss) & grads_finite & jnp.all(ok)
+    good = jnp.isfinite(loss) & _all_finite(grads) & jnp.all(ok)
     # Zero the gradient of a bad step so the optimiser's arithmetic stays finite; the result
     # is then discarded anyway.
     safe_grads = jax.tree_util.tree_map(lambda g: jnp.where(good, g, 0.0), grads)
     updates, new_opt = optim.update(safe_grads, state.opt_state, state.params)
     new_params = eqx.apply_updates(state.params, updates)
+    # ... and an update that would make a parameter non-finite is discarded too.
+    good = good & _all_finite(new_params)
     keep = lambda new, old: jax.tree_util.tree_map(
         lambda a, b: jnp.where(good, a, b) if eqx.is_array(a) else a, new, old
     )
@@ -680,6 +699,19 @@ def _read_checkpoint_header(path: str) -> tuple[dict, bytes]:
     return header, raw[off + 8 + n :]
 
 
+def checkpoint_progress(path: str | os.PathLike) -> tuple[int, int]:
+    """``(iterations done, iterations in all)`` of the run a checkpoint was written by."""
+    path = os.fspath(path)
+    header, _ = _read_checkpoint_header(path)
+    try:
+        config = TrainingConfig.from_json(header["config"])
+        phase, done = int(header["phase"]), int(header["iteration"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise UserInputError(f"checkpoint {path} is corrupt (bad header): {err}") from None
+    lengths = config.phase_lengths
+    return sum(lengths[:phase]) + done, sum(lengths)
+
+
 def _saved_config(header: dict) -> dict | None:
     """The checkpoint's config as this version writes it (fields added since get defaults)."""
     try:
@@ -786,8 +818,7 @@ def train(
     processes), every process returns the same result, and only process 0 shows progress and
     writes the checkpoint (``callback`` is called on every process).
     """
-    if not isinstance(seed, int) or isinstance(seed, bool):
-        raise ValueError(f"seed must be an integer; got {seed!r}.")
+    check_seed(seed)
     if not isinstance(checkpoint_every, int) or checkpoint_every < 1:
         raise ValueError(f"checkpoint_every must be a positive integer; got {checkpoint_every!r}.")
     opts = SolverOptions(rtol=config.rtol, atol=config.atol) if options is None else options
@@ -814,7 +845,7 @@ def train(
             given["width"] = int(policy.width)
         config = dataclasses.replace(config, **given)
     optim = make_optimizer(config)
-    n_phases = 2 if (config.penalised and config.retrain) else 1
+    n_phases = config.n_phases
     if n_phases == 2 and not isinstance(init, MLPPolicy):
         raise ValueError("the κ_reg selection-and-retrain procedure needs an MLPPolicy.")
     ckpt = None if checkpoint_path is None else os.fspath(checkpoint_path)
@@ -861,7 +892,7 @@ def train(
     if progress and writer:
         from tqdm.auto import tqdm
 
-        lengths = [sum(s[0] for s in config.phase_schedule(p)) for p in range(n_phases)]
+        lengths = config.phase_lengths
         bar = tqdm(total=sum(lengths), desc=f"train {config.preset}", unit="it")
         bar.update(sum(lengths[:phase]) + it0)
 

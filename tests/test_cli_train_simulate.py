@@ -1,6 +1,7 @@
 """``distil-jax train`` and ``distil-jax simulate`` (SPEC §9): outputs, errors, no partial files."""
 
 import json
+import os
 
 import jax
 import numpy as np
@@ -12,7 +13,7 @@ from distil_jax.controllers import ConstantController
 from distil_jax.disturbances import read_disturbances
 from distil_jax.measurements import NoiseModel
 from distil_jax.policy import MLPPolicy
-from distil_jax.policy_io import load_policy, save_policy
+from distil_jax.policy_io import load_policy, policy_paths, save_policy
 from distil_jax.training import open_loop_states
 
 SEQ = "t,F,zF,qF\n0,1,0.5,1\n1.2,1.1,0.5,1\n2.1,1.1,0.45,0.9\n3,1.1,0.45,0.9\n"
@@ -46,7 +47,7 @@ def _one_line_error(rc, err, match):
 
 def test_simulate_constant_csv_and_json(tmp_path, seq_csv, capsys, column):
     out = tmp_path / "run.csv"
-    rc, stdout, _ = _run(
+    rc, stdout, stderr = _run(
         capsys,
         [
             "simulate",
@@ -77,6 +78,8 @@ def test_simulate_constant_csv_and_json(tmp_path, seq_csv, capsys, column):
     assert summary["total_objective"] == pytest.approx(ref.total_objective, rel=1e-12)
     assert summary["cumulative_objective"] == pytest.approx(ref.cumulative_objective, abs=1e-15)
     assert summary["cumulative_objective"] == 0.0  # the run ends before 15 min
+    assert summary["objective_from"] == 15.0  # ... and the command says so
+    assert "warning: the run ends at t = 3 min, before the objective starts" in stderr
 
 
 def test_simulate_saved_policy_noise_and_gain_error(tmp_path, seq_csv, capsys, column):
@@ -253,6 +256,14 @@ def test_train_saves_refuses_overwrite_and_resumes(tmp_path, region_file, capsys
     # --resume from the finished checkpoint reproduces the same parameters.
     rc, _, _ = _run(capsys, argv + ["--resume", "--force"])
     assert rc == 0 and load_policy(out)[1]["leaves_sha256"] == meta["leaves_sha256"]
+    # With the policy files gone, the checkpoint left beside them is named as a finished run's,
+    # and --resume saves its policy again.
+    for p in policy_paths(out):
+        os.unlink(p)
+    rc, _, err = _run(capsys, argv)
+    _one_line_error(rc, err, "is of a finished run (4 iterations) whose policy files are not")
+    rc, _, _ = _run(capsys, argv + ["--resume"])
+    assert rc == 0 and load_policy(out)[1]["leaves_sha256"] == meta["leaves_sha256"]
 
 
 def test_train_bad_inputs(tmp_path, region_file, capsys):
@@ -309,7 +320,7 @@ def test_simulate_never_overwrites_without_force_nor_a_policy_or_its_input(
         (["--out", "{tmp}/nodir/x.csv"], "does not exist"),
         (["--out", "{tmp}/" + "a" * 300 + ".csv"], "file name is longer than"),
         (["--out", "{tmp}/o.csv", "--t-end", "10"], "past the end of"),
-        (["--out", "{tmp}/o.csv", "--seed", str(2**70)], "--seed must be an integer in [0, 2**63)"),
+        (["--out", "{tmp}/o.csv", "--seed", str(2**70)], "--seed must be an integer in [0, 2**32)"),
     ],
 )
 def test_simulate_refuses_bad_outputs_and_ranges_before_the_run(
@@ -334,8 +345,19 @@ def test_train_never_clobbers_a_checkpoint_and_checks_its_flags_first(tmp_path, 
     rc, _, err = _run(capsys, base + ["--out", str(tmp_path) + "/"])
     _one_line_error(rc, err, "--out must name a policy file")
     rc, _, err = _run(capsys, base + ["--out", str(tmp_path / "q"), "--seed", "-1"])
-    _one_line_error(rc, err, "--seed must be an integer in [0, 2**63)")
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.ckpt"]
+    _one_line_error(rc, err, "--seed must be an integer in [0, 2**32)")
+    # A seed the generators do not take is refused at once too (it overflowed in JAX's key).
+    rc, _, err = _run(capsys, base + ["--out", str(tmp_path / "q"), "--seed", str(2**63 - 1)])
+    _one_line_error(rc, err, "--seed must be an integer in [0, 2**32)")
+    rc, _, err = _run(capsys, base + ["--out", str(tmp_path / "q"), "--learning-rate", "inf"])
+    _one_line_error(rc, err, "the learning rate must be finite and > 0; got inf")
+    rc, _, err = _run(capsys, base + ["--out", str(tmp_path / "q"), "--l1", "inf"])
+    _one_line_error(rc, err, "need a finite λ1 >= 0")
+    # An --out under a file is refused before training, not when the policy is saved.
+    (tmp_path / "f.csv").write_text("x")
+    rc, _, err = _run(capsys, base + ["--out", str(tmp_path / "f.csv" / "p")])
+    _one_line_error(rc, err, f"the directory of --out, {tmp_path / 'f.csv'} exists and is not a")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.csv", "p.ckpt"]
 
 
 @pytest.mark.parametrize(
@@ -346,10 +368,26 @@ def test_train_never_clobbers_a_checkpoint_and_checks_its_flags_first(tmp_path, 
         (["steady-state", "--u", "5,1"], "L_T must lie in"),
         (["steady-state", "--d", "1,2,1"], "zF = 2.0"),
         (["reproduce", "--quick", "--out", ""], "--out must name the study's directory"),
+        (["steady-state", "--d", "0,0.5,1"], "no physical steady state found (Newton's method"),
+        (["simulate", "--t-end", "x"], "argument --t-end: invalid float value: 'x' (see"),
+        (["train", "--seed", "1"], "the following arguments are required: --preset, --out"),
     ],
 )
 def test_other_commands_name_bad_values(capsys, argv, match):
     _one_line_error(*_run(capsys, argv)[::2], match)
+
+
+@pytest.mark.parametrize("command", [["region"], ["reproduce", "--quick"]])
+def test_directory_outputs_and_seeds_are_checked_before_any_work(tmp_path, capsys, command):
+    (tmp_path / "f.csv").write_text("x")
+    rc, _, err = _run(capsys, [*command, "--out", str(tmp_path / "f.csv" / "sub")])
+    _one_line_error(rc, err, f"--out {tmp_path / 'f.csv' / 'sub'} cannot be made: ")
+    assert f"{tmp_path / 'f.csv'} is a file, not a directory" in err
+    rc, _, err = _run(capsys, [*command, "--out", str(tmp_path / "f.csv")])
+    _one_line_error(rc, err, "exists and is not a directory")
+    rc, _, err = _run(capsys, [*command, "--out", str(tmp_path / "r"), "--seed", str(10**23)])
+    _one_line_error(rc, err, "--seed must be an integer in [0, 2**32)")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.csv"]
 
 
 def test_simulate_reports_a_failed_integration_in_its_own_terms(

@@ -57,6 +57,24 @@ def test_steady_state_fails_loudly(column):
         jax.block_until_ready(column.steady_state(z_guess=jnp.full(50, jnp.nan)))
 
 
+def test_steady_state_checks_given_values_before_solving(column):
+    with pytest.raises(ValueError, match=r"steady_state: zF = 2\.0 \(row 0\) must be finite"):
+        column.steady_state(d=[1.0, 2.0, 1.0])
+    with pytest.raises(ValueError, match=r"u = \[L_T, V_B\] must be finite and > 0"):
+        column.steady_state(u=[float("nan"), 3.0])
+    # The CLI shows the solver's own reason, not Equinox's framing around it.
+    from distil_jax.errors import runtime_message
+
+    try:
+        jax.block_until_ready(dj.Column(tau_L=1.0).steady_state(u=jnp.array([0.1, 3.25])))
+    except Exception as err:  # noqa: BLE001 - Equinox's runtime error type is private
+        msg = runtime_message(err)
+        assert msg.startswith("steady_state: ") and "\n" not in msg, msg
+        assert "stack" not in msg and "EQX_ON_ERROR" not in msg, msg
+    else:
+        raise AssertionError("expected no steady state")
+
+
 @pytest.mark.parametrize("which", ["default", "column_a"])
 def test_conservation(which, column, column_a):
     col = column if which == "default" else column_a
@@ -197,6 +215,8 @@ def test_default_parameters_match_spec(column):
         (dict(feed_stage=1), r"feed_stage must be an integer tray index in 2\.\.24"),
         (dict(feed_stage=25), r"feed_stage .* 2\.\.24"),
         (dict(alpha=1.0), r"'alpha' must be finite and > 1"),
+        (dict(alpha="x"), r"'alpha' must be a number; got 'x'"),
+        (dict(lam=float("nan")), r"'lam' must be finite; got nan"),
         (dict(alpha=0.5), r"'alpha' must be finite and > 1"),
         (dict(M0=0.0), r"'M0' must be finite and > 0"),
         (dict(M0=np.full(25, -0.1)), r"'M0' must be finite and > 0"),

@@ -194,7 +194,7 @@ def test_cli_region_writes_everything(quick_dir, capsys):
 
 def test_cli_region_bad_arguments(tmp_path, capsys):
     rc = cli.main(["region", "--out", str(tmp_path), "--seed", "-1", "--quick"])
-    assert rc == 2 and "--seed must be a non-negative integer" in capsys.readouterr().err
+    assert rc == 2 and "--seed must be an integer in [0, 2**32)" in capsys.readouterr().err
     f = tmp_path / "file"
     f.write_text("x")
     rc = cli.main(["region", "--out", str(f), "--quick"])

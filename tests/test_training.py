@@ -2,6 +2,7 @@
 
 import glob
 import json
+import math
 import os
 
 import equinox as eqx
@@ -189,6 +190,21 @@ def test_injected_nan_is_skipped_and_counted(column, states):
     assert bool(info["skipped"]) and not np.any(np.asarray(info["ok"]))
     assert _leaves_equal(new.params, state.params) and _leaves_equal(new.opt_state, state.opt_state)
     assert int(new.n_skipped) == 1 and int(new.n_failed_trajectories) == 2
+
+
+def test_an_update_that_would_make_a_parameter_non_finite_is_skipped(column, states):
+    """A finite loss and gradient, but a step size so large that the update overflows."""
+    config = tr.preset("all", horizon=0.5, learning_rate=1e308)
+    data, state, static, optim = _step_args(column, config, states)
+    new, loss, info = _step(state, static, column, data, jax.random.PRNGKey(0), optim)
+    assert np.isfinite(float(loss)) and np.all(np.asarray(info["ok"]))
+    assert bool(info["skipped"]) and int(new.n_skipped) == 1
+    assert _leaves_equal(new.params, state.params) and _leaves_equal(new.opt_state, state.opt_state)
+    # ... while the same step at the usual step size is taken.
+    config = tr.preset("all", horizon=0.5)
+    data, state, static, optim = _step_args(column, config, states)
+    new, _, info = _step(state, static, column, data, jax.random.PRNGKey(0), optim)
+    assert not bool(info["skipped"]) and not _leaves_equal(new.params, state.params)
 
 
 class _NaNGradPolicy(AbstractPolicy):
@@ -423,6 +439,17 @@ def test_bad_inputs_raise(column, states):
         tr.train(column, tr.preset("all"), states, noise_set=np.zeros((3, 4)), progress=False)
     with pytest.raises(ValueError, match="schedule stage"):
         tr.TrainingConfig(schedule=((10, 0),))
+    for bad in (math.inf, math.nan, 0.0):
+        with pytest.raises(ValueError, match="the learning rate must be finite and > 0"):
+            tr.TrainingConfig(learning_rate=bad)
+        with pytest.raises(ValueError, match="the final learning rate must be finite and > 0"):
+            tr.TrainingConfig(final_learning_rate=bad)
+    for bad in (math.inf, math.nan, -1.0):
+        with pytest.raises(ValueError, match="need a finite λ1 >= 0"):
+            tr.TrainingConfig(l1=bad)
+    for bad in (2**32, -1, 1.5, True):
+        with pytest.raises(UserInputError, match=r"seed must be an integer in \[0, 2\*\*32\)"):
+            tr.train(column, tr.preset("all"), states, seed=bad, progress=False)
     with pytest.raises(ValueError, match="resume=True needs a checkpoint_path"):
         tr.train(column, tr.preset("all"), states, resume=True, progress=False)
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+from .. import errors
 from ..errors import UserInputError
 
 __all__ = ["floats", "check_seed"]
@@ -21,7 +22,5 @@ def floats(text: str, n: int, what: str) -> list[float]:
 
 
 def check_seed(seed: int, flag: str = "--seed") -> int:
-    """A seed the random-number generators take: an integer in [0, 2**63)."""
-    if not 0 <= seed < 2**63:
-        raise UserInputError(f"{flag} must be an integer in [0, 2**63); got {seed}.")
-    return seed
+    """A seed every generator takes (:func:`distil_jax.errors.check_seed`), named by its flag."""
+    return errors.check_seed(seed, flag)

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import json
 
+from ._args import check_seed
+
 __all__ = ["register", "QUICK_CHANGES", "OUTPUT_FILES"]
 
 QUICK_CHANGES = 10
@@ -52,6 +54,7 @@ def register(sub) -> None:
 def run(args) -> int:
     from pathlib import Path
 
+    from .._io import atomic_write, check_output_dir
     from ..column import Column
     from ..disturbances import (
         TRAINING_SEED,
@@ -60,15 +63,11 @@ def run(args) -> int:
         plot_disturbances,
         write_disturbances,
     )
-    from ..errors import UserInputError
     from ..region import build_region, plot_region_violin, save_region
 
-    seed = TRAINING_SEED if args.seed is None else args.seed
-    if seed < 0:
-        raise UserInputError(f"--seed must be a non-negative integer; got {seed}.")
+    seed = check_seed(TRAINING_SEED if args.seed is None else args.seed)
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UserInputError(f"--out {out} exists and is not a directory.")
+    check_output_dir(out)
     existing = [name for name in OUTPUT_FILES if (out / name).exists()]
     if existing and not args.force:
         raise FileExistsError(
@@ -88,7 +87,7 @@ def run(args) -> int:
     region.metadata["quick"] = bool(args.quick)
     out.mkdir(parents=True, exist_ok=True)
     save_region(out / "region.npz", region, force=True)
-    (out / "region.json").write_text(json.dumps(region.metadata, indent=2) + "\n")
+    atomic_write(out / "region.json", json.dumps(region.metadata, indent=2) + "\n")
     write_disturbances(out / "train_sequence.csv", sequence)
     plot_disturbances(
         sequence,

@@ -28,6 +28,7 @@ from ._args import check_seed, floats
 __all__ = ["register", "run", "parse_controller"]
 
 DT = 0.5  # minutes between rows (and NMPC samples)
+COST_START = 15.0  # minutes: the objective is accumulated from here (SPEC §2, §7)
 
 
 def register(sub) -> None:
@@ -126,7 +127,7 @@ def run(args) -> int:
         ts = jnp.asarray(sample_times(0.0, t_end, DT))
         try:
             sol = simulate(
-                column, controller, z0, seq, ts, noise=noise, gain_error=gain, cost_start=15.0
+                column, controller, z0, seq, ts, noise=noise, gain_error=gain, cost_start=COST_START
             )
         except SolverFailure as err:  # say it in the command line's terms
             reason = "; ".join(err.reasons) or str(err)
@@ -151,7 +152,7 @@ def run(args) -> int:
             dt=DT,
             noise=noise,
             gain_error=gain,
-            cost_start=15.0,
+            cost_start=COST_START,
             progress=args.progress,
         )
         t, z, u, d = res.t, res.z, res.u, res.d
@@ -176,7 +177,14 @@ def run(args) -> int:
         "gain_error": gain,
         "cumulative_objective": cumulative,
         "total_objective": total,
+        "objective_from": COST_START,
     }
+    if t_end <= COST_START:
+        print(
+            f"distil-jax simulate: warning: the run ends at t = {t_end:g} min, before the "
+            f"objective starts (t = {COST_START:g} min, SPEC §2): cumulative_objective is 0.",
+            file=sys.stderr,
+        )
     if kind == "mpc":
         report["nmpc"] = controller.summary()
         if controller.n_failures:

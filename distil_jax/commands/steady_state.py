@@ -27,7 +27,7 @@ def run(args) -> int:
 
     from ..column import Column
     from ..disturbances import check_disturbance_values
-    from ..errors import UserInputError
+    from ..errors import UserInputError, runtime_message
 
     col = Column(n_stages=args.n_stages, feed_stage=args.feed_stage)
     u = None if args.u is None else floats(args.u, 2, "--u")
@@ -46,9 +46,9 @@ def run(args) -> int:
     try:
         z = np.asarray(col.steady_state(u, d))
     except Exception as err:  # the solver's loud failure (no steady state, not physical)
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise UserInputError(
-            f"no steady state found at u = {u or 'nominal'}, d = {d or 'nominal'}: {first}"
+            f"no steady state found at u = {u or 'nominal'}, d = {d or 'nominal'}: "
+            f"{runtime_message(err)}"
         ) from None
     n = col.n_stages
     T = np.asarray(col.temperatures(z))

@@ -72,13 +72,21 @@ def load_region_file(path: str, column) -> tuple:
 
     from ..errors import UserInputError
 
+    if os.path.isdir(path):
+        inside = os.path.join(path, "region.npz")
+        hint = f" (did you mean {inside}?)" if os.path.isfile(inside) else ""
+        raise UserInputError(f"region file {path} is a directory, not a .npz file{hint}.")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"region file {path} does not exist.")
+    not_npz = (
+        f"region file {path} is not a NumPy .npz archive of arrays (the region.npz that "
+        "`distil-jax region` writes, or one with an array 'initial_states')."
+    )
     try:
         with np.load(path, allow_pickle=False) as f:
             files = list(f.files)
-    except Exception as err:
-        raise UserInputError(f"region file {path} is not a readable .npz: {err}") from None
+    except Exception:
+        raise UserInputError(not_npz) from None
     if "metadata" in files:  # written by distil_jax.region.save_region: use its checked loader
         from ..region import load_region
 
@@ -112,10 +120,11 @@ def run(args) -> int:
 
     import jax
 
+    from .._io import check_output_dir
     from ..column import Column
     from ..errors import UserInputError
     from ..policy_io import policy_paths, save_training_result
-    from ..training import open_loop_states, preset, train
+    from ..training import checkpoint_progress, open_loop_states, preset, train
 
     config = preset(args.preset)
     overrides = {}
@@ -140,15 +149,28 @@ def run(args) -> int:
     stem = leaves[: -len(".eqx")]  # policy_paths: stem + ".eqx"
     if os.path.basename(stem) in ("", ".", ".."):
         raise UserInputError(f"--out must name a policy file (PATH); got {args.out!r}.")
+    check_output_dir(os.path.dirname(os.path.abspath(leaves)), what="the directory of --out,")
     if not args.force and (os.path.exists(leaves) or os.path.exists(meta)):
         raise FileExistsError(f"refusing to overwrite the existing policy {leaves}; pass --force.")
     ckpt = stem + ".ckpt"
     if args.resume and not os.path.exists(ckpt):
         raise UserInputError(f"--resume: no checkpoint at {ckpt}.")
     if not args.resume and not args.force and os.path.exists(ckpt):
+        try:
+            done, total = checkpoint_progress(ckpt)
+            progress = f" ({done} of {total} iterations)"
+        except UserInputError:  # not readable as one: still never clobbered
+            done, total, progress = 0, None, ""
+        if done == total:
+            raise FileExistsError(
+                f"the checkpoint {ckpt} is of a finished run ({total} iterations) whose policy "
+                "files are not there: --resume saves that policy again without training, or "
+                "pass --force to start afresh (the checkpoint is then overwritten)."
+            )
         raise FileExistsError(
-            f"a checkpoint of an unfinished run exists at {ckpt}: continue it with --resume, or "
-            "pass --force to start afresh (the checkpoint is then overwritten)."
+            f"a checkpoint of an unfinished run{progress} exists at {ckpt}: "
+            "continue it with --resume, or pass --force to start afresh (the checkpoint is then "
+            "overwritten)."
         )
     if args.processes < 1:
         raise UserInputError(f"--processes must be a positive integer; got {args.processes}.")
