@@ -57,8 +57,10 @@ study and the findings: [`results/paper/results.md`](results/paper/results.md).
   realisations, fraction of the input span, ratio {noise["ratio"]:.2f}): **{noise["verdict"]}**.
 * **Training runs tried** (ratios on the same test sequence): the paper's 2000 + 750 iterations
   at minibatch 1 → 2 gave 1.48 (κ_all^no-noise); at 4 → 8, 1.13–1.20 (κ_all), 1.38–1.59 (κ_sel),
-  3.06 (κ_reg) with the losses still falling; this run: {schedule} (κ_reg: the penalised
-  phase {reg_schedule}, see above, then the retrain on the selected measurements as the others).
+  3.06 (κ_reg) with the losses still falling; 5000 + 1000 at 4 → 8 gave 1.08 (κ_all) and 1.27
+  (κ_sel), and κ_reg retrained for 5000 + 1000 on the same selection 1.29, where its retrain of
+  2000 + 750 had given 3.06; this run: {schedule} (κ_reg: the penalised phase {reg_schedule},
+  see above, then the retrain on the selected measurements as the others).
 
 {figures}
 
