@@ -465,7 +465,7 @@ def test_learning_rate_decay_over_the_last_stage():
     assert all(a > b for a, b in zip(lrs[10:], lrs[11:], strict=False))
     const = TrainingConfig(schedule=((10, 1),))
     assert {learning_rate_at(const, i) for i in range(10)} == {1e-3}
-    with pytest.raises(ValueError, match="final learning rate must be > 0"):
+    with pytest.raises(ValueError, match="final learning rate must be finite and > 0"):
         TrainingConfig(final_learning_rate=0.0)
 
 
