@@ -245,9 +245,8 @@ def test_injected_nan_gradient_skipped_training_continues(column, states):
     assert not _leaves_equal(res.policy, pol)  # the good steps did update
 
 
-def _resume_case(column, states, tmp_path, config, interrupt_at):
-    full = tr.train(column, config, states, seed=7, progress=False)
-    ckpt = tmp_path / "run.ckpt"
+def _interrupted_run(column, states, config, ckpt, interrupt_at, seed):
+    """Train with checkpoints every 2 iterations and interrupt at ``(phase, iteration)``."""
 
     def stop(phase, i, loss):
         if (phase, i) == interrupt_at:
@@ -258,12 +257,18 @@ def _resume_case(column, states, tmp_path, config, interrupt_at):
             column,
             config,
             states,
-            seed=7,
+            seed=seed,
             progress=False,
             checkpoint_path=ckpt,
             checkpoint_every=2,
             callback=stop,
         )
+
+
+def _resume_case(column, states, tmp_path, config, interrupt_at):
+    full = tr.train(column, config, states, seed=7, progress=False)
+    ckpt = tmp_path / "run.ckpt"
+    _interrupted_run(column, states, config, ckpt, interrupt_at, seed=7)
     assert ckpt.exists() and not glob.glob(os.path.join(tmp_path, ".tmp-*"))
     resumed = tr.train(
         column,
@@ -376,22 +381,7 @@ def test_reg_retrain_runs_its_own_schedule(column, states, tmp_path):
 def test_a_checkpoint_written_before_retrain_schedule_existed_resumes(column, states, tmp_path):
     config = tr.preset("all", horizon=0.5, schedule=((4, 2),), learning_rate=1e-2)
     ckpt = tmp_path / "old.ckpt"
-
-    def stop(phase, i, loss):
-        if i == 1:
-            raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt):
-        tr.train(
-            column,
-            config,
-            states,
-            seed=1,
-            progress=False,
-            checkpoint_path=ckpt,
-            checkpoint_every=2,
-            callback=stop,
-        )
+    _interrupted_run(column, states, config, ckpt, (0, 2), seed=1)
     # Rewrite its header as version 0.1.0 wrote it: no retrain_schedule field.
     header, payload = tr._read_checkpoint_header(str(ckpt))
     del header["config"]["retrain_schedule"]
