@@ -43,11 +43,12 @@ Choices where the paper and SPEC are silent (a process-control reading of the pa
 * **Processes.** Under ``jax.distributed`` (:mod:`distil_jax.parallel`, ``distil-jax train
   --processes N``) each minibatch is split equally between the processes
   (:func:`make_step`): the same draws, the members solved in N groups.
-* **Trust.** A step whose loss or gradient is non-finite, in which any trajectory's solve fails,
-  or whose update would make a parameter non-finite, leaves parameters and optimiser state
-  untouched and is counted (``n_skipped``; failed trajectories in ``n_failed_trajectories``, per
-  iteration in the history). Checkpoints (one file: header JSON + serialised leaves) are written
-  to a temporary file and renamed.
+* **Trust.** A step whose loss or gradient is non-finite, or in which any trajectory's solve
+  fails, leaves parameters and optimiser state untouched and is counted (``n_skipped``; failed
+  trajectories in ``n_failed_trajectories``, per iteration in the history). A run whose
+  parameters end non-finite (only a step size of the order of 1e300 can overflow RMSProp's
+  bounded update) raises instead of returning them. Checkpoints (one file: header JSON +
+  serialised leaves) are written to a temporary file and renamed.
 """
 
 from __future__ import annotations
@@ -76,7 +77,7 @@ from ._io import atomic_write
 from ._version import __version__
 from .closed_loop import SolverOptions, batch_objective
 from .column import Column
-from .errors import UserInputError, check_seed
+from .errors import SolverFailure, UserInputError, check_seed
 from .measurements import NoiseModel
 from .policy import AbstractPolicy, MLPPolicy
 
@@ -576,8 +577,6 @@ def _guarded_update(state, loss, grads, J, ok, optim):
     safe_grads = jax.tree_util.tree_map(lambda g: jnp.where(good, g, 0.0), grads)
     updates, new_opt = optim.update(safe_grads, state.opt_state, state.params)
     new_params = eqx.apply_updates(state.params, updates)
-    # ... and an update that would make a parameter non-finite is discarded too.
-    good = good & _all_finite(new_params)
     keep = lambda new, old: jax.tree_util.tree_map(
         lambda a, b: jnp.where(good, a, b) if eqx.is_array(a) else a, new, old
     )
@@ -979,6 +978,11 @@ def train(
         if bar is not None:
             bar.close()
 
+    if not bool(_all_finite(policy)):
+        raise SolverFailure(
+            f"training ended with non-finite parameters (learning rate {config.learning_rate:g}: "
+            "the updates overflowed); nothing is returned. Use a smaller learning rate."
+        )
     return TrainingResult(
         policy=policy,
         initial_policy=init,

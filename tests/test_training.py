@@ -13,7 +13,7 @@ import pytest
 
 from distil_jax import training as tr
 from distil_jax.closed_loop import SolverOptions
-from distil_jax.errors import UserInputError
+from distil_jax.errors import SolverFailure, UserInputError
 from distil_jax.measurements import select_measurements
 from distil_jax.policy import AbstractPolicy, MLPPolicy
 
@@ -192,19 +192,11 @@ def test_injected_nan_is_skipped_and_counted(column, states):
     assert int(new.n_skipped) == 1 and int(new.n_failed_trajectories) == 2
 
 
-def test_an_update_that_would_make_a_parameter_non_finite_is_skipped(column, states):
-    """A finite loss and gradient, but a step size so large that the update overflows."""
-    config = tr.preset("all", horizon=0.5, learning_rate=1e308)
-    data, state, static, optim = _step_args(column, config, states)
-    new, loss, info = _step(state, static, column, data, jax.random.PRNGKey(0), optim)
-    assert np.isfinite(float(loss)) and np.all(np.asarray(info["ok"]))
-    assert bool(info["skipped"]) and int(new.n_skipped) == 1
-    assert _leaves_equal(new.params, state.params) and _leaves_equal(new.opt_state, state.opt_state)
-    # ... while the same step at the usual step size is taken.
-    config = tr.preset("all", horizon=0.5)
-    data, state, static, optim = _step_args(column, config, states)
-    new, _, info = _step(state, static, column, data, jax.random.PRNGKey(0), optim)
-    assert not bool(info["skipped"]) and not _leaves_equal(new.params, state.params)
+def test_a_run_whose_parameters_overflow_raises_instead_of_returning_them(column, states):
+    """A finite step size so large that RMSProp's first update overflows to inf."""
+    config = tr.preset("all", horizon=0.5, schedule=((2, 2),), learning_rate=1e308)
+    with pytest.raises(SolverFailure, match="training ended with non-finite parameters"):
+        tr.train(column, config, states, seed=0, progress=False)
 
 
 class _NaNGradPolicy(AbstractPolicy):
