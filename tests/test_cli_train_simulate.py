@@ -266,6 +266,18 @@ def test_train_saves_refuses_overwrite_and_resumes(tmp_path, region_file, capsys
     assert rc == 0 and load_policy(out)[1]["leaves_sha256"] == meta["leaves_sha256"]
 
 
+def test_train_reg_retrains_for_its_own_iterations(tmp_path, region_file, capsys):
+    out = tmp_path / "reg"
+    argv = ["train", "--preset", "reg", "--out", str(out), "--region", str(region_file)]
+    argv += ["--iterations", "2", "--retrain-iterations", "3", "--batch", "2", "--horizon", "0.5"]
+    rc, stdout, _ = _run(capsys, argv + ["--no-progress"])
+    assert rc == 0
+    _, meta = load_policy(out)
+    assert meta["training_config"]["schedule"] == [[2, 2]]
+    assert meta["training_config"]["retrain_schedule"] == [[3, 2]]
+    assert len(meta["loss_history"]) == 5  # 2 penalised + 3 retrain iterations
+
+
 def test_train_bad_inputs(tmp_path, region_file, capsys):
     base = ["train", "--out", str(tmp_path / "p"), "--no-progress"]
     _one_line_error(*_run(capsys, base + ["--preset", "best"])[::2], "unknown preset 'best'")
@@ -353,6 +365,11 @@ def test_train_never_clobbers_a_checkpoint_and_checks_its_flags_first(tmp_path, 
     _one_line_error(rc, err, "the learning rate must be finite and > 0; got inf")
     rc, _, err = _run(capsys, base + ["--out", str(tmp_path / "q"), "--l1", "inf"])
     _one_line_error(rc, err, "need a finite λ1 >= 0")
+    rc, _, err = _run(capsys, base + ["--out", str(tmp_path / "q"), "--retrain-iterations", "5"])
+    _one_line_error(rc, err, "--retrain-iterations applies to a penalised run (--preset reg")
+    reg = ["train", "--preset", "reg", "--no-progress", "--out", str(tmp_path / "q")]
+    rc, _, err = _run(capsys, reg + ["--retrain-iterations", "0"])
+    _one_line_error(rc, err, "--retrain-iterations must be a positive integer; got 0")
     # An --out under a file is refused before training, not when the policy is saved.
     (tmp_path / "f.csv").write_text("x")
     rc, _, err = _run(capsys, base + ["--out", str(tmp_path / "f.csv" / "p")])

@@ -7,6 +7,11 @@
 ``--region`` the initial states are 200 states of short open-loop runs around the steady state
 (:func:`distil_jax.training.open_loop_states`) — a stand-in, announced on stderr.
 
+``--preset reg`` (or any ``--l1 > 0``) is the κ_reg procedure: a run with the elastic net, then
+a retrain on the measurements it kept, for ``--retrain-iterations`` (one stage at the last
+minibatch size; default: the penalised run's schedule again). The study (``distil-jax
+reproduce``) retrains for its full schedule; see :mod:`distil_jax.reproduce`.
+
 The policy is saved as ``OUT.eqx`` + ``OUT.json`` (:mod:`distil_jax.policy_io`); the checkpoint
 is ``OUT.ckpt`` (every ``--checkpoint-every`` iterations, atomic); ``--resume`` continues from
 it. An existing policy, or the checkpoint of an unfinished run (without ``--resume``), is never
@@ -21,6 +26,7 @@ records ``processes``) and prints the summary.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -48,6 +54,14 @@ def register(sub) -> None:
         type=float,
         default=None,
         help="elastic-net strength λ1 (preset reg: SPEC's 0.01; see the training module doc)",
+    )
+    p.add_argument(
+        "--retrain-iterations",
+        type=int,
+        default=None,
+        metavar="N",
+        help="a penalised run (preset reg): one stage of N iterations for the retrain on the "
+        "selected measurements (default: the same schedule as the penalised run)",
     )
     p.add_argument("--learning-rate", type=float, default=None, help="RMSProp step size")
     p.add_argument("--checkpoint-every", type=int, default=100, metavar="N")
@@ -134,11 +148,20 @@ def run(args) -> int:
         overrides["l1"] = args.l1
     if args.learning_rate is not None:
         overrides["learning_rate"] = args.learning_rate
-    for name in ("iterations", "batch"):
+    for name in ("iterations", "batch", "retrain_iterations"):
         v = getattr(args, name)
         if v is not None and v < 1:
-            raise UserInputError(f"--{name} must be a positive integer; got {v}.")
+            flag = "--" + name.replace("_", "-")
+            raise UserInputError(f"{flag} must be a positive integer; got {v}.")
     config = config.with_overrides(iterations=args.iterations, batch=args.batch, **overrides)
+    if args.retrain_iterations is not None:
+        if not config.penalised:
+            raise UserInputError(
+                "--retrain-iterations applies to a penalised run (--preset reg, or --l1 > 0), "
+                "which selects measurements and then retrains on them."
+            )
+        retrain = ((args.retrain_iterations, config.schedule[-1][1]),)
+        config = dataclasses.replace(config, retrain_schedule=retrain)
     if args.checkpoint_every < 1:
         raise UserInputError(
             "--checkpoint-every must be a positive number of iterations; got "
