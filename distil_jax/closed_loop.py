@@ -103,6 +103,7 @@ from .errors import SolverFailure
 from .policy import AbstractPolicy
 
 __all__ = [
+    "COST_START",
     "ClosedLoopSolution",
     "SampledResult",
     "batch_objective",
@@ -130,6 +131,10 @@ __all__ = [
 #: checkpoint at every step 154 ms [276], 256 checkpoints 169 ms [222], diffrax's default
 #: √(2·max_steps) ≈ 42 checkpoints 201 ms [234]; one trajectory 19.6 ms [13.3] against 17.6 ms
 #: [23.3] with 256 (within that noise).
+#: Minutes from which the objective is accumulated by default: the start of the disturbance
+#: sequence (SPEC §2, §7); the start-up from the equimolar state before it is not operation.
+COST_START = 15.0
+
 MAX_DEFAULT_CHECKPOINTS = 1024
 
 
@@ -563,7 +568,7 @@ def simulate(
     noise: Float[Array, " m"] | None = None,
     gain_error: Float[Array, " 2"] | None = None,
     t0: float = 0.0,
-    cost_start: float | None = 15.0,
+    cost_start: float | None = COST_START,
     options: SolverOptions | None = None,
     throw: bool = True,
 ) -> ClosedLoopSolution:
@@ -601,7 +606,7 @@ def simulate_batch(
     noise: Float[Array, "B m"] | None = None,
     gain_error: Float[Array, " 2"] | Float[Array, "B 2"] | None = None,
     t0: float = 0.0,
-    cost_start: float | None = 15.0,
+    cost_start: float | None = COST_START,
     options: SolverOptions | None = None,
     throw: bool = True,
     _single: bool = False,
@@ -870,7 +875,7 @@ def simulate_sampled(
     noise: Float[Array, " m"] | None = None,
     gain_error: Float[Array, " 2"] | None = None,
     t0: float = 0.0,
-    cost_start: float | None = 15.0,
+    cost_start: float | None = COST_START,
     options: SolverOptions | None = None,
     clip_tolerance: float = 1e-6,
     progress: bool = False,

@@ -179,8 +179,8 @@ class TrainingConfig:
 
     @property
     def iterations(self) -> int:
-        """Iterations of the (first) run; κ_reg's retrain: ``phase_schedule(1)``."""
-        return sum(s[0] for s in self.schedule)
+        """Iterations of the (first) run; κ_reg's retrain: ``phase_lengths[1]``."""
+        return _n_iterations(self.schedule)
 
     def phase_schedule(self, phase: int) -> tuple[tuple[int, int], ...]:
         """The schedule of ``phase``: 0 the (penalised) run, 1 κ_reg's retrain."""
@@ -196,7 +196,7 @@ class TrainingConfig:
     @property
     def phase_lengths(self) -> list[int]:
         """The iterations of each phase."""
-        return [sum(s[0] for s in self.phase_schedule(p)) for p in range(self.n_phases)]
+        return [_n_iterations(self.phase_schedule(p)) for p in range(self.n_phases)]
 
     @property
     def batch_sizes(self) -> list[int]:
@@ -220,10 +220,7 @@ class TrainingConfig:
         """The config of :meth:`to_json` (also of files written before a field existed)."""
         d = dict(d)
         d["names"] = None if d.get("names") is None else tuple(d["names"])
-        d["schedule"] = tuple(tuple(s) for s in d["schedule"])
-        if d.get("retrain_schedule") is not None:
-            d["retrain_schedule"] = tuple(tuple(s) for s in d["retrain_schedule"])
-        return cls(**d)
+        return cls(**d)  # __post_init__ turns the schedules' lists into tuples
 
     def with_overrides(
         self, *, iterations: int | None = None, batch: int | None = None, **kw
@@ -249,6 +246,10 @@ class TrainingConfig:
 
         kw.setdefault("retrain_schedule", rescale(self.retrain_schedule))
         return dataclasses.replace(self, schedule=rescale(self.schedule), **kw)
+
+
+def _n_iterations(schedule) -> int:
+    return sum(it for it, _ in schedule)
 
 
 def _check_schedule(what: str, schedule) -> None:
@@ -463,7 +464,7 @@ def learning_rate_at(config: TrainingConfig, i: int, phase: int = 0) -> float:
     lr0, lr1 = config.learning_rate, config.final_learning_rate
     schedule = config.phase_schedule(phase)
     last = schedule[-1][0]
-    start = sum(s[0] for s in schedule) - last
+    start = _n_iterations(schedule) - last
     if lr1 is None or i < start:
         return lr0
     frac = (i - start) / max(1, last - 1)
@@ -861,8 +862,9 @@ def train(
         if not os.path.exists(ckpt):
             raise FileNotFoundError(f"no checkpoint to resume from at {ckpt}.")
         header, payload = _read_checkpoint_header(ckpt)
-        if _saved_config(header) != config.to_json() or header.get("seed") != seed:
-            saved = dict(_saved_config(header) or {}, seed=header.get("seed"))
+        saved_config = _saved_config(header)
+        if saved_config != config.to_json() or header.get("seed") != seed:
+            saved = dict(saved_config or {}, seed=header.get("seed"))
             now = dict(config.to_json(), seed=seed)
             diff = [
                 f"{k}: {saved.get(k)!r} there, {now.get(k)!r} now"

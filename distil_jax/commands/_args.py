@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import math
 
-from .. import errors
 from ..errors import UserInputError
 
-__all__ = ["floats", "check_seed"]
+__all__ = ["floats"]
 
 
 def floats(text: str, n: int, what: str) -> list[float]:
@@ -19,8 +18,3 @@ def floats(text: str, n: int, what: str) -> list[float]:
     if len(vals) != n or not all(math.isfinite(v) for v in vals):
         raise UserInputError(f"{what} must be {n} comma-separated finite numbers; got {text!r}.")
     return vals
-
-
-def check_seed(seed: int, flag: str = "--seed") -> int:
-    """A seed every generator takes (:func:`distil_jax.errors.check_seed`), named by its flag."""
-    return errors.check_seed(seed, flag)

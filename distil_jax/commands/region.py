@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import json
 
-from ._args import check_seed
+from ..errors import check_seed
 
 __all__ = ["register", "QUICK_CHANGES", "OUTPUT_FILES"]
 
@@ -65,7 +65,7 @@ def run(args) -> int:
     )
     from ..region import build_region, plot_region_violin, save_region
 
-    seed = check_seed(TRAINING_SEED if args.seed is None else args.seed)
+    seed = check_seed(TRAINING_SEED if args.seed is None else args.seed, "--seed")
     out = Path(args.out)
     check_output_dir(out)
     existing = [name for name in OUTPUT_FILES if (out / name).exists()]

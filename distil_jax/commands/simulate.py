@@ -23,12 +23,12 @@ import json
 import os
 import sys
 
-from ._args import check_seed, floats
+from ..errors import check_seed
+from ._args import floats
 
 __all__ = ["register", "run", "parse_controller"]
 
 DT = 0.5  # minutes between rows (and NMPC samples)
-COST_START = 15.0  # minutes: the objective is accumulated from here (SPEC §2, §7)
 
 
 def register(sub) -> None:
@@ -92,14 +92,14 @@ def run(args) -> int:
     import numpy as np
 
     from .._io import atomic_write, check_output_file
-    from ..closed_loop import sample_times, simulate, simulate_sampled
+    from ..closed_loop import COST_START, sample_times, simulate, simulate_sampled
     from ..column import Column
     from ..disturbances import read_disturbances
     from ..errors import SolverFailure, UserInputError
     from ..measurements import NoiseModel
 
     check_output_file(args.out, force=args.force, protect=(args.disturbances,))
-    check_seed(args.seed)
+    check_seed(args.seed, "--seed")
     column = Column()
     seq = read_disturbances(args.disturbances)
     t_end = float(seq.t_end) if args.t_end is None else float(args.t_end)

@@ -31,7 +31,7 @@ import json
 import os
 import sys
 
-from ._args import check_seed
+from ..errors import check_seed
 
 __all__ = ["register", "run", "load_region_file"]
 
@@ -167,7 +167,7 @@ def run(args) -> int:
             "--checkpoint-every must be a positive number of iterations; got "
             f"{args.checkpoint_every}."
         )
-    check_seed(args.seed)
+    check_seed(args.seed, "--seed")
     leaves, meta = policy_paths(args.out)
     stem = leaves[: -len(".eqx")]  # policy_paths: stem + ".eqx"
     if os.path.basename(stem) in ("", ".", ".."):
