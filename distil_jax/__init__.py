@@ -34,7 +34,9 @@ from .disturbances import (
 from .errors import SolverFailure, UserInputError
 from .measurements import MeasurementSelection, NoiseModel, select_measurements
 from .online import JitPolicy, NumpyPolicy, to_casadi, use_synchronous_dispatch
-from .policy import AbstractPolicy, MLPPolicy
+from .plant import AbstractPlant
+from .policy import AbstractPolicy, AbstractStatefulPolicy, MLPPolicy, StatefulMLPPolicy
+from .progress import AbstractProgressMeter, NoProgressMeter, TqdmProgressMeter
 from .policy_io import load_policy, save_policy
 from .region import (
     OperatingRegion,
@@ -49,7 +51,10 @@ from .training import PRESETS, TrainingConfig, TrainingResult, preset, train
 
 __all__ = [
     "__version__",
+    "AbstractPlant",
     "AbstractPolicy",
+    "AbstractProgressMeter",
+    "AbstractStatefulPolicy",
     "ClosedLoopSolution",
     "Column",
     "ConstantController",
@@ -58,6 +63,7 @@ __all__ = [
     "MLPPolicy",
     "MeasurementSelection",
     "NMPC",
+    "NoProgressMeter",
     "NoiseModel",
     "NumpyPolicy",
     "OperatingRegion",
@@ -68,10 +74,12 @@ __all__ = [
     "SequenceSettings",
     "SolverFailure",
     "SolverOptions",
+    "StatefulMLPPolicy",
     "TEST_SEED",
     "TRAINING_SEED",
     "TrainingConfig",
     "TrainingResult",
+    "TqdmProgressMeter",
     "UserInputError",
     "batch_objective",
     "build_region",

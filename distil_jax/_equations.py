@@ -1,9 +1,10 @@
-"""The column's balances, written once over an array namespace.
+"""The array namespaces plants are written over, and the column's balances written once.
 
-Every model equation of the paper's §4.1 (SPEC §1) lives here and nowhere else. The functions take
-an ``ops`` object that supplies the three operations the balances need beyond ``+ - * /`` and
-slicing: ``concat`` (join 1-D pieces), ``const`` (turn a NumPy constant into the namespace's array)
-and ``zeros``. ``JAX_OPS`` below makes them ``jax.numpy`` functions; the CasADi side
+Every model equation of the paper's §4.1 lives here and nowhere else. The functions take an
+``ops`` object (:class:`ArrayOps`) that supplies the operations a model needs beyond ``+ - * /``
+and slicing: ``concat`` (join 1-D pieces; scalars count as length 1), ``const`` (turn a NumPy
+constant into the namespace's array), ``zeros``, and the elementwise ``exp``, ``log``,
+``sqrt``. ``JAX_OPS`` below makes them ``jax.numpy`` functions; the CasADi side
 (:mod:`distil_jax.nmpc.model`) passes CasADi's, so the NMPC and the JAX simulator integrate the
 very same expressions. Nothing here imports JAX or CasADi at module level.
 
@@ -26,6 +27,12 @@ class ArrayOps(Protocol):
     def const(self, value: np.ndarray) -> Any: ...
 
     def zeros(self, n: int) -> Any: ...
+
+    def exp(self, x: Any) -> Any: ...
+
+    def log(self, x: Any) -> Any: ...
+
+    def sqrt(self, x: Any) -> Any: ...
 
 
 class ColumnParams(NamedTuple):
@@ -55,7 +62,7 @@ def vle(x: Any, alpha: Any) -> Any:
 
 
 def column_rhs(p: ColumnParams, z: Any, u: Any, d: Any, ops: ArrayOps) -> Any:
-    """dz/dt of the LV-controlled column (paper §4.1.1–4.1.2, SPEC §1).
+    """dz/dt of the LV-controlled column (paper §4.1.1–4.1.2; docs/model.md "Column").
 
     z = [x_1..x_n, M_1..M_n], u = [L_T, V_B], d = [F, z_F, q_F]. Returns [dx/dt, dM/dt].
     """
@@ -101,7 +108,7 @@ def stage_cost(
     x_top_ref: Any,
     input_weight: Any,
 ) -> Any:
-    """Stage cost l of the paper's eq. (control-obj), SPEC §2, per minute."""
+    """Stage cost l of the paper's eq. (control-obj) (docs/model.md "Objective"), per minute."""
     du_L = u[0] - u_ref[0]
     du_V = u[1] - u_ref[1]
     return (
@@ -142,6 +149,21 @@ class _JaxOps:
         import jax.numpy as jnp
 
         return jnp.zeros(self._shape(n))
+
+    def exp(self, x: Any) -> Any:
+        import jax.numpy as jnp
+
+        return jnp.exp(x)
+
+    def log(self, x: Any) -> Any:
+        import jax.numpy as jnp
+
+        return jnp.log(x)
+
+    def sqrt(self, x: Any) -> Any:
+        import jax.numpy as jnp
+
+        return jnp.sqrt(x)
 
 
 JAX_OPS = _JaxOps()

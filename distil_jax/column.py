@@ -1,4 +1,4 @@
-"""The distillation column (paper §4.1, Table 1; SPEC §1) as an Equinox Module.
+"""The distillation column (paper §4.1, Table 1; docs/model.md "Column"): the paper's plant.
 
 Physical parameters are array fields, so a column can be differentiated with respect to them or
 batched over them; only the structure (``n_stages``, ``feed_stage``) is static. The balances come
@@ -7,16 +7,18 @@ from :mod:`distil_jax._equations`, the single source shared with the CasADi NMPC
 
 from __future__ import annotations
 
+import math
 import numbers
+from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 from jaxtyping import Array, Float
 
 from . import _equations
 from ._numerics import as_f64, is_concrete
+from .plant import AbstractPlant
 
 __all__ = ["Column"]
 
@@ -41,13 +43,13 @@ def _check_scalar(name: str, value, *, low=None, low_open=False, high=None) -> N
         raise ValueError(f"Column parameter {name!r} must be finite{rng}; got {value!r}.")
 
 
-class Column(eqx.Module):
-    """Binary distillation column in LV configuration with level control (SPEC §1).
+class Column(AbstractPlant):
+    """Binary distillation column in LV configuration with level control (paper §4.1).
 
     State ``z = [x_1..x_n, M_1..M_n]`` (light-component liquid mole fractions and holdups, kmol),
     inputs ``u = [L_T, V_B]`` (kmol/min), disturbances ``d = [F, z_F, q_F]``. Time in minutes.
 
-    Every number is a keyword argument with the SPEC default, e.g. Skogestad's column A is
+    Every number is a keyword argument with the paper's default (docs/model.md), e.g. Skogestad's column A is
     ``Column(n_stages=41, feed_stage=21, alpha=1.5, LT_nominal=2.70629, VB_nominal=3.20629)``.
     ``L0`` (nominal liquid flows of trays 2..n-1) defaults to ``LT_nominal + q_F⁰ F⁰`` on trays
     at or below the feed and ``LT_nominal`` above it; ``V0`` (nominal vapour flow, used by the
@@ -209,6 +211,9 @@ class Column(eqx.Module):
         _check_scalar("x_top_ref", self.x_top_ref, low=0.0, high=1.0)
 
     # ------------------------------------------------------------------ sizes and names
+    input_names: ClassVar[tuple[str, ...]] = ("LT", "VB")
+    disturbance_names: ClassVar[tuple[str, ...]] = ("F", "zF", "qF")
+
     @property
     def n_states(self) -> int:
         """Number of states, 2·n_stages."""
@@ -222,7 +227,7 @@ class Column(eqx.Module):
 
     @property
     def measurement_names(self) -> tuple[str, ...]:
-        """The candidate measurements in SPEC §3 order: ``T1..Tn, F, TF, qF, M1, Mn``."""
+        """The candidate measurements (docs/model.md): ``T1..Tn, F, TF, qF, M1, Mn``."""
         n = self.n_stages
         return tuple(f"T{i}" for i in range(1, n + 1)) + ("F", "TF", "qF", "M1", f"M{n}")
 
@@ -252,23 +257,67 @@ class Column(eqx.Module):
             K_B=self.K_B,
         )
 
-    # ------------------------------------------------------------------ model
-    def _check_shapes(self, z, u=None, d=None) -> None:
-        for name, v, size in (("z", z, self.n_states), ("u", u, 2), ("d", d, 3)):
-            if v is not None and jnp.shape(v) != (size,):
-                what = {"z": "[x_1..x_n, M_1..M_n]", "u": "[L_T, V_B]", "d": "[F, z_F, q_F]"}
-                raise ValueError(
-                    f"{name} must have shape ({size},) = {what[name]}; got shape {jnp.shape(v)}."
-                    " Use jax.vmap for batches."
-                )
+    # ------------------------------------------------------------------ the model, written once
+    def dynamics(self, z, u, d, ops):
+        """dz/dt of the LV-controlled column (paper §4.1 eqs. (total-mb)–(VLE))."""
+        return _equations.column_rhs(self.params(), z, u, d, ops)
+
+    def outputs(self, z, d, ops):
+        """``[T̄_1..T̄_n, F, T̄_F, q_F, M_1, M_n]`` with T̄ = (T − T_bL)/(T_bH − T_bL) = 1 − x and
+        T̄_F = 1 − z_F (paper §4.2.2, docs/model.md "Measurements and noise")."""
+        n = self.n_stages
+        return ops.concat([1.0 - z[:n], d[0], 1.0 - d[1], d[2], z[n], z[2 * n - 1]])
+
+    def cost(self, z, u, ops):
+        """(x_1 − 0.01)² + (x_n − 0.99)² + 0.001‖u − u⁰‖², per minute (paper eq. (control-obj))."""
+        return self._stage_cost(z, u, self.u_nominal)
+
+    def _stage_cost(self, z, u, u_ref):
+        # One member (z (2n,), u_ref (2,)) or members as columns (z (2n, B), u_ref (2, 1)).
+        return _equations.stage_cost(
+            z[0],
+            z[self.n_stages - 1],
+            u,
+            u_ref,
+            self.x_bottom_ref,
+            self.x_top_ref,
+            self.input_weight,
+        )
+
+    # ------------------------------------------------------------------ members as columns
+    # Members along the LAST axis: z (2n, B), u (2, B), d (3, B). The stage shifts of the balances
+    # then move whole rows of B members and the policy's layers are plain matrix products (the
+    # layout of the closed loop's joint batch solve; docs/training.md). Column b of every result
+    # equals the single-member method applied to member b.
+    def rhs_batch(self, z, u, d):
+        """:meth:`rhs` of B members at once, one member per column (the same balances)."""
+        B = self._check_batch(z, u, d)
+        z, u, d = (jnp.asarray(a, dtype=jnp.float64) for a in (z, u, d))
+        return _equations.column_rhs(
+            self.params(batched=True), z, u, d, _equations.jax_batch_ops(B)
+        )
+
+    def stage_cost_batch(self, z, u):
+        """:meth:`stage_cost` of B members at once, one member per column."""
+        self._check_batch(z, u)
+        return self._stage_cost(z, u, self.u_nominal[:, None])
+
+    def measurements_batch(self, z, d):
+        """:meth:`measurements` of B members at once, one member per column."""
+        B = self._check_batch(z, None, d)
+        z, d = jnp.asarray(z, jnp.float64), jnp.asarray(d, jnp.float64)
+        return self.outputs(z, d, _equations.jax_batch_ops(B))
+
+    # ------------------------------------------------------------------ physical checks
+    def is_physical(self, z):
+        """Finite, compositions in [0, 1], holdups > 0 (a JAX boolean)."""
+        n = self.n_stages
+        x, M = z[:n], z[n:]
+        return jnp.all(jnp.isfinite(z)) & jnp.all((x >= 0.0) & (x <= 1.0)) & jnp.all(M > 0.0)
 
     def check_state_values(self, z, what: str = "z") -> None:
         """Raise ValueError unless every state in ``z`` (..., 2n) is physical: finite,
-        compositions x_i in [0, 1], holdups M_i > 0. Not checked (returns) if ``z`` is traced.
-
-        The closed-loop entry points and training call it on the states a user gives, so that a
-        NaN or an impossible state is named at once instead of surfacing as a failed solve.
-        """
+        compositions x_i in [0, 1], holdups M_i > 0. Not checked (returns) if ``z`` is traced."""
         if not is_concrete(z):
             return
         n = self.n_stages
@@ -287,81 +336,35 @@ class Column(eqx.Module):
                     f"{what}: {rule}; state {k} has {symbol}_{i + 1} = {float(values[k, i])!r}."
                 )
 
-    def rhs(
-        self, z: Float[Array, " 2n"], u: Float[Array, " 2"], d: Float[Array, " 3"]
-    ) -> Float[Array, " 2n"]:
-        """dz/dt (per minute) at state z, inputs u = [L_T, V_B], disturbances d = [F, z_F, q_F].
+    def check_disturbance_values(self, values, what: str = "disturbances") -> None:
+        """Raise ValueError unless every row ``[F, zF, qF]`` of ``values`` (..., 3) is finite and
+        in its physical range (F ≥ 0, 0 ≤ zF ≤ 1, 0 ≤ qF ≤ 1). A traced array is not checked."""
+        check_disturbance_rows(values, what)
 
-        Paper §4.1 eqs. (total-mb)–(VLE); SPEC §1. Non-finite values are *not* checked here (this
-        is the solver's hot path): they propagate as NaN and are caught by the closed-loop
-        simulator, which reads the solver's result and checks the final state.
-        """
-        self._check_shapes(z, u, d)
-        z, u, d = (jnp.asarray(a, dtype=jnp.float64) for a in (z, u, d))
-        return _equations.column_rhs(self.params(), z, u, d, _equations.JAX_OPS)
+    def noise_std_bound(self) -> tuple[np.ndarray, np.ndarray]:
+        """Truncated-normal noise per measurement (docs/model.md "Measurements and noise"):
+        temperatures σ = 0.015, |η| ≤ 0.05; flows, q_F and holdups σ = 0.03, |η| ≤ 0.1."""
+        is_T = np.array([k == "temperature" for k in self.measurement_kinds])
+        return np.where(is_T, 0.015, 0.03), np.where(is_T, 0.05, 0.1)
 
-    def stage_cost(self, z: Float[Array, " 2n"], u: Float[Array, " 2"]) -> Float[Array, ""]:
-        """Stage cost l (SPEC §2): (x_1 − 0.01)² + (x_n − 0.99)² + 0.001‖u − u⁰‖², per minute."""
-        self._check_shapes(z, u)
-        return self._stage_cost(jnp.asarray(z), jnp.asarray(u), self.u_nominal)
-
-    def _stage_cost(self, z, u, u_ref):
-        # One member (z (2n,), u_ref (2,)) or members as columns (z (2n, B), u_ref (2, 1)).
-        return _equations.stage_cost(
-            z[0],
-            z[self.n_stages - 1],
-            u,
-            u_ref,
-            self.x_bottom_ref,
-            self.x_top_ref,
-            self.input_weight,
+    @property
+    def measurement_kinds(self) -> tuple[str, ...]:
+        """Kind of each candidate measurement: ``temperature``, ``flow``, ``fraction``,
+        ``holdup``."""
+        return ("temperature",) * self.n_stages + (
+            "flow",
+            "temperature",
+            "fraction",
+            "holdup",
+            "holdup",
         )
 
-    # ------------------------------------------------------------------ many members at once
-    # Members along the LAST axis: z (2n, B), u (2, B), d (3, B). This is the layout of the
-    # closed loop's joint batch solve: the stage shifts of the balances then move whole rows
-    # of B members, and the policy's layers are plain matrix products: one closed-loop vector
-    # field of 64 members took 11 µs against 20 µs as a ``jax.vmap`` over members-first rows
-    # (micro-benchmark in a fused loop; whole-solve figures in the closed_loop module doc).
-    # Column b of every result equals the single-member method applied to member b.
-    def _check_batch(self, z, u=None, d=None) -> int:
-        B = jnp.shape(z)[-1] if jnp.ndim(z) == 2 else -1
-        for name, v, size in (("z", z, self.n_states), ("u", u, 2), ("d", d, 3)):
-            if v is not None and jnp.shape(v) != (size, B):
-                raise ValueError(
-                    f"{name} must have shape ({size}, B), one column per member, with the same "
-                    f"B >= 1 for z, u and d; got shape {jnp.shape(v)}."
-                )
-        if B < 1:
-            raise ValueError(
-                f"z must have shape ({self.n_states}, B) with B >= 1; got {jnp.shape(z)}."
-            )
-        return B
+    def policy_output_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The paper's output transform u = ½u_max(1 + σ) maps into (½u_max, u_max)."""
+        u_max = np.asarray(self.u_max, dtype=float)
+        return 0.5 * u_max, u_max
 
-    def rhs_batch(
-        self, z: Float[Array, "2n B"], u: Float[Array, "2 B"], d: Float[Array, "3 B"]
-    ) -> Float[Array, "2n B"]:
-        """:meth:`rhs` of B members at once, one member per column (the same balances)."""
-        B = self._check_batch(z, u, d)
-        z, u, d = (jnp.asarray(a, dtype=jnp.float64) for a in (z, u, d))
-        return _equations.column_rhs(
-            self.params(batched=True), z, u, d, _equations.jax_batch_ops(B)
-        )
-
-    def stage_cost_batch(
-        self, z: Float[Array, "2n B"], u: Float[Array, "2 B"]
-    ) -> Float[Array, " B"]:
-        """:meth:`stage_cost` of B members at once, one member per column."""
-        self._check_batch(z, u)
-        return self._stage_cost(z, u, self.u_nominal[:, None])
-
-    def measurements_batch(
-        self, z: Float[Array, "2n B"], d: Float[Array, "3 B"]
-    ) -> Float[Array, "n+5 B"]:
-        """:meth:`measurements` of B members at once, one member per column."""
-        self._check_batch(z, None, d)
-        return self._measurements(jnp.asarray(z, jnp.float64), jnp.asarray(d, jnp.float64))
-
+    # ------------------------------------------------------------------ conversions and states
     def temperatures(self, z: Float[Array, " 2n"]) -> Float[Array, " n"]:
         """Tray temperatures in K, T_i = x_i T_bL + (1 − x_i) T_bH."""
         x = jnp.asarray(z)[..., : self.n_stages]
@@ -371,95 +374,45 @@ class Column(eqx.Module):
         """Inverse of :meth:`temperatures`: x_i = (T_bH − T_i) / (T_bH − T_bL)."""
         return (self.T_bH - jnp.asarray(T)) / (self.T_bH - self.T_bL)
 
-    def measurements(self, z: Float[Array, " 2n"], d: Float[Array, " 3"]) -> Float[Array, " n+5"]:
-        """The noise-free candidate measurements as the policy sees them (SPEC §3).
-
-        ``[T̄_1..T̄_n, F, T̄_F, q_F, M_1, M_n]`` with T̄ = (T − T_bL)/(T_bH − T_bL) = 1 − x and
-        T̄_F = 1 − z_F.
-        """
-        self._check_shapes(z, None, d)
-        return self._measurements(jnp.asarray(z, jnp.float64), jnp.asarray(d, jnp.float64))
-
-    def _measurements(self, z, d):
-        # One definition for one member, z (2n,), or members as columns, z (2n, B).
-        n = self.n_stages
-        return jnp.concatenate(
-            [1.0 - z[:n], jnp.stack([d[0], 1.0 - d[1], d[2], z[n], z[2 * n - 1]])]
-        )
-
     def equimolar_state(self, x0: float = 0.5) -> Float[Array, " 2n"]:
-        """The start-up state of SPEC §7: x_i = x0 (0.5) and M_i = M⁰_i."""
+        """The start-up state (docs/model.md "Disturbance sequences"): x_i = x0, M_i = M⁰_i."""
         if is_concrete(x0) and not 0.0 <= float(x0) <= 1.0:
             raise ValueError(f"x0 is a mole fraction and must lie in [0, 1]; got {x0!r}.")
         return jnp.concatenate([jnp.full((self.n_stages,), x0), self.M0])
 
-    # ------------------------------------------------------------------ steady state
-    def steady_state(
-        self,
-        u: Float[Array, " 2"] | None = None,
-        d: Float[Array, " 3"] | None = None,
-        *,
-        z_guess: Float[Array, " 2n"] | None = None,
-        rtol: float = 1e-10,
-        atol: float = 1e-12,
-    ) -> Float[Array, " 2n"]:
-        """Steady state z with rhs(z, u, d) = 0 (nominal u and d unless given).
+    def initial_state(self) -> Float[Array, " 2n"]:
+        """Closed-loop runs start from the equimolar state."""
+        return self.equimolar_state()
 
-        Solver: the column is first integrated towards steady state with diffrax's implicit
-        ``Kvaerno5`` (from the equimolar state, or ``z_guess``) over 5000 min, then polished with
-        optimistix's Newton method. Works under ``jax.jit``/``jax.vmap``. Fails loudly: an
-        ``equinox`` runtime error is raised if the integration or Newton's method fails or the
-        final residual ‖rhs‖∞ exceeds 1e-8, or the result is not physical (x outside [0, 1],
-        M ≤ 0).
-        """
-        u = self.u_nominal if u is None else jnp.asarray(u, dtype=jnp.float64)
-        d = self.d_nominal if d is None else jnp.asarray(d, dtype=jnp.float64)
-        z0 = self.equimolar_state() if z_guess is None else jnp.asarray(z_guess, jnp.float64)
-        self._check_shapes(z0, u, d)
-        from .disturbances import check_disturbance_values
+    def _settle_guess(self) -> Float[Array, " 2n"]:
+        return self.equimolar_state()
 
-        check_disturbance_values(d, "steady_state")
-        if is_concrete(u) and not np.all(np.isfinite(np.asarray(u)) & (np.asarray(u) > 0)):
+    def steady_state(self, u=None, d=None, **kwargs) -> Float[Array, " 2n"]:
+        """:meth:`AbstractPlant.steady_state`, also refusing flows u = [L_T, V_B] that are not
+        > 0."""
+        if u is not None and is_concrete(u):
+            ua = np.asarray(u, dtype=float)
+            if ua.shape == (2,) and not np.all(np.isfinite(ua) & (ua > 0)):
+                raise ValueError(f"steady_state: u = [L_T, V_B] must be finite and > 0; got {ua}.")
+        return super().steady_state(u, d, **kwargs)
+
+
+#: Physical range of each disturbance of the column: a feed flow is not negative, a mole fraction
+#: and the feed liquid fraction lie in [0, 1].
+PHYSICAL_DISTURBANCE_RANGES = {"F": (0.0, math.inf), "zF": (0.0, 1.0), "qF": (0.0, 1.0)}
+
+
+def check_disturbance_rows(values, what: str = "disturbances") -> None:
+    """Raise ValueError unless every row ``[F, zF, qF]`` of ``values`` (..., 3) is finite and in
+    its physical range (:data:`PHYSICAL_DISTURBANCE_RANGES`). A traced array is not checked."""
+    if not is_concrete(values):
+        return
+    v = np.asarray(values, dtype=float).reshape(-1, 3)
+    for j, (key, (a, b)) in enumerate(PHYSICAL_DISTURBANCE_RANGES.items()):
+        bad = ~(np.isfinite(v[:, j]) & (v[:, j] >= a) & (v[:, j] <= b))
+        if np.any(bad):
+            k = int(np.argmax(bad))
             raise ValueError(
-                f"steady_state: u = [L_T, V_B] must be finite and > 0; got {np.asarray(u)}."
+                f"{what}: {key} = {float(v[k, j])!r} (row {k}) must be finite and in its "
+                f"physical range [{a}, {b}] (d = [F, zF, qF])."
             )
-        return _steady_state(self, z0, u, d, rtol, atol)
-
-
-@eqx.filter_jit
-def _steady_state(col: Column, z0, u, d, rtol, atol):
-    import diffrax
-
-    term = diffrax.ODETerm(lambda t, z, args: col.rhs(z, u, d))
-    sol = diffrax.diffeqsolve(
-        term,
-        diffrax.Kvaerno5(),
-        t0=0.0,
-        t1=5000.0,
-        dt0=0.01,
-        y0=z0,
-        stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-10),
-        max_steps=20_000,
-        throw=False,
-    )
-    z_int = sol.ys[-1]
-    z_int = eqx.error_if(
-        z_int,
-        sol.result != diffrax.RESULTS.successful,
-        "steady_state: integration towards the steady state failed (diffrax did not reach "
-        "t=5000 min); check the inputs/disturbances or pass z_guess.",
-    )
-    newton = optx.Newton(rtol=rtol, atol=atol)
-    root = optx.root_find(lambda z, _: col.rhs(z, u, d), newton, z_int, max_steps=100, throw=False)
-    z = root.value
-    residual = jnp.max(jnp.abs(col.rhs(z, u, d)))
-    n = col.n_stages
-    physical = jnp.all(z[:n] >= 0.0) & jnp.all(z[:n] <= 1.0) & jnp.all(z[n:] > 0.0)
-    bad = (root.result != optx.RESULTS.successful) | ~(residual <= 1e-8) | ~physical
-    return eqx.error_if(
-        z,
-        bad,
-        "steady_state: no physical steady state found (Newton's method did not converge to "
-        "residual <= 1e-8 with 0 <= x <= 1 and M > 0). The inputs/disturbances may admit no "
-        "steady state with positive holdups.",
-    )

@@ -1,12 +1,15 @@
-"""Piecewise-constant disturbance sequences d(t) = [F, z_F, q_F] (paper §4.2.2; SPEC §7, §9).
+"""Piecewise-constant disturbance sequences d(t) (paper §4.2.2; docs/model.md "Disturbance sequences").
+
+For the column d = [F, z_F, q_F]; a sequence of any plant holds one value per disturbance.
 
 A sequence is a list of change times (minutes, first = 0) and the values held from each change
 until the next; the last row marks the end of the run (its values repeat the row before).
 
 * :func:`generate_sequence` draws the paper's multi-level pseudo-random sequence from a seed
-  (settings in :class:`SequenceSettings`; defaults SPEC §7).
-* :func:`write_disturbances` / :func:`read_disturbances` store a sequence as the SPEC §9 CSV
-  (``t,F,zF,qF``); reading validates the file and names the offending line.
+  (settings in :class:`SequenceSettings`).
+* :func:`write_disturbances` / :func:`read_disturbances` store a sequence as CSV
+  (``t,F,zF,qF`` for the column, docs/cli.md); reading validates the file and names the
+  offending line.
 * :func:`plot_disturbances` draws a sequence (paper Fig. 2) to a PNG.
 
 **Start-up representation.** The column starts from the equimolar state with nominal
@@ -33,6 +36,7 @@ from jaxtyping import Array, Float
 
 from ._io import atomic_write
 from ._numerics import is_concrete
+from .column import PHYSICAL_DISTURBANCE_RANGES
 from .errors import UserInputError
 
 __all__ = [
@@ -52,52 +56,32 @@ __all__ = [
 CSV_HEADER = ("t", "F", "zF", "qF")
 DISTURBANCE_NAMES = ("F", "zF", "qF")
 TRAINING_SEED = 1
-"""Seed of the training sequence (operating region, SPEC §5/§7)."""
+"""Seed of the training sequence (the operating region, docs/training.md "Training")."""
 TEST_SEED = 2
-"""Seed of the test sequence (controller comparison, SPEC §8)."""
-
-
-#: Physical range of each disturbance: a feed flow is not negative, a mole fraction and the feed
-#: liquid fraction lie in [0, 1].
-_PHYSICAL = {"F": (0.0, math.inf), "zF": (0.0, 1.0), "qF": (0.0, 1.0)}
-
-
-def check_disturbance_values(values, what: str = "disturbances") -> None:
-    """Raise ValueError unless every row ``[F, zF, qF]`` of ``values`` (..., 3) is finite and in
-    its physical range (F ≥ 0, 0 ≤ zF ≤ 1, 0 ≤ qF ≤ 1). A traced array is not checked."""
-    if not is_concrete(values):
-        return
-    v = np.asarray(values, dtype=float).reshape(-1, 3)
-    for j, key in enumerate(DISTURBANCE_NAMES):
-        a, b = _PHYSICAL[key]
-        bad = ~(np.isfinite(v[:, j]) & (v[:, j] >= a) & (v[:, j] <= b))
-        if np.any(bad):
-            k = int(np.argmax(bad))
-            raise ValueError(
-                f"{what}: {key} = {float(v[k, j])!r} (row {k}) must be finite and in its "
-                f"physical range [{a}, {b}] (d = [F, zF, qF])."
-            )
+"""Seed of the test sequence (the controller comparison, docs/studies.md)."""
 
 
 class DisturbanceSequence(eqx.Module):
-    """d(t) held constant between change times (SPEC §9 CSV layout: one row per change).
+    """d(t) held constant between change times (one row per change, as in the CSV).
 
     ``times``: (K,) increasing, ``times[0] == 0``, ``times[-1]`` = end of the run.
-    ``values``: (K, 3) rows ``[F, z_F, q_F]``; row k holds on [times[k], times[k+1]).
+    ``values``: (K, n_d) rows, ``[F, z_F, q_F]`` for the column; row k holds on
+    [times[k], times[k+1]). Values must be finite; a plant checks their physical range where the
+    sequence is used (:meth:`~distil_jax.AbstractPlant.check_disturbance_values`).
     """
 
     times: Float[Array, " K"]
-    values: Float[Array, "K 3"]
+    values: Float[Array, "K nd"]
 
     def __init__(self, times, values):
         times = jnp.asarray(times, dtype=jnp.float64)
         values = jnp.asarray(values, dtype=jnp.float64)
         if times.ndim != 1 or times.shape[0] < 1:
             raise ValueError(f"times must be a non-empty 1-D array; got shape {times.shape}.")
-        if values.shape != (times.shape[0], 3):
+        if values.ndim != 2 or values.shape[0] != times.shape[0] or values.shape[1] < 1:
             raise ValueError(
-                f"values must have shape (len(times), 3) = ({times.shape[0]}, 3) with columns "
-                f"F, zF, qF; got shape {values.shape}."
+                f"values must have shape (len(times), n_d) = ({times.shape[0]}, n_d), one column "
+                f"per disturbance (F, zF, qF for the column); got shape {values.shape}."
             )
         if is_concrete(times):
             t = np.asarray(times)
@@ -106,7 +90,9 @@ class DisturbanceSequence(eqx.Module):
                     "times must be finite, start at 0 and be strictly increasing; got "
                     f"{t[:5]}{'...' if t.size > 5 else ''}."
                 )
-        check_disturbance_values(values, "DisturbanceSequence values")
+        if is_concrete(values) and not np.all(np.isfinite(np.asarray(values))):
+            k = int(np.argmax(~np.all(np.isfinite(np.asarray(values)), axis=1)))
+            raise ValueError(f"DisturbanceSequence values must be finite; row {k} is not.")
         self.times = times
         self.values = values
 
@@ -126,7 +112,11 @@ class DisturbanceSequence(eqx.Module):
         """Interior change times, where d jumps (for a step-size controller's ``jump_ts``)."""
         return self.times[1:-1]
 
-    def __call__(self, t) -> Float[Array, " 3"]:
+    @property
+    def n_disturbances(self) -> int:
+        return self.values.shape[1]
+
+    def __call__(self, t) -> Float[Array, " nd"]:
         """d(t): the row of the last change at or before t (right-continuous)."""
         k = jnp.searchsorted(self.times, t, side="right") - 1
         return self.values[jnp.clip(k, 0, self.times.shape[0] - 1)]
@@ -135,11 +125,11 @@ class DisturbanceSequence(eqx.Module):
 # --------------------------------------------------------------------------- generator
 @dataclass(frozen=True)
 class SequenceSettings:
-    """Settings of the multi-level pseudo-random sequence (SPEC §7 defaults).
+    """Settings of the multi-level pseudo-random sequence (paper §4.2.2).
 
     ``n_changes`` changes; before each the dwell time is drawn uniformly from ``n_dwell_levels``
     values linearly spaced in ``[dwell_min, dwell_max]`` minutes (the time until the next
-    change, or until the end after the last one); at each change one of (F, z_F, q_F) is drawn
+    change, or until the end after the last one); at each change one disturbance is drawn
     uniformly and set to one of ``n_amplitude_levels`` values equally spaced over its range
     (:func:`amplitude_levels`). The first change is at ``t_start`` minutes.
 
@@ -189,41 +179,43 @@ class SequenceSettings:
         return asdict(self)
 
 
-def _ranges(column, d_min, d_max) -> tuple[np.ndarray, np.ndarray]:
-    if column is None and (d_min is None or d_max is None):
-        from .column import Column
-
-        column = Column()
-    lo = np.asarray(column.d_min if d_min is None else d_min, dtype=float)
-    hi = np.asarray(column.d_max if d_max is None else d_max, dtype=float)
-    if lo.shape != (3,) or hi.shape != (3,):
-        raise ValueError(f"d_min and d_max must have shape (3,); got {lo.shape} and {hi.shape}.")
+def _ranges(plant, d_min, d_max) -> tuple[np.ndarray, np.ndarray]:
+    if plant is None and (d_min is None or d_max is None):
+        raise ValueError(
+            "give a plant (its d_min and d_max are the ranges) or both d_min and d_max."
+        )
+    lo = np.asarray(plant.d_min if d_min is None else d_min, dtype=float)
+    hi = np.asarray(plant.d_max if d_max is None else d_max, dtype=float)
+    if lo.ndim != 1 or lo.shape != hi.shape or lo.size < 1:
+        raise ValueError(
+            f"d_min and d_max must be 1-D of one length (n_d,); got {lo.shape} and {hi.shape}."
+        )
     if np.any(~np.isfinite(lo)) or np.any(~np.isfinite(hi)) or np.any(lo >= hi):
         raise ValueError(f"disturbance ranges need finite d_min < d_max; got {lo} and {hi}.")
     return lo, hi
 
 
-def amplitude_levels(n_levels: int = 15, column=None, *, d_min=None, d_max=None) -> np.ndarray:
-    """(3, n_levels) levels per disturbance, ``np.linspace(d_min[j], d_max[j], n_levels)``.
+def amplitude_levels(n_levels: int = 15, plant=None, *, d_min=None, d_max=None) -> np.ndarray:
+    """(n_d, n_levels) levels per disturbance, ``np.linspace(d_min[j], d_max[j], n_levels)``.
 
-    Ranges from ``column`` (default :class:`~distil_jax.column.Column`) unless given.
+    Ranges from ``plant`` unless ``d_min`` and ``d_max`` are given.
     """
-    lo, hi = _ranges(column, d_min, d_max)
-    return np.stack([np.linspace(lo[j], hi[j], int(n_levels)) for j in range(3)])
+    lo, hi = _ranges(plant, d_min, d_max)
+    return np.stack([np.linspace(lo[j], hi[j], int(n_levels)) for j in range(lo.size)])
 
 
 def generate_sequence(
     seed: int,
-    column=None,
+    plant=None,
     settings: SequenceSettings | None = None,
     *,
     d_min=None,
     d_max=None,
     d_start=None,
 ) -> DisturbanceSequence:
-    """The multi-level pseudo-random disturbance sequence of SPEC §7 from ``seed``.
+    """The multi-level pseudo-random disturbance sequence (paper §4.2.2) from ``seed``.
 
-    ``column`` supplies the ranges (``d_min``, ``d_max``) and the start values (``d_nominal``)
+    ``plant`` supplies the ranges (``d_min``, ``d_max``) and the start values (``d_nominal``)
     unless they are given. Uses ``numpy.random.default_rng(seed)``: the same seed and settings
     give the same sequence (and the same CSV bytes). Layout: see the module docstring.
     """
@@ -232,23 +224,22 @@ def generate_sequence(
     s = SequenceSettings() if settings is None else settings
     if not isinstance(s, SequenceSettings):
         raise ValueError(f"settings must be a SequenceSettings; got {type(s).__name__}.")
-    levels = amplitude_levels(s.n_amplitude_levels, column, d_min=d_min, d_max=d_max)
+    levels = amplitude_levels(s.n_amplitude_levels, plant, d_min=d_min, d_max=d_max)
+    n_d = levels.shape[0]
     if d_start is None:
-        if column is None:
-            from .column import Column
-
-            column = Column()
-        d_start = column.d_nominal
+        if plant is None:
+            raise ValueError("give a plant (its d_nominal is the start) or d_start.")
+        d_start = plant.d_nominal
     current = np.asarray(d_start, dtype=float).copy()
-    if current.shape != (3,) or not np.all(np.isfinite(current)):
-        raise ValueError(f"d_start must be three finite values [F, zF, qF]; got {d_start!r}.")
+    if current.shape != (n_d,) or not np.all(np.isfinite(current)):
+        raise ValueError(f"d_start must be {n_d} finite values; got {d_start!r}.")
 
     rng = np.random.default_rng(int(seed))
     dwell = s.dwell_levels()
     times, rows = [0.0], [current.copy()]
     t = float(s.t_start)
     for _ in range(s.n_changes):
-        j = int(rng.integers(3))
+        j = int(rng.integers(n_d))
         choices = np.arange(s.n_amplitude_levels)
         if s.force_change:
             choices = choices[levels[j] != current[j]]
@@ -269,17 +260,30 @@ def _fmt(v: float) -> str:
     return repr(float(v))  # shortest string that round-trips exactly
 
 
-def disturbances_to_csv(seq: DisturbanceSequence) -> str:
-    """The SPEC §9 CSV text of ``seq`` (header ``t,F,zF,qF``; values printed round-trip exact)."""
+def _header(names, n_d: int | None = None) -> tuple[str, ...]:
+    names = tuple(names)
+    if n_d is not None and len(names) != n_d:
+        raise ValueError(
+            f"the sequence has {n_d} disturbances but {len(names)} names were given: {names}."
+        )
+    return ("t", *names)
+
+
+def disturbances_to_csv(seq: DisturbanceSequence, names=DISTURBANCE_NAMES) -> str:
+    """The CSV text of ``seq``: header ``t,<names>`` (``t,F,zF,qF`` for the column, docs/cli.md),
+    values printed round-trip exact."""
     t = np.asarray(seq.times, dtype=float)
     v = np.asarray(seq.values, dtype=float)
-    lines = [",".join(CSV_HEADER)]
+    lines = [",".join(_header(names, v.shape[1]))]
     lines += [",".join(_fmt(a) for a in (t[k], *v[k])) for k in range(t.shape[0])]
     return "\n".join(lines) + "\n"
 
 
-def write_disturbances(path, seq: DisturbanceSequence, *, force: bool = True) -> Path:
-    """Write ``seq`` to ``path`` as SPEC §9 CSV (atomically: a temporary file, then rename).
+def write_disturbances(
+    path, seq: DisturbanceSequence, *, force: bool = True, names=DISTURBANCE_NAMES
+) -> Path:
+    """Write ``seq`` to ``path`` as CSV (atomically: a temporary file, then rename); ``names``:
+    the disturbances' names in the header (a plant's ``disturbance_names``).
 
     The file must be readable back: the last row must repeat the one before it (the end-of-run
     marker). ``force=False`` refuses to overwrite an existing file.
@@ -287,17 +291,20 @@ def write_disturbances(path, seq: DisturbanceSequence, *, force: bool = True) ->
     path = Path(path)
     if not force and path.exists():
         raise FileExistsError(f"{path} exists; pass force=True to overwrite it.")
-    text = disturbances_to_csv(seq)
-    _parse_csv(text, str(path))  # never write a file read_disturbances would reject
+    text = disturbances_to_csv(seq, names)
+    _parse_csv(text, str(path), names=names)  # never write a file read_disturbances rejects
     atomic_write(path, text)
     return path
 
 
-def read_disturbances(path, *, d_min=None, d_max=None) -> DisturbanceSequence:
-    """Read a SPEC §9 disturbance CSV, validating it; errors name the file and the line.
+def read_disturbances(
+    path, *, d_min=None, d_max=None, names=DISTURBANCE_NAMES
+) -> DisturbanceSequence:
+    """Read a disturbance CSV (docs/cli.md), validating it; errors name the file and the line.
 
-    Checked: the header is exactly ``t,F,zF,qF``; every row has four finite numbers; the first
-    row is at t = 0; times strictly increase; F ≥ 0, 0 ≤ zF ≤ 1, 0 ≤ qF ≤ 1 (and, if given,
+    Checked: the header is exactly ``t,<names>`` (``t,F,zF,qF`` by default); every row has one
+    finite number per column; the first row is at t = 0; times strictly increase; the column's
+    disturbances lie in their physical ranges F ≥ 0, 0 ≤ zF ≤ 1, 0 ≤ qF ≤ 1 (and, if given,
     ``d_min ≤ d ≤ d_max``); at least two rows; the last row (the end of the run) repeats the
     values of the row before it. Blank lines at the end are ignored. Raises
     :class:`~distil_jax.errors.UserInputError` (a ValueError) or FileNotFoundError.
@@ -314,11 +321,12 @@ def read_disturbances(path, *, d_min=None, d_max=None) -> DisturbanceSequence:
             f"disturbance file {path} is not UTF-8 text ({err.reason} at byte {err.start}); save "
             "it as a UTF-8 CSV with the header t,F,zF,qF."
         ) from None
-    times, values = _parse_csv(text, str(path), d_min=d_min, d_max=d_max)
+    times, values = _parse_csv(text, str(path), d_min=d_min, d_max=d_max, names=names)
     return DisturbanceSequence(times, values)
 
 
-def _parse_csv(text: str, name: str, *, d_min=None, d_max=None):
+def _parse_csv(text: str, name: str, *, d_min=None, d_max=None, names=DISTURBANCE_NAMES):
+    header_names = _header(names)
     lo = None if d_min is None else np.asarray(d_min, float)
     hi = None if d_max is None else np.asarray(d_max, float)
 
@@ -329,14 +337,18 @@ def _parse_csv(text: str, name: str, *, d_min=None, d_max=None):
     while rows and all(not c.strip() for c in rows[-1]):
         rows.pop()
     if not rows:
-        fail(1, f"empty file; expected the header {','.join(CSV_HEADER)}.")
+        fail(1, f"empty file; expected the header {','.join(header_names)}.")
     header = [c.strip() for c in rows[0]]
-    if header != list(CSV_HEADER):
-        fail(1, f"header must be {','.join(CSV_HEADER)}; got {','.join(rows[0])!r}.")
+    if header != list(header_names):
+        fail(1, f"header must be {','.join(header_names)}; got {','.join(rows[0])!r}.")
     times, values = [], []
     for i, row in enumerate(rows[1:], start=2):
-        if len(row) != 4:
-            fail(i, f"expected 4 comma-separated values (t,F,zF,qF); got {len(row)}.")
+        if len(row) != len(header_names):
+            fail(
+                i,
+                f"expected {len(header_names)} comma-separated values "
+                f"({','.join(header_names)}); got {len(row)}.",
+            )
         try:
             nums = [float(c) for c in row]
         except ValueError:
@@ -348,8 +360,8 @@ def _parse_csv(text: str, name: str, *, d_min=None, d_max=None):
             fail(i, f"the first row must be at t = 0 (the start of the run); got t = {t!r}.")
         if times and not t > times[-1]:
             fail(i, f"times must strictly increase; t = {t!r} follows t = {times[-1]!r}.")
-        for j, key in enumerate(DISTURBANCE_NAMES):
-            a, b = _PHYSICAL[key]
+        for j, key in enumerate(header_names[1:]):
+            a, b = PHYSICAL_DISTURBANCE_RANGES.get(key, (-math.inf, math.inf))
             if not a <= d[j] <= b:
                 fail(i, f"{key} = {d[j]!r} is outside its physical range [{a}, {b}].")
             if lo is not None and hi is not None and not lo[j] <= d[j] <= hi[j]:
@@ -372,26 +384,34 @@ def _parse_csv(text: str, name: str, *, d_min=None, d_max=None):
 
 
 # --------------------------------------------------------------------------- plot
-def plot_disturbances(seq: DisturbanceSequence, path=None, *, column=None, title=None):
-    """Paper Fig. 2: F, z_F and q_F against time as step plots (three panels).
+def plot_disturbances(seq: DisturbanceSequence, path=None, *, plant=None, title=None):
+    """Paper Fig. 2: each disturbance against time as a step plot (one panel each).
 
-    Dashed lines mark the disturbance ranges of ``column`` (default Column()). Returns the
-    matplotlib Figure; also saves it (PNG, 150 dpi) if ``path`` is given.
+    Dashed lines mark the disturbance ranges of ``plant`` (the data's own range if None).
+    Returns the matplotlib Figure; also saves it (PNG, 150 dpi) if ``path`` is given.
     """
     from matplotlib.figure import Figure
 
-    lo, hi = _ranges(column, None, None)
     t = np.asarray(seq.times)
     v = np.asarray(seq.values)
-    fig = Figure(figsize=(8, 6), layout="constrained")
-    axes = fig.subplots(3, 1, sharex=True)
-    labels = ("$F$ [kmol/min]", "$z_F$ [-]", "$q_F$ [-]")
+    n_d = v.shape[1]
+    if plant is None:
+        lo, hi = v.min(axis=0), v.max(axis=0)
+    else:
+        lo, hi = _ranges(plant, None, None)
+    fig = Figure(figsize=(8, 2 * n_d), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(n_d, 1, sharex=True))
+    names = DISTURBANCE_NAMES if plant is None and n_d == 3 else (
+        plant.disturbance_names if plant is not None else tuple(f"d{j + 1}" for j in range(n_d))
+    )
+    pretty = {"F": "$F$ [kmol/min]", "zF": "$z_F$ [-]", "qF": "$q_F$ [-]"}
+    labels = [pretty.get(nm, nm) for nm in names]
     for j, ax in enumerate(axes):
         ax.step(t, v[:, j], where="post", color="C0", lw=1.2)
         for bound in (lo[j], hi[j]):
             ax.axhline(bound, color="k", ls="--", lw=0.7)
         ax.set_ylabel(labels[j])
-        pad = 0.08 * (hi[j] - lo[j])
+        pad = 0.08 * (hi[j] - lo[j]) if hi[j] > lo[j] else 0.05 * max(abs(hi[j]), 1.0)
         ax.set_ylim(min(lo[j], v[:, j].min()) - pad, max(hi[j], v[:, j].max()) + pad)
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("time [min]")

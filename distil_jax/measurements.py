@@ -1,4 +1,4 @@
-"""Candidate measurements, their selection by name, and the measurement noise (SPEC §3, Table 3).
+"""Candidate measurements, their selection by name, and the measurement noise (paper Table 3).
 
 The policy sees ``col.measurements(z, d) + η`` (then the entries it selects). ``η`` is additive,
 independent per entry, truncated normal: temperatures (in T̄ units) σ = 0.015, |η| ≤ 0.05
@@ -19,27 +19,21 @@ import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from ._numerics import as_f64
-from .column import Column
+from .plant import AbstractPlant
 
 __all__ = ["MeasurementSelection", "NoiseModel", "select_measurements", "measurement_kinds"]
 
 
-def measurement_kinds(column: Column) -> tuple[str, ...]:
-    """Kind of each candidate measurement: ``"temperature"``, ``"flow"``, ``"fraction"``,
-    ``"holdup"`` (SPEC §3 order)."""
-    return ("temperature",) * column.n_stages + (
-        "flow",
-        "temperature",
-        "fraction",
-        "holdup",
-        "holdup",
-    )
+def measurement_kinds(column) -> tuple[str, ...]:
+    """Kind of each of the column's candidate measurements: ``"temperature"``, ``"flow"``,
+    ``"fraction"``, ``"holdup"`` (:attr:`Column.measurement_kinds`)."""
+    return column.measurement_kinds
 
 
 class MeasurementSelection(eqx.Module):
     """A subset of the candidate measurements, by name, in the order given.
 
-    ``indices`` are positions in ``column.measurement_names``; ``sel(y)`` picks them from a
+    ``indices`` are positions in ``plant.measurement_names``; ``sel(y)`` picks them from a
     (…, n_measurements) array.
     """
 
@@ -53,13 +47,15 @@ class MeasurementSelection(eqx.Module):
         return len(self.indices)
 
 
-def select_measurements(column: Column, names: Sequence[str] | None = None) -> MeasurementSelection:
+def select_measurements(
+    plant: AbstractPlant, names: Sequence[str] | None = None
+) -> MeasurementSelection:
     """Measurement selection by names (e.g. ``["T5", "T10", "T16", "T21"]``); all if None.
 
     Raises ValueError for an empty selection, an unknown name (listing the valid ones) or a
     duplicate.
     """
-    valid = column.measurement_names
+    valid = plant.measurement_names
     if names is None:
         names = valid
     if isinstance(names, str):
@@ -93,7 +89,7 @@ def _shape(shape) -> tuple[int, ...]:
 
 
 class NoiseModel(eqx.Module):
-    """Independent truncated-normal additive noise on the candidate measurements (SPEC §3).
+    """Independent truncated-normal additive noise on the candidate measurements (paper §4.2.2).
 
     ``std`` and ``bound`` are in the units the policy sees (T̄ for temperatures). ``sample`` draws
     η = σ·ξ with ξ ~ N(0, 1) truncated to ±bound/σ (``jax.random.truncated_normal``);
@@ -103,23 +99,14 @@ class NoiseModel(eqx.Module):
     std: Float[Array, " m"]
     bound: Float[Array, " m"]
 
-    def __init__(
-        self,
-        column: Column | None = None,
-        *,
-        std=None,
-        bound=None,
-        temperature_std: float = 0.015,
-        temperature_bound: float = 0.05,
-        other_std: float = 0.03,
-        other_bound: float = 0.1,
-    ):
+    def __init__(self, plant: AbstractPlant | None = None, *, std=None, bound=None):
         if std is None or bound is None:
-            if column is None:
-                column = Column()
-            is_T = np.array([k == "temperature" for k in measurement_kinds(column)])
-            default_std = np.where(is_T, temperature_std, other_std)
-            default_bound = np.where(is_T, temperature_bound, other_bound)
+            if plant is None:
+                raise ValueError(
+                    "NoiseModel needs a plant (its noise_std_bound() gives the defaults) or both "
+                    "std and bound."
+                )
+            default_std, default_bound = plant.noise_std_bound()
             std = default_std if std is None else std
             bound = default_bound if bound is None else bound
         m = np.shape(std)[0] if np.ndim(std) == 1 else None
@@ -146,7 +133,7 @@ class NoiseModel(eqx.Module):
     def extreme(
         self, key: PRNGKeyArray, shape: tuple[int, ...] | int = ()
     ) -> Float[Array, "... m"]:
-        """Every entry at ± its bound, the signs drawn independently (SPEC §8)."""
+        """Every entry at ± its bound, the signs drawn independently (docs/studies.md)."""
         shape = _shape(shape)
         signs = jax.random.rademacher(key, shape + (self.size,), dtype=jnp.float64)
         return signs * self.bound

@@ -1,54 +1,28 @@
-"""Static output-feedback policies u = κ(y) (paper §5.2.1, eq. control-policy; SPEC §4).
+"""Output-feedback policies u = κ(y) and u = κ(y, c) (paper §5.2.1, eq. (control-policy)).
 
 Every policy maps the **full** vector of the candidate measurements as the policy sees them
-(``column.measurements(z, d) + η``, shape ``(n_measurements,)`` = (30,) for the SPEC column) to
-bounded inputs ``u = [L_T, V_B]`` (2,). Which entries a policy actually uses is its
+(``plant.measurements(z, d) + η``, shape ``(n_measurements,)``, 30 for the paper's column) to
+bounded inputs u (n_u,). Which entries a policy actually uses is its
 :attr:`AbstractPolicy.selection`, so the closed loop, the noise and the training never depend on
 the selection.
 
-:class:`MLPPolicy` is the paper's network::
+* :class:`MLPPolicy` is the paper's network, static: a diagonal input gain ``H``, one hidden
+  sigmoid layer and a sigmoid output layer mapped into the plant's
+  :meth:`~distil_jax.AbstractPlant.policy_output_bounds` (for the column (½u_max, u_max), as in
+  the paper). Initialisation and the reasons for it: docs/training.md ("Policies").
+* :class:`StatefulMLPPolicy` carries internal states c integrated with the plant in the same ODE
+  (:class:`AbstractStatefulPolicy`): the form an integrating or memory policy needs.
 
-    u = ½·u_max ∘ (1 + σ(W1 σ(W0 (H ∘ ζ) + b0) + b1)),      ζ = selected measurements
-
-with a trained diagonal input gain ``H`` (stored as the vector of its diagonal), one hidden sigmoid
-layer of any width and a sigmoid output layer. Note what the paper's output transform implies: as
-σ ∈ (0, 1), ``u`` lies in the open box (½u_max, u_max) = (1.375, 2.75) × (1.625, 3.25) kmol/min, a
-subset of the input bounds [0, u_max]; the nominal inputs (2.564, 3.065) lie inside it.
-
-Initialisation (the paper does not state one): weights Glorot-uniform,
-``W ~ U(±sqrt(6/(fan_in + fan_out)))`` and ``b0 = 0`` (Flux.jl's defaults); ``H = 1``; the output
-bias ``b1`` is set so that the policy returns the nominal inputs u⁰ when every hidden unit sits at
-its midpoint 0.5 (``output_bias="nominal"``, the default): training then starts at the operating
-point instead of at ¾·u_max, far from u⁰, which RMSProp's small steps take ~2000 iterations to
-leave (measured: test objective after 400 iterations 0.035 vs 0.136 with ``b1 = 0``).
-``output_bias="zero"`` gives Flux's zero bias. ``u_max`` is a
-static field (a tuple), so it is never trained and never appears among the parameters θ̄ =
-(H, W0, b0, W1, b1).
-
-Users can plug in their own policy: subclass :class:`AbstractPolicy` (an Equinox module with a
-``selection`` field and a ``__call__(y) -> u``) and it works with the closed loop
-(:func:`~distil_jax.closed_loop.simulate` and friends, also sampled), with training
-(``train(..., policy=...)``) and with the online forms that take any policy
-(:class:`~distil_jax.online.JitPolicy`). The joint batch solve calls
-:meth:`AbstractPolicy.batch` (members as columns), which defaults to ``jax.vmap`` of
-``__call__``. Three things to know:
-
-* **What is trained:** every inexact (floating-point) JAX array field of the module
-  (:func:`trainable_params`, Equinox's convention). Keep constants out of θ̄ as Python numbers,
-  tuples or ``eqx.field(static=True)``, as :class:`MLPPolicy` does with ``u_max``.
-* **Bounds:** the inputs must stay within ``[u_min, u_max]`` for every parameter value, by
-  construction (e.g. a sigmoid output). The continuous closed loop does not check them in its
-  vector field (the solver's hot path); only Python controllers' outputs are checked.
-* **Saving:** :func:`~distil_jax.policy_io.save_policy` stores :class:`MLPPolicy` modules (it
-  rebuilds the architecture from its metadata); save your own with
-  ``eqx.tree_serialise_leaves`` and rebuild the module yourself before
-  ``eqx.tree_deserialise_leaves``.
+Your own policy: subclass :class:`AbstractPolicy` (a ``selection`` field and ``__call__(y)``) or
+:class:`AbstractStatefulPolicy` (``output(y, c)``, ``state_rhs(y, c)``, ``n_controller_states``).
+What is trained is every inexact-array field (:func:`trainable_params`): keep constants as
+Python numbers, tuples or static fields. The inputs must stay within the plant's bounds by
+construction; the continuous closed loop does not check them.
 """
 
 from __future__ import annotations
 
 import abc
-import math
 import numbers
 from collections.abc import Sequence
 
@@ -59,36 +33,74 @@ import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from . import _numerics  # noqa: F401  (float64)
-from .column import Column
 from .measurements import MeasurementSelection, select_measurements
+from .plant import AbstractPlant
 
-__all__ = ["AbstractPolicy", "MLPPolicy", "trainable_params", "policy_with_params"]
+__all__ = [
+    "AbstractPolicy",
+    "AbstractStatefulPolicy",
+    "MLPPolicy",
+    "StatefulMLPPolicy",
+    "sigmoid",
+    "trainable_params",
+    "policy_with_params",
+]
 
 
 class AbstractPolicy(eqx.Module):
-    """A static output-feedback policy: full candidate measurements (m,) → inputs u (2,).
+    """An output-feedback policy: full candidate measurements y (m,) → inputs u (n_u,).
 
     Concrete policies provide ``selection`` (a :class:`MeasurementSelection`, the measurements
-    the policy reads) and ``__call__``. The returned inputs must lie within the column's input
+    the policy reads) and ``__call__``. The returned inputs must lie within the plant's input
     bounds for every parameter value (enforce it by construction, e.g. with a sigmoid output).
+
+    A policy may carry internal states c (:class:`AbstractStatefulPolicy`): the closed loop then
+    integrates dc/dt = :meth:`state_rhs` (y, c) with the plant and applies u = :meth:`output`
+    (y, c). A static policy has none: its ``output`` is ``__call__`` and it costs nothing extra.
     """
 
     selection: eqx.AbstractVar[MeasurementSelection]
 
     @abc.abstractmethod
-    def __call__(self, y: Float[Array, " m"]) -> Float[Array, " 2"]:
-        """Inputs ``[L_T, V_B]`` from the full (noisy) candidate-measurement vector ``y``."""
+    def __call__(self, y: Float[Array, " m"]) -> Float[Array, " nu"]:
+        """Inputs u from the full (noisy) candidate-measurement vector ``y``."""
 
-    def batch(self, ys: Float[Array, "m B"]) -> Float[Array, "2 B"]:
+    def batch(self, ys: Float[Array, "m B"]) -> Float[Array, "nu B"]:
         """The policy applied to B measurement vectors at once, one member per COLUMN.
 
-        This is how the closed loop's joint batch solve calls the policy (members along the last
-        axis, see :class:`~distil_jax.closed_loop.SolverOptions`). The default is
-        ``jax.vmap(self)`` over the columns, so a custom policy needs only ``__call__``; override
-        it with a matrix form when that is faster (as :class:`MLPPolicy` does), keeping column b
-        equal to ``self(ys[:, b])``.
+        This is how the joint batch solve calls the policy. The default is ``jax.vmap`` over the
+        columns, so a custom policy needs only ``__call__``; override it with a matrix form when
+        that is faster (as :class:`MLPPolicy` does), keeping column b equal to ``self(ys[:, b])``.
         """
         return jax.vmap(self, in_axes=1, out_axes=1)(ys)
+
+    # ------------------------------------------------------------------ internal states
+    @property
+    def n_controller_states(self) -> int:
+        """Number of internal states c (0: a static policy)."""
+        return 0
+
+    def initial_controller_state(self) -> Float[Array, " nc"]:
+        """c at the start of a run (zeros by default)."""
+        return jnp.zeros((self.n_controller_states,), jnp.float64)
+
+    def output(self, y: Float[Array, " m"], c: Float[Array, " nc"]) -> Float[Array, " nu"]:
+        """u = κ(y, c); a static policy ignores c."""
+        return self(y)
+
+    def state_rhs(self, y: Float[Array, " m"], c: Float[Array, " nc"]) -> Float[Array, " nc"]:
+        """dc/dt (per minute); a static policy has no states."""
+        return jnp.zeros((0,), jnp.float64)
+
+    def output_batch(self, ys: Float[Array, "m B"], cs: Float[Array, "nc B"]):
+        """:meth:`output` of B members as columns (default: ``batch`` or ``jax.vmap``)."""
+        if self.n_controller_states == 0:
+            return self.batch(ys)
+        return jax.vmap(self.output, in_axes=(1, 1), out_axes=1)(ys, cs)
+
+    def state_rhs_batch(self, ys: Float[Array, "m B"], cs: Float[Array, "nc B"]):
+        """:meth:`state_rhs` of B members as columns (default: ``jax.vmap``)."""
+        return jax.vmap(self.state_rhs, in_axes=(1, 1), out_axes=1)(ys, cs)
 
     @property
     def measurement_names(self) -> tuple[str, ...]:
@@ -101,99 +113,253 @@ class AbstractPolicy(eqx.Module):
         return len(self.selection)
 
 
-def sigmoid(x: Float[Array, "..."]) -> Float[Array, "..."]:
-    """The logistic function 1 / (1 + e^−x), evaluated as ½ + ½ tanh(x/2): the same function (to
-    4.4e-16 absolute), and on a (64, 32) float64 array 3.7 µs against 5.7 µs for
-    ``jax.nn.sigmoid`` in a micro-benchmark on this CPU. In a whole minibatch-64 vector field the
-    gain is small (the 30×30 matrix product dominates)."""
-    return 0.5 + 0.5 * jnp.tanh(0.5 * x)
+class AbstractStatefulPolicy(AbstractPolicy):
+    """A policy with internal states c: dc/dt = f_c(y, c), u = κ(y, c).
+
+    Concrete classes provide ``selection``, ``n_controller_states`` (a property or a static
+    field), :meth:`output` and :meth:`state_rhs`. ``__call__(y)`` is the output at the initial
+    state (what the policy does before its states have moved).
+    """
+
+    @abc.abstractmethod
+    def output(self, y: Float[Array, " m"], c: Float[Array, " nc"]) -> Float[Array, " nu"]:
+        """u = κ(y, c)."""
+
+    @abc.abstractmethod
+    def state_rhs(self, y: Float[Array, " m"], c: Float[Array, " nc"]) -> Float[Array, " nc"]:
+        """dc/dt (per minute)."""
+
+    def __call__(self, y: Float[Array, " m"]) -> Float[Array, " nu"]:
+        return self.output(y, self.initial_controller_state())
+
+    def batch(self, ys: Float[Array, "m B"]) -> Float[Array, "nu B"]:
+        c0 = self.initial_controller_state()
+        cs = jnp.broadcast_to(c0[:, None], (c0.shape[0], jnp.shape(ys)[1]))
+        return self.output_batch(ys, cs)
 
 
 def _glorot_uniform(key: PRNGKeyArray, fan_out: int, fan_in: int) -> Float[Array, "o i"]:
-    limit = math.sqrt(6.0 / (fan_in + fan_out))
-    return jax.random.uniform(key, (fan_out, fan_in), jnp.float64, -limit, limit)
+    # Glorot-uniform U(±sqrt(6/(fan_in + fan_out))) for a (fan_out, fan_in) weight.
+    init = jax.nn.initializers.glorot_uniform(in_axis=-1, out_axis=-2)
+    return init(key, (fan_out, fan_in), jnp.float64)
+
+
+def _output_bias(plant: AbstractPlant, W1, low, high, output_bias: str):
+    # b1 so that u = u⁰ when every hidden unit sits at its midpoint 0.5 ("nominal"), or 0.
+    n_u = W1.shape[0]
+    if output_bias == "zero":
+        return jnp.zeros((n_u,), jnp.float64)
+    frac = (np.asarray(plant.u_nominal, dtype=float) - low) / (high - low)
+    if not np.all((frac > 0) & (frac < 1)):
+        raise ValueError(
+            "output_bias='nominal' needs the nominal inputs strictly inside the policy's output "
+            f"box ({low.tolist()}, {high.tolist()}); got u_nominal = "
+            f"{np.asarray(plant.u_nominal).tolist()}."
+        )
+    return jnp.asarray(np.log(frac / (1 - frac))) - 0.5 * jnp.sum(W1, axis=1)
+
+
+def sigmoid(x: Float[Array, "..."]) -> Float[Array, "..."]:
+    """The logistic function, evaluated as ½ + ½ tanh(x/2).
+
+    The same function as ``jax.nn.sigmoid`` to round-off; this form is kept because the saved
+    policies' closed-loop objectives are reproduced to 1e-10 with it, and the adaptive solve
+    carries a last-bit change of the policy's output into the objective at about 1e-9.
+    """
+    return 0.5 + 0.5 * jnp.tanh(0.5 * x)
+
+
+def _bounded(low, high, v):
+    # low + (high − low)·σ(v); (n_u,) bounds broadcast along a trailing member axis if any. The
+    # paper's box (½u_max, u_max) is written as the paper writes it, ½u_max·(1 + σ), so that the
+    # saved policies reproduce their objectives operation for operation.
+    col = lambda a: jnp.reshape(jnp.asarray(a), (-1,) + (1,) * (jnp.ndim(v) - 1))
+    low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
+    if np.array_equal(low, 0.5 * high):
+        return 0.5 * col(high) * (1.0 + sigmoid(v))
+    return col(low) + col(high - low) * sigmoid(v)
 
 
 class MLPPolicy(AbstractPolicy):
-    """The paper's policy (eq. control-policy): two sigmoid layers behind a diagonal gain H.
+    """The paper's policy (eq. (control-policy)): two sigmoid layers behind a diagonal gain H.
 
-    ``MLPPolicy(column, key, names=None, width=30)``: ``names`` selects measurements by name
-    (all 30 when None; e.g. ``["T5", "T10", "T16", "T21"]`` for κ_sel); ``width`` is the hidden
-    width (30 for the 30-input policies, 150 for κ_sel in the paper).
+    ``u = low + (high − low)·σ(W1 σ(W0 (H ∘ ζ) + b0) + b1)`` with ζ the selected measurements and
+    (low, high) = ``plant.policy_output_bounds()`` (for the column (½u_max, u_max): the paper's
+    ½u_max(1 + σ)).
+
+    **Arguments:** ``plant`` (a :class:`~distil_jax.AbstractPlant`, e.g. the column), ``key``,
+    ``names`` (the measurements read, all when None; e.g. ``["T5", "T10", "T16", "T21"]``),
+    ``width`` (hidden width), ``output_bias`` (``"nominal"``: u = u⁰ at the hidden midpoint,
+    or ``"zero"``). Initialisation in docs/training.md ("Policies").
     """
 
     selection: MeasurementSelection
     H: Float[Array, " k"]
     W0: Float[Array, "w k"]
     b0: Float[Array, " w"]
-    W1: Float[Array, "2 w"]
-    b1: Float[Array, " 2"]
-    u_max: tuple[float, float] = eqx.field(static=True)
+    W1: Float[Array, "nu w"]
+    b1: Float[Array, " nu"]
+    u_low: tuple[float, ...] = eqx.field(static=True)
+    u_high: tuple[float, ...] = eqx.field(static=True)
     n_candidates: int = eqx.field(static=True)
 
     def __init__(
         self,
-        column: Column,
+        plant: AbstractPlant,
         key: PRNGKeyArray,
         names: Sequence[str] | None = None,
         width: int = 30,
         output_bias: str = "nominal",
     ):
-        if not isinstance(width, numbers.Integral) or isinstance(width, bool) or width <= 0:
-            raise ValueError(f"policy width must be a positive integer; got {width!r}.")
+        _check_width(width)
         if output_bias not in ("nominal", "zero"):
             raise ValueError(f"output_bias must be 'nominal' or 'zero'; got {output_bias!r}.")
-        self.selection = select_measurements(column, names)
-        k = len(self.selection)
+        self.selection = select_measurements(plant, names)
+        k, w = len(self.selection), int(width)
         k0, k1 = jax.random.split(key)
+        low, high = (np.asarray(b, dtype=float) for b in plant.policy_output_bounds())
         self.H = jnp.ones((k,), jnp.float64)
-        self.W0 = _glorot_uniform(k0, int(width), k)
-        self.b0 = jnp.zeros((int(width),), jnp.float64)
-        self.W1 = _glorot_uniform(k1, 2, int(width))
-        if output_bias == "zero":
-            self.b1 = jnp.zeros((2,), jnp.float64)
-        else:  # u = u⁰ when every hidden unit sits at its midpoint 0.5 (module doc)
-            frac = 2.0 * np.asarray(column.u_nominal) / np.asarray(column.u_max) - 1.0
-            if not np.all((frac > 0) & (frac < 1)):
-                raise ValueError(
-                    "output_bias='nominal' needs u_max/2 < u_nominal < u_max; got u_nominal="
-                    f"{np.asarray(column.u_nominal)}, u_max={np.asarray(column.u_max)}."
-                )
-            self.b1 = jnp.asarray(np.log(frac / (1 - frac))) - 0.5 * jnp.sum(self.W1, axis=1)
-        self.u_max = tuple(float(v) for v in np.asarray(column.u_max))
-        self.n_candidates = column.n_measurements
+        self.W0 = _glorot_uniform(k0, w, k)
+        self.b0 = jnp.zeros((w,), jnp.float64)
+        self.W1 = _glorot_uniform(k1, plant.n_inputs, w)
+        self.b1 = _output_bias(plant, self.W1, low, high, output_bias)
+        self.u_low = tuple(float(v) for v in low)
+        self.u_high = tuple(float(v) for v in high)
+        self.n_candidates = plant.n_measurements
 
     @property
     def width(self) -> int:
         return self.W0.shape[0]
 
-    def __call__(self, y: Float[Array, " m"]) -> Float[Array, " 2"]:
-        if jnp.shape(y) != (self.n_candidates,):
-            raise ValueError(
-                f"the policy takes the full candidate-measurement vector of shape "
-                f"({self.n_candidates},); got shape {jnp.shape(y)}. Use jax.vmap or .batch for "
-                "batches."
-            )
+    @property
+    def u_max(self) -> tuple[float, ...]:
+        """The upper end of the output box."""
+        return self.u_high
+
+    def __call__(self, y: Float[Array, " m"]) -> Float[Array, " nu"]:
+        _check_measurements(y, self.n_candidates, batch=False)
         return self._layers(jnp.asarray(y))
 
-    def batch(self, ys: Float[Array, "m B"]) -> Float[Array, "2 B"]:
+    def batch(self, ys: Float[Array, "m B"]) -> Float[Array, "nu B"]:
         """B measurement vectors (one per column) at once, as matrix products."""
-        if jnp.ndim(ys) != 2 or jnp.shape(ys)[0] != self.n_candidates:
-            raise ValueError(
-                f"policy.batch takes the candidate measurements of B members as columns, shape "
-                f"({self.n_candidates}, B); got shape {jnp.shape(ys)}."
-            )
+        _check_measurements(ys, self.n_candidates, batch=True)
         return self._layers(jnp.asarray(ys))
 
-    def _layers(self, ys: Float[Array, "m ..."]) -> Float[Array, "2 ..."]:
-        # The one definition of the network, for one vector (m,) or members as columns (m, B):
-        # vectors of the parameters broadcast along the trailing member axis, if any.
+    def _layers(self, ys: Float[Array, "m ..."]) -> Float[Array, "nu ..."]:
+        # The one definition of the network, for one vector (m,) or members as columns (m, B).
         col = lambda v: jnp.reshape(v, jnp.shape(v) + (1,) * (ys.ndim - 1))
-        idx = self.selection.indices
-        zeta = ys if idx == tuple(range(ys.shape[0])) else ys[np.asarray(idx)]
+        zeta = _selected(self.selection, ys)
         h = sigmoid(self.W0 @ (col(self.H) * zeta) + col(self.b0))
-        out = sigmoid(self.W1 @ h + col(self.b1))
-        return 0.5 * col(jnp.asarray(self.u_max)) * (1.0 + out)
+        return _bounded(self.u_low, self.u_high, self.W1 @ h + col(self.b1))
+
+
+class StatefulMLPPolicy(AbstractStatefulPolicy):
+    """An MLP policy with ``n_memory`` internal states c that it integrates itself.
+
+    ``h = σ(W0 [H ∘ ζ; c] + b0)``, ``u = low + (high − low)·σ(W1 h + b1)``,
+    ``dc/dt = Wc h + bc``: the hidden layer sees the selected measurements and the states, and
+    the states integrate a learned combination of the hidden units (an integrator when that
+    combination tracks an error). ``bc`` starts so that dc/dt = 0 at the hidden midpoint and
+    ``Wc`` small (``memory_scale``), so an untrained policy behaves like a static one. Same
+    arguments as :class:`MLPPolicy`, plus ``n_memory`` ≥ 1.
+    """
+
+    selection: MeasurementSelection
+    H: Float[Array, " k"]
+    W0: Float[Array, "w k+nc"]
+    b0: Float[Array, " w"]
+    W1: Float[Array, "nu w"]
+    b1: Float[Array, " nu"]
+    Wc: Float[Array, "nc w"]
+    bc: Float[Array, " nc"]
+    u_low: tuple[float, ...] = eqx.field(static=True)
+    u_high: tuple[float, ...] = eqx.field(static=True)
+    n_candidates: int = eqx.field(static=True)
+    n_memory: int = eqx.field(static=True)
+
+    def __init__(
+        self,
+        plant: AbstractPlant,
+        key: PRNGKeyArray,
+        names: Sequence[str] | None = None,
+        width: int = 30,
+        n_memory: int = 2,
+        output_bias: str = "nominal",
+        memory_scale: float = 0.01,
+    ):
+        _check_width(width)
+        if not isinstance(n_memory, numbers.Integral) or isinstance(n_memory, bool) or n_memory < 1:
+            raise ValueError(f"n_memory must be a positive integer; got {n_memory!r}.")
+        if output_bias not in ("nominal", "zero"):
+            raise ValueError(f"output_bias must be 'nominal' or 'zero'; got {output_bias!r}.")
+        self.selection = select_measurements(plant, names)
+        k, w, nc = len(self.selection), int(width), int(n_memory)
+        k0, k1, k2 = jax.random.split(key, 3)
+        low, high = (np.asarray(b, dtype=float) for b in plant.policy_output_bounds())
+        self.H = jnp.ones((k,), jnp.float64)
+        self.W0 = _glorot_uniform(k0, w, k + nc)
+        self.b0 = jnp.zeros((w,), jnp.float64)
+        self.W1 = _glorot_uniform(k1, plant.n_inputs, w)
+        self.b1 = _output_bias(plant, self.W1, low, high, output_bias)
+        self.Wc = float(memory_scale) * _glorot_uniform(k2, nc, w)
+        self.bc = -0.5 * jnp.sum(self.Wc, axis=1)
+        self.u_low = tuple(float(v) for v in low)
+        self.u_high = tuple(float(v) for v in high)
+        self.n_candidates = plant.n_measurements
+        self.n_memory = nc
+
+    @property
+    def n_controller_states(self) -> int:
+        return self.n_memory
+
+    @property
+    def width(self) -> int:
+        return self.W0.shape[0]
+
+    def _hidden(self, ys, cs):
+        col = lambda v: jnp.reshape(v, jnp.shape(v) + (1,) * (ys.ndim - 1))
+        zeta = col(self.H) * _selected(self.selection, ys)
+        return sigmoid(self.W0 @ jnp.concatenate([zeta, cs]) + col(self.b0)), col
+
+    def output(self, y, c):
+        _check_measurements(y, self.n_candidates, batch=jnp.ndim(y) == 2)
+        h, col = self._hidden(jnp.asarray(y), jnp.asarray(c))
+        return _bounded(self.u_low, self.u_high, self.W1 @ h + col(self.b1))
+
+    def state_rhs(self, y, c):
+        h, col = self._hidden(jnp.asarray(y), jnp.asarray(c))
+        return self.Wc @ h + col(self.bc)
+
+    # The formulas broadcast along a trailing member axis: the batch forms are the same code.
+    def output_batch(self, ys, cs):
+        return self.output(ys, cs)
+
+    def state_rhs_batch(self, ys, cs):
+        return self.state_rhs(ys, cs)
+
+
+def _check_width(width) -> None:
+    if not isinstance(width, numbers.Integral) or isinstance(width, bool) or width <= 0:
+        raise ValueError(f"policy width must be a positive integer; got {width!r}.")
+
+
+def _check_measurements(y, n_candidates: int, batch: bool) -> None:
+    if batch:
+        if jnp.ndim(y) != 2 or jnp.shape(y)[0] != n_candidates:
+            raise ValueError(
+                f"policy.batch takes the candidate measurements of B members as columns, shape "
+                f"({n_candidates}, B); got shape {jnp.shape(y)}."
+            )
+    elif jnp.shape(y) != (n_candidates,):
+        raise ValueError(
+            f"the policy takes the full candidate-measurement vector of shape "
+            f"({n_candidates},); got shape {jnp.shape(y)}. Use jax.vmap or .batch for batches."
+        )
+
+
+def _selected(selection: MeasurementSelection, ys):
+    idx = selection.indices
+    return ys if idx == tuple(range(ys.shape[0])) else ys[np.asarray(idx)]
 
 
 def trainable_params(policy: AbstractPolicy):

@@ -1,4 +1,4 @@
-"""Disturbance sequences: multi-level generator (SPEC §7), CSV format (SPEC §9), the plot."""
+"""Disturbance sequences: the multi-level generator, the CSV format, the plot."""
 
 import numpy as np
 import pytest
@@ -15,6 +15,8 @@ from distil_jax.disturbances import (
     write_disturbances,
 )
 from distil_jax.errors import UserInputError
+
+COL = Column()
 
 
 def _check_structure(seq, s: SequenceSettings, levels: np.ndarray, d_start: np.ndarray):
@@ -80,21 +82,21 @@ def test_generator_custom_settings_and_ranges():
 
 def test_generator_without_forced_change_may_repeat_a_level():
     s = SequenceSettings(n_changes=200, n_amplitude_levels=2, force_change=False)
-    v = np.asarray(generate_sequence(0, settings=s).values)
+    v = np.asarray(generate_sequence(0, COL, settings=s).values)
     assert np.any(np.all(v[1:-1] == v[:-2], axis=1))  # some "changes" change nothing
     s_forced = SequenceSettings(n_changes=200, n_amplitude_levels=2)
-    v = np.asarray(generate_sequence(0, settings=s_forced).values)
+    v = np.asarray(generate_sequence(0, COL, settings=s_forced).values)
     assert not np.any(np.all(v[1:-1] == v[:-2], axis=1))
 
 
 def test_same_seed_same_file_and_exact_round_trip(tmp_path):
     a, b, c = tmp_path / "a.csv", tmp_path / "b.csv", tmp_path / "c.csv"
-    write_disturbances(a, generate_sequence(11))
-    write_disturbances(b, generate_sequence(11))
-    write_disturbances(c, generate_sequence(12))
+    write_disturbances(a, generate_sequence(11, COL))
+    write_disturbances(b, generate_sequence(11, COL))
+    write_disturbances(c, generate_sequence(12, COL))
     assert a.read_bytes() == b.read_bytes()
     assert a.read_bytes() != c.read_bytes()
-    seq = generate_sequence(11)
+    seq = generate_sequence(11, COL)
     back = read_disturbances(a)
     np.testing.assert_array_equal(np.asarray(back.times), np.asarray(seq.times))
     np.testing.assert_array_equal(np.asarray(back.values), np.asarray(seq.values))
@@ -113,9 +115,9 @@ def test_same_seed_same_file_and_exact_round_trip(tmp_path):
 
 def test_write_refuses_to_overwrite_without_force(tmp_path):
     p = tmp_path / "s.csv"
-    write_disturbances(p, generate_sequence(1))
+    write_disturbances(p, generate_sequence(1, COL))
     with pytest.raises(FileExistsError, match="exists"):
-        write_disturbances(p, generate_sequence(2), force=False)
+        write_disturbances(p, generate_sequence(2, COL), force=False)
 
 
 GOOD = ["t,F,zF,qF", "0.0,1.0,0.5,1.0", "15.0,1.1,0.5,1.0", "20.0,1.1,0.5,1.0"]
@@ -182,14 +184,14 @@ def test_bad_settings(kwargs, match):
 
 def test_bad_generator_inputs():
     with pytest.raises(ValueError, match="seed must be a non-negative integer"):
-        generate_sequence(-1)
+        generate_sequence(-1, COL)
     with pytest.raises(ValueError, match="d_min < d_max"):
         generate_sequence(0, d_min=[1.0, 0.4, 0.8], d_max=[0.9, 0.6, 1.0])
 
 
 def test_t_start_zero_puts_the_first_change_at_t0():
     s = SequenceSettings(n_changes=5, t_start=0.0)
-    seq = generate_sequence(4, settings=s)
+    seq = generate_sequence(4, COL, settings=s)
     t, v = np.asarray(seq.times), np.asarray(seq.values)
     assert t.shape == (6,) and t[0] == 0.0
     assert not np.array_equal(v[0], np.asarray(Column().d_nominal))
@@ -197,7 +199,7 @@ def test_t_start_zero_puts_the_first_change_at_t0():
 
 def test_plot_writes_png(tmp_path):
     p = tmp_path / "fig" / "dist.png"
-    fig = plot_disturbances(generate_sequence(1, settings=SequenceSettings(n_changes=8)), p)
+    fig = plot_disturbances(generate_sequence(1, COL, settings=SequenceSettings(n_changes=8)), p)
     assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert len(fig.axes) == 3
 
@@ -213,3 +215,21 @@ def test_reader_accepts_a_bom_and_names_unreadable_files(tmp_path):
         read_disturbances(p)
     with pytest.raises(ValueError, match="is a directory"):
         read_disturbances(tmp_path)
+
+
+def test_generator_needs_a_plant_or_ranges():
+    with pytest.raises(ValueError, match="give a plant"):
+        generate_sequence(0)
+    with pytest.raises(ValueError, match="give a plant .* or d_start"):
+        generate_sequence(0, d_min=[0.8, 0.4, 0.8], d_max=[1.2, 0.6, 1.0])
+
+
+def test_sequence_of_another_plant_size_and_its_csv(tmp_path):
+    seq = generate_sequence(5, d_min=[0.0, 10.0], d_max=[1.0, 20.0], d_start=[0.5, 15.0])
+    assert np.asarray(seq.values).shape[1] == 2
+    path = write_disturbances(tmp_path / "two.csv", seq, names=("a", "b"))
+    assert path.read_text().splitlines()[0] == "t,a,b"
+    back = read_disturbances(path, names=("a", "b"))
+    np.testing.assert_array_equal(np.asarray(back.values), np.asarray(seq.values))
+    with pytest.raises(UserInputError, match="header must be t,F,zF,qF"):
+        read_disturbances(path)

@@ -5,7 +5,7 @@ Writes into ``--out DIR``:
 * ``region.npz`` — the one file training loads (:func:`distil_jax.region.load_region`): the 1000
   initial states and noise vectors, the fitted normals, the NMPC trajectory, seeds and settings;
 * ``region.json`` — the same metadata, human-readable (seeds, settings, NMPC solve statistics);
-* ``train_sequence.csv`` — the training disturbance sequence (SPEC §9 format);
+* ``train_sequence.csv`` — the training disturbance sequence (docs/cli.md, File formats);
 * ``disturbances.png`` (paper Fig. 2) and ``violin.png`` (paper Fig. 3).
 
 ``--quick`` uses a training sequence of 10 changes (≈ 70 simulated minutes instead of ≈ 540) for
@@ -67,7 +67,7 @@ def run(args) -> int:
 
     seed = check_seed(TRAINING_SEED if args.seed is None else args.seed, "--seed")
     out = Path(args.out)
-    check_output_dir(out)
+    check_output_dir(out, what="--out")
     existing = [name for name in OUTPUT_FILES if (out / name).exists()]
     if existing and not args.force:
         raise FileExistsError(
@@ -92,7 +92,7 @@ def run(args) -> int:
     plot_disturbances(
         sequence,
         out / "disturbances.png",
-        column=column,
+        plant=column,
         title=f"Training disturbance sequence (seed {seed})",
     )
     plot_region_violin(region, out / "violin.png", column=column)

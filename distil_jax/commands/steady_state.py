@@ -12,7 +12,7 @@ __all__ = ["register"]
 def register(sub) -> None:
     p = sub.add_parser(
         "steady-state",
-        help="print the steady state of the column (SPEC §1) as JSON",
+        help="print the steady state of the column as JSON",
         description="Solve for the column's steady state and print compositions and holdups.",
     )
     p.add_argument("--u", default=None, metavar="LT,VB", help="inputs (default: nominal)")
@@ -26,7 +26,6 @@ def run(args) -> int:
     import numpy as np
 
     from ..column import Column
-    from ..disturbances import check_disturbance_values
     from ..errors import UserInputError, runtime_message
 
     col = Column(n_stages=args.n_stages, feed_stage=args.feed_stage)
@@ -40,7 +39,7 @@ def run(args) -> int:
             )
     if d is not None:
         try:
-            check_disturbance_values(np.asarray(d), "--d")
+            col.check_disturbance_values(np.asarray(d), "--d")
         except ValueError as err:
             raise UserInputError(str(err)) from None
     try:
