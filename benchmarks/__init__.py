@@ -212,23 +212,14 @@ class TrainingSetup:
 
     def step(self, key, batch: int):
         import jax
-        import jax.numpy as jnp
 
         from distil_jax import training
 
+        spec = training.LossSpec(
+            self.config.horizon, self.config.l1, self.config.l2_mix, self.options
+        )
         new_state, loss, info = training.make_step(
-            self.state,
-            self.static,
-            self.column,
-            self.data,
-            key,
-            batch,
-            float(self.config.horizon),
-            jnp.asarray(self.config.l1, jnp.float64),
-            jnp.asarray(self.config.l2_mix, jnp.float64),
-            self.config.replace,
-            self.optim,
-            self.options,
+            self.state, self.column, self.data, key, batch, spec
         )
         jax.block_until_ready((new_state, loss))
         self.state = new_state
@@ -256,7 +247,7 @@ class TrainingSetup:
     def samples(self, key, batch: int):
         from distil_jax import training
 
-        return training.sample_batch(key, self.data, batch, self.config.replace)
+        return training.sample_batch(key, self.data, batch)
 
 
 def training_setup(
@@ -281,10 +272,10 @@ def training_setup(
 
     import distil_jax as dj
     from distil_jax import training
-    from distil_jax.closed_loop import SolverOptions
 
     column = dj.Column() if column is None else column
-    config = training.preset("all", horizon=float(horizon))
+    solver = {} if options is None else {"solver": options}
+    config = training.preset("all", horizon=float(horizon), **solver)
     if initial_states == "open_loop":
         states = training.open_loop_states(column, jax.random.PRNGKey(seed + 1), n_states)
     elif initial_states == "equimolar":
@@ -297,6 +288,6 @@ def training_setup(
     policy = training.initial_policy(column, config, seed)
     params, static = eqx.partition(policy, eqx.is_inexact_array)
     optim = training.make_optimizer(config)
-    state = training.TrainState.initial(params, optim, config.learning_rate)
-    opts = SolverOptions(rtol=config.rtol, atol=config.atol) if options is None else options
+    state = training.TrainState.initial(policy, optim)
+    opts = config.solver
     return TrainingSetup(column, config, data, policy, static, optim, opts, state)

@@ -61,7 +61,7 @@ def _compare(quick: bool) -> dict:
             for m, loop in loops.items()
         }
         loop = loops["dopri5"]
-        rtol, atol = setup.config.rtol, setup.config.atol
+        rtol, atol = setup.config.solver.rtol, setup.config.solver.atol
         jax_times, torch_times, diffs, evals = [], [], [], []
         b3_times, b3_diffs = [], []
         for i in range(repeats + 1):
@@ -133,7 +133,6 @@ def _data_parallel_worker(quick: bool, out: str) -> None:
     from distil_jax import parallel
 
     parallel.initialize()  # before any JAX work; pins this process to its own core
-    import jax.numpy as jnp
     import torch
     from jax.experimental import multihost_utils
 
@@ -147,7 +146,8 @@ def _data_parallel_worker(quick: bool, out: str) -> None:
     setup = training_setup(**setup_args)
     loop = tb.TorchClosedLoop(setup.column, setup.policy)
     torch_step = tb.make_step(loop, learning_rate=setup.config.learning_rate, decay=0.9, eps=1e-8)
-    rtol, atol, c = setup.config.rtol, setup.config.atol, setup.config
+    rtol, atol, c = setup.config.solver.rtol, setup.config.solver.atol, setup.config
+    spec = training.LossSpec(horizon, c.l1, c.l2_mix, setup.options)
     share = slice(rank * batch // n, (rank + 1) * batch // n)
     jax_times, torch_times, diffs = [], [], []
     for i in range(repeats + 1):
@@ -155,9 +155,8 @@ def _data_parallel_worker(quick: bool, out: str) -> None:
         multihost_utils.sync_global_devices(f"jax {i}")
         start = time.perf_counter()
         state, loss, info = training.make_step(  # split: 2 processes
-            setup.state, setup.static, setup.column, setup.data, key, batch, horizon,
-            jnp.asarray(c.l1), jnp.asarray(c.l2_mix), c.replace, setup.optim, setup.options,
-        )  # fmt: skip
+            setup.state, setup.column, setup.data, key, batch, spec
+        )
         jax.block_until_ready((state, loss))
         jax_times.append(time.perf_counter() - start)
         setup.state = state

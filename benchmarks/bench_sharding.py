@@ -27,13 +27,13 @@ FLAG = "--xla_force_host_platform_device_count=2"
 
 def _child(quick: bool) -> dict:
     """Executed in the child process (2 forced devices): time and compare both variants."""
-    import equinox as eqx
     import jax
     import numpy as np
 
     from benchmarks import time_calls, training_setup
     from distil_jax import sharding
     from distil_jax.closed_loop import SolverOptions
+    from distil_jax.training import LossSpec
 
     if jax.device_count() < 2:
         raise RuntimeError(f"expected 2 forced CPU devices, got {jax.devices()}")
@@ -43,10 +43,9 @@ def _child(quick: bool) -> dict:
     setup = training_setup(
         n_states=8, horizon=horizon, initial_states="equimolar" if quick else "open_loop"
     )
-    params = eqx.filter(setup.policy, eqx.is_inexact_array)
+    params = setup.policy  # the loss is differentiated with respect to its arrays
     samples = setup.samples(jax.random.PRNGKey(9), batch)
     one = jax.devices()[0]
-    l1, l2 = jax.device_put((np.float64(0.0), np.float64(0.99)), one)
     mesh = sharding.batch_mesh()
     try:  # an odd minibatch cannot be split over 2 devices: the helper must say so
         sharding.shard_batch(setup.samples(jax.random.PRNGKey(9), 3), mesh)
@@ -62,19 +61,15 @@ def _child(quick: bool) -> dict:
         "modes": {},
     }
     for mode, opts in modes.items():
-        out = {}
+        out, spec = {}, LossSpec(horizon, solver=opts)
 
-        def single(opts=opts, out=out):
+        def single(spec=spec, out=out):
             b, p, c = jax.device_put((samples, params, setup.column), one)
-            out["single"] = jax.block_until_ready(
-                sharding._value_and_grad(p, setup.static, c, b, horizon, l1, l2, opts)
-            )
+            out["single"] = jax.block_until_ready(sharding._value_and_grad(p, c, b, spec))
 
-        def sharded(opts=opts, out=out):
+        def sharded(spec=spec, out=out):
             out["sharded"] = jax.block_until_ready(
-                sharding.loss_and_grad(
-                    params, setup.static, setup.column, samples, horizon, opts=opts, mesh=mesh
-                )
+                sharding.loss_and_grad(params, setup.column, samples, spec, mesh=mesh)
             )
 
         t_single = time_calls(single, repeats)

@@ -34,8 +34,8 @@ from distil_jax.closed_loop import SolverOptions, simulate_batch
 from distil_jax.column import Column
 from distil_jax.measurements import NoiseModel
 from distil_jax.training import (
+    LossSpec,
     TrainState,
-    _make_step,
     initial_policy,
     make_optimizer,
     make_step,
@@ -43,6 +43,7 @@ from distil_jax.training import (
     open_loop_states,
     preset,
 )
+from distil_jax.training.step import _make_step
 
 
 def _block(x):
@@ -59,30 +60,14 @@ def _median_time(fn, repeats: int) -> float:
 
 
 def _step_timer(column, config, data, batch, opts):
-    pol = initial_policy(column, config, 0)
-    params, static = eqx.partition(pol, eqx.is_inexact_array)
-    optim = make_optimizer(config)
-    state = TrainState.initial(params, optim, config.learning_rate)
-    l1, l2 = jnp.asarray(0.0, jnp.float64), jnp.asarray(config.l2_mix, jnp.float64)
+    state = TrainState.initial(initial_policy(column, config, 0), make_optimizer(config))
+    spec = LossSpec(config.horizon, 0.0, config.l2_mix, opts)
     counter = iter(range(10**9))
 
     def call():
         key = jax.random.PRNGKey(next(counter))
         # The same state each call: every call is one step from the initial policy.
-        return make_step(
-            state,
-            static,
-            column,
-            data,
-            key,
-            batch,
-            float(config.horizon),
-            l1,
-            l2,
-            True,
-            optim,
-            opts,
-        )
+        return make_step(state, column, data, key, batch, spec)
 
     return call
 
@@ -112,23 +97,9 @@ def main(argv=None) -> None:
     print(f"horizon {args.horizon:g} min, default SolverOptions: {opts}")
 
     # Compile alone (ahead of time: trace + lower, then XLA compile) of the batch-1 step.
-    pol = initial_policy(column, config, 0)
-    params, static = eqx.partition(pol, eqx.is_inexact_array)
-    state = TrainState.initial(params, make_optimizer(config), config.learning_rate)
-    step_args = (
-        state,
-        static,
-        column,
-        data,
-        jax.random.PRNGKey(0),
-        1,
-        float(config.horizon),
-        jnp.asarray(0.0),
-        jnp.asarray(config.l2_mix),
-        True,
-        make_optimizer(config),
-        opts,
-    )
+    state = TrainState.initial(initial_policy(column, config, 0), make_optimizer(config))
+    spec = LossSpec(config.horizon, 0.0, config.l2_mix, opts)
+    step_args = (state, column, data, jax.random.PRNGKey(0), 1, spec)
     tic = time.perf_counter()
     lowered = _make_step.lower(*step_args)
     traced = time.perf_counter() - tic

@@ -8,10 +8,9 @@ and takes its contiguous share; one collective per step gathers the shares' loss
 per-member results; every process then applies the same update, so the policy and optimiser
 state stay identical on all of them, and only process 0 shows progress and writes checkpoints.
 
-**Why on a CPU.** XLA's CPU thread pool cannot spread one small ODE step over several cores: on
-the project's 2-core machine the minibatch-64 gradient ran no faster on two cores than on one,
-whereas two one-core processes with 32 members each ran side by side in the time of one
-(``benchmarks/bench_gradient.py`` measures it). So on a multi-core CPU the cores are used by
+**Why on a CPU.** XLA's CPU thread pool does not spread one small ODE step over several cores,
+whereas one-core processes, each with its share of the members, run side by side
+(``benchmarks/bench_gradient.py`` measures both). So on a multi-core CPU the cores are used by
 processes, one per core.
 
 **One host, from the command line**::
@@ -26,7 +25,7 @@ fails or on Ctrl-C. Process 0 writes the policy, the checkpoint and the summary.
 
     from distil_jax import parallel
     parallel.initialize(num_processes=2, process_id=i, coordinator="127.0.0.1:8476")
-    result = dj.train(column, config, states, ...)   # identical result on every process
+    result = dj.train(plant, config, states, ...)   # identical result on every process
 
 or let :func:`launch` start the N processes of a script. **Several hosts**: call
 ``jax.distributed.initialize(...)`` as on any JAX cluster (on SLURM/Open MPI without arguments)
@@ -36,7 +35,7 @@ What to expect: the members are solved in N groups instead of one joint ODE, so 
 the single-process step to the solver tolerance, not to round-off (a resumed run still ends
 bit-identical to an uninterrupted one with the same number of processes). Every minibatch size of
 the schedule must be a multiple of N (checked before any work). The collective is a few
-kilobytes per step (gloo over TCP on CPU: ≈ 1 ms).
+kilobytes per step (gloo over TCP on a CPU).
 """
 
 from __future__ import annotations

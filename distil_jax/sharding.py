@@ -1,22 +1,20 @@
 """Scaling out: the training minibatch sharded over every JAX device (``jax.sharding``).
 
 The closed-loop trajectories of a minibatch are independent, so the batch axis is split over a
-one-axis device :class:`~jax.sharding.Mesh` (axis name ``"batch"``) and everything else — policy
-parameters, optimiser state, column — is replicated. Nothing in the training code changes:
-``jax.jit`` compiles the same program for sharded inputs (computation follows data), XLA runs each
-device's share of the batch's solves on that device and inserts the all-reduces the batch mean
-and the solver loop's stopping test need.
-``shard_map``/``pmap`` around ``diffeqsolve`` with gradients fail on jax 0.10 (diffrax #765), jit
-with sharded inputs works (checked on 2 forced CPU devices, ``tests/test_sharding.py``) — hence
-this design.
+one-axis device :class:`~jax.sharding.Mesh` (axis name ``"batch"``) and everything else — the
+policy, the optimiser state, the plant — is replicated. The training code is unchanged:
+``jax.jit`` compiles the same program for sharded inputs (computation follows data), XLA runs
+each device's share of the solves on that device and inserts the all-reduces the batch mean and
+the solver loop's stopping test need. (``shard_map`` around ``diffeqsolve`` with gradients is
+not used: diffrax #765.)
 
 Use::
 
-    from distil_jax import sharding
-    mesh = sharding.batch_mesh()                      # all devices, e.g. 8 GPUs
-    batch = sharding.shard_batch((z0s, noises, ds), mesh)  # leading axis split over devices
-    (loss, (J, ok)), grads = sharding.loss_and_grad(params, static, column, batch, horizon,
-                                                    l1, l2_mix, opts, mesh=mesh)
+    from distil_jax import sharding, training
+    mesh = sharding.batch_mesh()                         # all devices, e.g. 8 GPUs
+    spec = training.LossSpec(20.0, solver=SolverOptions(batching="vmap"))
+    (loss, (J, ok)), grads = sharding.loss_and_grad(policy, plant, (z0s, noises, ds), spec,
+                                                    mesh=mesh)
 
 The minibatch size must be a multiple of the number of devices (a ``ValueError`` says so).
 
@@ -31,24 +29,19 @@ The minibatch size must be a multiple of the number of devices (a ``ValueError``
 ``jax.devices()`` then lists the devices of all hosts and :func:`batch_mesh` spans them. Every
 process passes its *own* slice of the batch (its ``B / N`` rows, e.g. drawn with its own key) to
 :func:`shard_batch`, which assembles the global array with
-:func:`jax.make_array_from_process_local_data`; replicated values (parameters, optimiser state)
-must be identical on every process (same seed). Results of the step are global arrays; the
-loss and the replicated parameters can be read on any process.
+:func:`jax.make_array_from_process_local_data`; replicated values (policy, optimiser state)
+must be identical on every process (same seed). Results are global arrays; the loss and the
+replicated parameters can be read on any process.
 
-**Batching mode.** Without ``opts``, the sharded functions solve with
-``SolverOptions(batching="vmap")`` (every member its own steps), not the single-device default
-``"joint"``: a joint batch shares one error norm over all members, which sharded means a
-cross-device reduction inside every solver step. Measured on 2 forced CPU devices, minibatch 64,
-20 min (``benchmarks/bench_sharding.py``, the committed runs of 2026-12-12 to 12-16 on shared 2-core
-machines): joint 162–228 ms on one device but 607–814 ms sharded; vmap 300–491 ms on one device
-and 250–430 ms sharded (each device runs its half of the members).
+**Batching mode.** Sharded, prefer ``SolverOptions(batching="vmap")`` (every member its own
+steps) to the single-device default ``"joint"``: a joint batch shares one error norm over all
+members, which sharded means a cross-device reduction inside every solver step
+(``benchmarks/bench_sharding.py`` measures both).
 
 **Forcing devices on a CPU**: ``XLA_FLAGS=--xla_force_host_platform_device_count=2`` must be set
-before JAX is imported. It gives the same results to round-off (tested); on this 2-core machine
-it is no faster than the single-device joint batching, so it is for testing the multi-device
-path, not for speed. To use a CPU's cores for training, split the minibatch over processes
-instead (:mod:`distil_jax.parallel`, ``distil-jax train --processes N``): each process solves
-its share as one joint ODE on its own core, which halved the minibatch-64 step on two cores.
+before JAX is imported. It gives the same results to round-off (tested) and is for testing the
+multi-device path; to use a CPU's cores for training, split the minibatch over processes
+(:mod:`distil_jax.parallel`, ``distil-jax train --processes N``).
 """
 
 from __future__ import annotations
@@ -58,7 +51,6 @@ from typing import Any
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
@@ -142,67 +134,32 @@ def replicate(tree: Any, mesh: Mesh | None = None) -> Any:
 
 
 @eqx.filter_jit
-def _value_and_grad(params, static, column, batch, horizon, l1, l2_mix, opts):
-    from .training import _loss
+def _value_and_grad(policy, plant, batch, spec):
+    from .training.step import _value_and_grad as value_and_grad
 
-    return eqx.filter_value_and_grad(_loss, has_aux=True)(
-        params, static, column, batch, horizon, l1, l2_mix, opts
-    )
+    return value_and_grad(policy, plant, batch, spec)
 
 
-def loss_and_grad(
-    params,
-    static,
-    column,
-    batch,
-    horizon: float,
-    l1: float = 0.0,
-    l2_mix: float = 0.99,
-    opts=None,
-    *,
-    mesh: Mesh | None = None,
-):
-    """The training loss φ and its gradient (:mod:`distil_jax.training`'s loss, reverse mode
-    through the closed loop) with the minibatch ``batch = (z0s, noises, ds)`` sharded over
-    ``mesh`` (default: all devices) and ``params`` replicated.
+def loss_and_grad(policy, plant, batch, spec, *, mesh: Mesh | None = None):
+    """The training loss φ and its gradient (:func:`distil_jax.training.loss`, reverse mode
+    through the closed loop) of ``policy`` with the minibatch ``batch = (z0s, noises, ds)``
+    sharded over ``mesh`` (default: all devices) and ``policy``, ``plant`` replicated;
+    ``spec`` is the :class:`~distil_jax.training.LossSpec`.
 
     Returns ``((loss, (J, ok)), grads)`` as the training step computes them; ``J``/``ok`` are
     per-trajectory and stay sharded, ``loss``/``grads`` are replicated.
     """
-    from .closed_loop import SolverOptions
-
     mesh = batch_mesh() if mesh is None else mesh
-    opts = SolverOptions(batching="vmap") if opts is None else opts
     batch = shard_batch(tuple(batch), mesh)
-    params = replicate(params, mesh)
-    column = replicate(column, mesh)
-    l1, l2_mix = (jnp.asarray(v, jnp.float64) for v in (l1, l2_mix))  # traced, as in training
-    return _value_and_grad(params, static, column, batch, float(horizon), l1, l2_mix, opts)
+    return _value_and_grad(replicate(policy, mesh), replicate(plant, mesh), batch, spec)
 
 
-def sharded_train_step(
-    state,
-    static,
-    column,
-    batch,
-    horizon: float,
-    l1: float,
-    l2_mix: float,
-    optim,
-    opts=None,
-    *,
-    mesh: Mesh | None = None,
-):
+def sharded_train_step(state, plant, batch, spec, *, mesh: Mesh | None = None):
     """One whole training step (:func:`distil_jax.training.train_step`: loss, gradient, guarded
     RMSProp update) with the minibatch ``(z0s, noises, ds)`` sharded over ``mesh`` and the
-    training state and column replicated. Returns ``(new_state, loss, info)``."""
-    from .closed_loop import SolverOptions
+    training state and plant replicated. Returns ``(new_state, loss, info)``."""
     from .training import train_step
 
     mesh = batch_mesh() if mesh is None else mesh
-    opts = SolverOptions(batching="vmap") if opts is None else opts
     batch = shard_batch(tuple(batch), mesh)
-    state = replicate(state, mesh)
-    column = replicate(column, mesh)
-    l1, l2_mix = (jnp.asarray(v, jnp.float64) for v in (l1, l2_mix))
-    return train_step(state, static, column, batch, float(horizon), l1, l2_mix, optim, opts)
+    return train_step(replicate(state, mesh), replicate(plant, mesh), batch, spec)

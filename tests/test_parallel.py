@@ -107,10 +107,9 @@ NAN_WORKER = textwrap.dedent(
     import json, sys
     from distil_jax import parallel
     parallel.initialize()
-    import equinox as eqx, jax, jax.numpy as jnp, numpy as np
+    import equinox as eqx, jax, jax.numpy as jnp, numpy as np, optax
     import distil_jax as dj
     from distil_jax import training as tr
-    from distil_jax.closed_loop import SolverOptions
 
     col = dj.Column()
     config = tr.preset("all", horizon=0.5)
@@ -118,19 +117,14 @@ NAN_WORKER = textwrap.dedent(
     poisoned = eqx.tree_at(
         lambda d: d.initial_states, clean, clean.initial_states.at[4:, 3].set(jnp.nan)
     )
-    params, static = eqx.partition(tr.initial_policy(col, config, 0), eqx.is_inexact_array)
-    optim = tr.make_optimizer(config)
-    state0 = tr.TrainState.initial(params, optim, config.learning_rate)
+    state0 = tr.TrainState.initial(tr.initial_policy(col, config, 0), tr.make_optimizer(config))
     # a key whose two draws put a clean state first (process 0) and a NaN one second (process 1)
     for k in range(100):
         key = jax.random.PRNGKey(k)
         rows = np.isnan(np.asarray(tr.sample_batch(key, poisoned, 2)[0][:, 3]))
         if not rows[0] and rows[1]:
             break
-    l1, l2 = jnp.asarray(0.0), jnp.asarray(0.99)
-    step = lambda st, data, key: tr.make_step(
-        st, static, col, data, key, 2, 0.5, l1, l2, True, optim, SolverOptions()
-    )
+    step = lambda st, data, key: tr.make_step(st, col, data, key, 2, tr.LossSpec(0.5))
     state1, loss1, info1 = step(state0, poisoned, key)
     state2, loss2, info2 = step(state1, clean, key)
     same = lambda a, b: all(
@@ -138,14 +132,17 @@ NAN_WORKER = textwrap.dedent(
                                              jax.tree_util.tree_leaves(b))
     )
     flat = lambda st: np.concatenate(
-        [np.ravel(np.asarray(a)) for a in jax.tree_util.tree_leaves(st.params)]
+        [np.ravel(np.asarray(a)) for a in jax.tree_util.tree_leaves(st.policy)]
     ).tolist()
     record = {
         "skipped": [bool(info1["skipped"]), bool(info2["skipped"])],
         "ok": np.asarray(info1["ok"]).tolist(),
-        "unchanged": same((state1.params, state1.opt_state), (state0.params, state0.opt_state)),
+        "unchanged": same(
+            (state1.policy, optax.tree_utils.tree_get(state1.opt_state, "nu")),
+            (state0.policy, optax.tree_utils.tree_get(state0.opt_state, "nu")),
+        ),
         "counters": [int(state2.n_skipped), int(state2.n_failed_trajectories)],
-        "updated": not same(state2.params, state0.params),
+        "updated": not same(state2.policy, state0.policy),
         "params": flat(state2),
     }
     with open(sys.argv[1] + f".{jax.process_index()}.json", "w") as f:

@@ -7,7 +7,6 @@ the comparison runs in a child process (the one the sharding benchmark uses).
 import sys
 from pathlib import Path
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import pytest
@@ -60,25 +59,21 @@ def test_batch_mesh_needs_a_device():
 def test_sharded_train_step_equals_train_step():
     import distil_jax as dj
     from distil_jax import training as tr
-    from distil_jax.closed_loop import SolverOptions
 
     col = dj.Column()
     pol = dj.MLPPolicy(col, jax.random.PRNGKey(0), names=["T5", "T21"], width=4)
-    params, static = eqx.partition(pol, eqx.is_inexact_array)
-    optim = tr.make_optimizer()
-    state = tr.TrainState.initial(params, optim, 1e-3)
+    state = tr.TrainState.initial(pol, tr.make_optimizer())
     z0 = jnp.broadcast_to(col.steady_state(), (2, 50))
     batch = (z0, jnp.zeros((2, 30)), jnp.array([[1.1, 0.5, 1.0], [0.9, 0.45, 0.9]]))
-    opts = SolverOptions()
-    l1, l2 = jnp.asarray(0.0), jnp.asarray(0.99)
-    ref, loss_ref, _ = tr.train_step(state, static, col, batch, 2.0, l1, l2, optim, opts)
+    spec = tr.LossSpec(2.0)
+    ref, loss_ref, _ = tr.train_step(state, col, batch, spec)
     new, loss, info = sharding.sharded_train_step(
-        state, static, col, batch, 2.0, 0.0, 0.99, optim, opts, mesh=sharding.batch_mesh()
+        state, col, batch, spec, mesh=sharding.batch_mesh()
     )
     assert not bool(info["skipped"])
     assert abs(float(loss) - float(loss_ref)) <= 1e-14 * abs(float(loss_ref))
     for a, b in zip(
-        jax.tree_util.tree_leaves(new.params), jax.tree_util.tree_leaves(ref.params), strict=True
+        jax.tree_util.tree_leaves(new.policy), jax.tree_util.tree_leaves(ref.policy), strict=True
     ):
         assert jnp.allclose(a, b, rtol=1e-12, atol=1e-15)
-    assert not jnp.allclose(new.params.W1, state.params.W1)  # the step did update
+    assert not jnp.allclose(new.policy.W1, state.policy.W1)  # the step did update

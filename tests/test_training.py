@@ -9,13 +9,15 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from distil_jax import training as tr
-from distil_jax.closed_loop import SolverOptions
 from distil_jax.errors import SolverFailure, UserInputError
 from distil_jax.measurements import select_measurements
 from distil_jax.policy import AbstractPolicy, MLPPolicy
+from distil_jax.training import checkpoint
+from distil_jax.training.loop import _phase_key
 
 
 @pytest.fixture(scope="module")
@@ -32,17 +34,12 @@ def _leaves_equal(a, b) -> bool:
 def _step_args(column, config, states, noise_set=None):
     data = tr.make_training_data(column, config, states, noise_set)
     pol = tr.initial_policy(column, config, 0)
-    params, static = eqx.partition(pol, eqx.is_inexact_array)
-    optim = tr.make_optimizer(config)
-    return data, tr.TrainState.initial(params, optim, config.learning_rate), static, optim
+    return data, tr.TrainState.initial(pol, tr.make_optimizer(config))
 
 
-def _step(state, static, column, data, key, optim):
-    """One training step at batch 2, horizon 0.5 min, no penalty (as :func:`tr.train` calls it)."""
-    l1, l2 = jnp.asarray(0.0, jnp.float64), jnp.asarray(0.99, jnp.float64)  # as train passes them
-    return tr.make_step(
-        state, static, column, data, key, 2, 0.5, l1, l2, True, optim, SolverOptions()
-    )
+def _step(state, column, data, key, horizon=0.5):
+    """One training step at batch 2, no penalty (as :func:`tr.train` calls it)."""
+    return tr.make_step(state, column, data, key, 2, tr.LossSpec(horizon))
 
 
 def test_presets_follow_spec():
@@ -62,36 +59,25 @@ def test_presets_follow_spec():
 
 def test_jitted_step_does_not_retrace(column, states):
     config = tr.preset("all", horizon=0.5)
-    data, state, static, optim = _step_args(column, config, states)
+    data, state = _step_args(column, config, states)
     before = tr._TRACE_COUNT["make_step"]
-    state, loss, info = _step(state, static, column, data, jax.random.PRNGKey(0), optim)
+    state, loss, info = _step(state, column, data, jax.random.PRNGKey(0))
     first = tr._TRACE_COUNT["make_step"]
+    key9 = jax.random.PRNGKey(9)
     # At most one trace (none if an earlier test in this session compiled the same step).
     assert first - before <= 1
     for i in range(1, 3):
-        state, loss, info = _step(state, static, column, data, jax.random.PRNGKey(i), optim)
+        state, loss, info = _step(state, column, data, jax.random.PRNGKey(i))
         assert np.isfinite(float(loss)) and not bool(info["skipped"])
     assert tr._TRACE_COUNT["make_step"] == first
-    # A new but equal optimiser (another run with the same config) hits the same cache.
-    _step(state, static, column, data, jax.random.PRNGKey(9), tr.make_optimizer(config))
+    # Another run with the same config (a new state, its optimiser) hits the same cache.
+    _step(tr.TrainState.initial(state.policy, tr.make_optimizer(config)), column, data, key9)
+    # ... and so does a penalty (λ1 is traced).
+    tr.make_step(state, column, data, key9, 2, tr.LossSpec(0.5, l1=0.01))
     assert tr._TRACE_COUNT["make_step"] == first
     # The counter does see a retrace: a new static horizon compiles once, then is cached too.
-    l1, l2 = jnp.asarray(0.0, jnp.float64), jnp.asarray(0.99, jnp.float64)
     for i in range(2):
-        tr.make_step(
-            state,
-            static,
-            column,
-            data,
-            jax.random.PRNGKey(i),
-            2,
-            0.375,
-            l1,
-            l2,
-            True,
-            optim,
-            SolverOptions(),
-        )
+        _step(state, column, data, jax.random.PRNGKey(i), horizon=0.375)
     assert tr._TRACE_COUNT["make_step"] == first + 1
 
 
@@ -156,7 +142,7 @@ def test_elastic_net_removes_inputs_and_retrain_keeps_them_out(column, states):
     names = tuple(column.measurement_names[i] for i in kept)
     assert res.selected_names == names == res.policy.measurement_names
     # The retrain start: initial weights on the kept inputs, the trained H entries.
-    restart = tr._restrict(start, res.penalised_policy, column, list(kept))
+    restart = tr.restrict(start, res.penalised_policy, column, list(kept))
     np.testing.assert_array_equal(restart.W0, start.W0[:, kept])
     np.testing.assert_array_equal(restart.H, res.penalised_policy.H[kept])
     # ... which is the full policy with zero H on the dropped entries.
@@ -182,14 +168,21 @@ def test_elastic_net_removes_inputs_and_retrain_keeps_them_out(column, states):
 def test_injected_nan_is_skipped_and_counted(column, states):
     """A NaN state (failed solves) leaves parameters and optimiser state unchanged."""
     config = tr.preset("all", horizon=0.5)
-    data, state, static, optim = _step_args(column, config, states)
+    data, state = _step_args(column, config, states)
     poisoned = data.initial_states.at[:, 3].set(jnp.nan)
     data = eqx.tree_at(lambda d: d.initial_states, data, poisoned)
-    new, loss, info = _step(state, static, column, data, jax.random.PRNGKey(0), optim)
+    new, loss, info = _step(state, column, data, jax.random.PRNGKey(0))
     # The solve of a NaN state fails (diffrax may still hand back a finite J): skipped anyway.
     assert bool(info["skipped"]) and not np.any(np.asarray(info["ok"]))
-    assert _leaves_equal(new.params, state.params) and _leaves_equal(new.opt_state, state.opt_state)
+    nu = lambda s: optax.tree_utils.tree_get(s.opt_state, "nu")  # RMSProp's statistics
+    assert _leaves_equal(new.policy, state.policy) and _leaves_equal(nu(new), nu(state))
     assert int(new.n_skipped) == 1 and int(new.n_failed_trajectories) == 2
+    # The iteration count advances (the step size is the iteration's), the next step updates.
+    assert int(new.opt_state.count) == 1
+    clean = tr.make_training_data(column, config, states)
+    after, _, info = _step(new, column, clean, jax.random.PRNGKey(1))
+    assert not bool(info["skipped"]) and not _leaves_equal(after.policy, state.policy)
+    assert int(after.n_skipped) == 1
 
 
 def test_a_run_whose_parameters_overflow_raises_instead_of_returning_them(column, states):
@@ -221,7 +214,7 @@ def test_injected_nan_gradient_skipped_training_continues(column, states):
     config = tr.preset("all", horizon=0.5, schedule=((8, 2),), learning_rate=1e-2)
     res = tr.train(column, config, states, seed=4, noise_set=noise_set, policy=pol, progress=False)
     data = tr.make_training_data(column, config, states, noise_set)
-    key = tr._phase_iteration_keys(4, 0)
+    key = _phase_key(4, 0)
     expected = np.array(
         [
             bool(jnp.any(tr.sample_batch(jax.random.fold_in(key, i), data, 2)[1][:, -1] > 1))
@@ -375,7 +368,7 @@ def test_a_checkpoint_written_before_retrain_schedule_existed_resumes(column, st
     ckpt = tmp_path / "old.ckpt"
     _interrupted_run(column, states, config, ckpt, (0, 2), seed=1)
     # Rewrite its header as version 0.1.0 wrote it: no retrain_schedule field.
-    header, payload = tr._read_checkpoint_header(str(ckpt))
+    header, payload = checkpoint.read(str(ckpt))
     del header["config"]["retrain_schedule"]
     head = json.dumps(header).encode()
     ckpt.write_bytes(tr.CHECKPOINT_MAGIC + len(head).to_bytes(8, "little") + head + payload)
@@ -416,7 +409,7 @@ def test_bad_inputs_raise(column, states):
         tr.train(column, cfg, states, progress=False)
     with pytest.raises(ValueError, match="batch size 9 exceeds"):
         data = tr.make_training_data(column, cfg, states)
-        tr.sample_batch(jax.random.PRNGKey(0), data, 9, replace=False)
+        tr.sample_batch(jax.random.PRNGKey(0), data, 9)
     with pytest.raises(ValueError, match=r"noise_set must have shape \(N, 30\)"):
         tr.train(column, tr.preset("all"), states, noise_set=np.zeros((3, 4)), progress=False)
     with pytest.raises(ValueError, match="schedule stage"):

@@ -1,4 +1,4 @@
-"""``distil-jax train``: train and save a policy (SPEC §9; presets SPEC §4).
+"""``distil-jax train``: train and save a policy (docs/cli.md; presets docs/training.md).
 
 ``--region FILE`` is the operating-region ``.npz``: a file written by
 :func:`distil_jax.region.save_region` is read with :func:`distil_jax.region.load_region` (its
@@ -10,7 +10,7 @@
 ``--preset reg`` (or any ``--l1 > 0``) is the κ_reg procedure: a run with the elastic net, then
 a retrain on the measurements it kept, for ``--retrain-iterations`` (one stage at the last
 minibatch size; default: the penalised run's schedule again). The study (``distil-jax
-reproduce``) retrains for its full schedule; see :mod:`distil_jax.reproduce`.
+reproduce``) retrains for its full schedule (docs/training.md, Training).
 
 The policy is saved as ``OUT.eqx`` + ``OUT.json`` (:mod:`distil_jax.policy_io`); the checkpoint
 is ``OUT.ckpt`` (every ``--checkpoint-every`` iterations, atomic); ``--resume`` continues from
@@ -42,7 +42,9 @@ def register(sub) -> None:
         help="train an output-feedback policy (presets all, all_nonoise, reg, sel)",
         description="Optimise-and-learn training of a policy through the closed loop.",
     )
-    p.add_argument("--preset", required=True, help="all | all_nonoise | reg | sel (SPEC §4)")
+    p.add_argument(
+        "--preset", required=True, help="all | all_nonoise | reg | sel (docs/training.md)"
+    )
     p.add_argument("--out", required=True, metavar="PATH", help="policy path (PATH.eqx/.json)")
     p.add_argument("--region", default=None, metavar="FILE", help="operating-region .npz")
     p.add_argument("--iterations", type=int, default=None, help="one stage of N iterations")
@@ -53,7 +55,7 @@ def register(sub) -> None:
         "--l1",
         type=float,
         default=None,
-        help="elastic-net strength λ1 (preset reg: SPEC's 0.01; see the training module doc)",
+        help="elastic-net strength λ1 (preset reg: the paper's 0.01; see docs/training.md)",
     )
     p.add_argument(
         "--retrain-iterations",

@@ -1,0 +1,172 @@
+"""The sets a training run samples from, and the minibatch draw (docs/training.md, "Training")."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, PRNGKeyArray
+
+from .. import _numerics  # noqa: F401  (float64)
+from ..measurements import NoiseModel
+from ..plant import AbstractPlant
+from .config import TrainingConfig
+
+__all__ = [
+    "TrainingData",
+    "disturbance_levels",
+    "make_training_data",
+    "open_loop_states",
+    "sample_batch",
+]
+
+
+class TrainingData(eqx.Module):
+    """The discretised distributions a run samples from.
+
+    **Arguments:**
+
+    - ``initial_states``: (N, n_z) the initial-state set.
+    - ``noise_set``: (N_η, m) the discretised noise, or None: then η ~ ``noise_model``.
+    - ``noise_model``: used without a ``noise_set``.
+    - ``d_levels``: (L, n_d) the disturbance levels, per component.
+    - ``replace``: draw initial states with replacement (static).
+    """
+
+    initial_states: Float[Array, "N nz"]
+    noise_set: Float[Array, "Nn m"] | None
+    noise_model: NoiseModel | None
+    d_levels: Float[Array, "L nd"]
+    replace: bool = eqx.field(static=True, default=True)
+
+    def __check_init__(self):
+        if self.noise_set is None and self.noise_model is None:
+            raise ValueError("TrainingData needs a noise_set or a noise_model (zero for no noise).")
+
+
+def disturbance_levels(plant: AbstractPlant, n_levels: int = 15) -> Float[Array, "L nd"]:
+    """``n_levels`` equally spaced levels of each disturbance over ``[d_min, d_max]``
+    (docs/model.md, "Disturbance sequences")."""
+    s = jnp.linspace(0.0, 1.0, n_levels)[:, None]
+    return plant.d_min + s * (plant.d_max - plant.d_min)
+
+
+def _check_states(plant: AbstractPlant, states, what: str) -> jnp.ndarray:
+    arr = np.asarray(states, dtype=float) if not isinstance(states, jax.Array) else states
+    n = plant.n_states
+    if arr.ndim != 2 or arr.shape[1] != n:
+        raise ValueError(f"{what} must have shape (N, {n}); got shape {np.shape(arr)}.")
+    if arr.shape[0] == 0:
+        raise ValueError(f"{what} is empty; give at least one state (N >= 1).")
+    plant.check_state_values(arr, what)
+    return jnp.asarray(arr, jnp.float64)
+
+
+def _check_noise_set(plant: AbstractPlant, noise_set) -> jnp.ndarray:
+    m = plant.n_measurements
+    ns = np.asarray(noise_set, dtype=float)
+    if ns.ndim != 2 or ns.shape[1] != m or ns.shape[0] == 0:
+        raise ValueError(f"noise_set must have shape (N, {m}) with N >= 1; got {ns.shape}.")
+    if not np.all(np.isfinite(ns)):
+        raise ValueError("noise_set contains non-finite values.")
+    return jnp.asarray(ns)
+
+
+def make_training_data(
+    plant: AbstractPlant,
+    config: TrainingConfig,
+    initial_states,
+    noise_set=None,
+    noise_model: NoiseModel | None = None,
+) -> TrainingData:
+    """Check and bundle the sampling sets for ``config``.
+
+    ``noise_set`` (N_η, m) or ``noise_model`` give η (default: the plant's
+    :class:`~distil_jax.NoiseModel`); without ``config.noise`` η = 0 whatever is given.
+    Raises ValueError for sets of the wrong shape or with unphysical or non-finite values.
+    """
+    z = _check_states(plant, initial_states, "initial_states")
+    if noise_set is not None:
+        noise_set = _check_noise_set(plant, noise_set)
+    if not config.noise:  # κ_all^{no noise}: a zero noise model (η ≡ 0, same code path)
+        zeros = np.zeros(plant.n_measurements)
+        noise_set, noise_model = None, NoiseModel(plant, std=zeros, bound=zeros)
+    elif noise_set is None and noise_model is None:
+        noise_model = NoiseModel(plant)
+    if config.disturbances == "levels":
+        levels = disturbance_levels(plant)
+    else:
+        levels = plant.d_nominal[None, :]
+    return TrainingData(z, noise_set, noise_model, levels, replace=config.replace)
+
+
+def sample_batch(
+    key: PRNGKeyArray, data: TrainingData, batch: int
+) -> tuple[Float[Array, "B nz"], Float[Array, "B m"], Float[Array, "B nd"]]:
+    """Draw ``batch`` samples ``(z0s, noises, ds)`` from ``data``: initial states uniformly
+    (with replacement if ``data.replace``), η from the noise set or model, each disturbance
+    component independently from its levels."""
+    N = data.initial_states.shape[0]
+    if not data.replace and batch > N:
+        raise ValueError(
+            f"batch size {batch} exceeds the {N} initial states; cannot sample without replacement."
+        )
+    kz, kn, kd = jax.random.split(key, 3)
+    idx = jax.random.choice(kz, N, (batch,), replace=data.replace)
+    z0s = data.initial_states[idx]
+    if data.noise_set is not None:
+        noises = data.noise_set[jax.random.randint(kn, (batch,), 0, data.noise_set.shape[0])]
+    else:
+        noises = data.noise_model.sample(kn, (batch,))
+    return z0s, noises, _draw_levels(kd, data.d_levels, batch)
+
+
+def _draw_levels(key: PRNGKeyArray, levels: Float[Array, "L nd"], n: int) -> Float[Array, "n nd"]:
+    L, n_d = levels.shape
+    return levels[jax.random.randint(key, (n, n_d), 0, L), jnp.arange(n_d)[None, :]]
+
+
+def open_loop_states(
+    plant: AbstractPlant,
+    key: PRNGKeyArray,
+    n: int,
+    *,
+    duration: tuple[float, float] = (1.0, 10.0),
+    input_spread: float = 0.03,
+) -> Float[Array, "n nz"]:
+    """``n`` states from short open-loop runs around the nominal steady state.
+
+    A stand-in for the operating region (tests, no region file): from the steady state, each run
+    holds constant inputs u⁰ ∘ (1 + ε), ε ~ U(±``input_spread``), and constant disturbances
+    drawn from the 15 levels per range, for a duration ~ U(``duration``) minutes.
+    """
+    if not isinstance(n, int) or n < 1:
+        raise ValueError(f"n must be a positive integer; got {n!r}.")
+    z_ss = plant.steady_state()
+    ku, kd, kt = jax.random.split(key, 3)
+    spread = jax.random.uniform(ku, (n, plant.n_inputs), minval=-1, maxval=1) * input_spread
+    us = plant.u_nominal * (1 + spread)
+    ds = _draw_levels(kd, disturbance_levels(plant), n)
+    ts = jax.random.uniform(kt, (n,), minval=duration[0], maxval=duration[1])
+    return _open_loop_final(plant, z_ss, us, ds, ts)
+
+
+@eqx.filter_jit
+def _open_loop_final(plant: AbstractPlant, z_ss, us, ds, ts):
+    import diffrax
+
+    def run(u, d, t1):
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(lambda t, z, args: plant.rhs(z, u, d)),
+            diffrax.Tsit5(),
+            0.0,
+            t1,
+            None,
+            z_ss,
+            stepsize_controller=diffrax.PIDController(rtol=1e-7, atol=1e-9),
+            max_steps=4096,
+        )
+        return sol.ys[-1]
+
+    return jax.vmap(run)(us, ds, ts)
