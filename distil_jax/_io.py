@@ -57,16 +57,18 @@ def atomic_write(path: str | os.PathLike, data: bytes | str, *, make_dirs: bool 
 def check_output_file(
     path: str | os.PathLike,
     *,
-    what: str = "--out",
+    what: str = "out",
     force: bool = False,
     protect: tuple[str | os.PathLike, ...] = (),
+    force_word: str = "force=True",
 ) -> None:
     """Check, before any work, that ``path`` can be written as a new file.
 
     Refused (ValueError / FileExistsError / FileNotFoundError, naming ``what``): an empty file
     name or one ending in a separator, a name longer than the file system allows, an existing
     directory, a missing parent directory, an existing file unless
-    ``force``, and — even with ``force`` — any of the ``protect`` paths (inputs of the run) or a
+    ``force`` (the refusal says ``force_word``), and — even with ``force`` — any of the
+    ``protect`` paths (inputs of the run) or a
     file of a saved policy (``X.eqx`` or ``X.json`` with its partner beside it).
     """
     p = os.fspath(path)
@@ -93,10 +95,10 @@ def check_output_file(
     if partner and os.path.exists(p) and os.path.exists(stem + partner):
         raise FileExistsError(f"{what} {p} is part of a saved policy; it is never overwritten.")
     if os.path.exists(p) and not force:
-        raise FileExistsError(f"refusing to overwrite the existing file {p}; pass --force.")
+        raise FileExistsError(f"refusing to overwrite the existing file {p}; pass {force_word}.")
 
 
-def check_output_dir(path: str | os.PathLike, *, what: str = "--out") -> None:
+def check_output_dir(path: str | os.PathLike, *, what: str = "out") -> None:
     """Check, before any work, that the directory ``path`` exists or can be made: neither it nor
     the nearest existing path on the way to it is a file (UserInputError naming ``what``)."""
     p = os.path.abspath(os.fspath(path))

@@ -4,6 +4,8 @@ Each subcommand lives in ``distil_jax/commands/<name>.py`` and provides
 ``register(subparsers)`` (adds its parser, sets ``func``) — imported lazily so that ``--help`` and
 light commands stay fast. Errors a user can fix (bad arguments, malformed files) end with one
 line on stderr and exit code 2, never a traceback; set ``DISTIL_JAX_DEBUG=1`` to see tracebacks.
+The library's messages name keyword arguments (``force=True``); the line printed names the
+command line's flags instead (:func:`cli_words`). Commands and files: docs/cli.md.
 """
 
 from __future__ import annotations
@@ -19,6 +21,20 @@ from .errors import SolverFailure, UserInputError
 __all__ = ["main"]
 
 COMMANDS = ("simulate", "train", "region", "reproduce", "steady-state")
+
+#: The library's words for an option, and the flag a command-line user gives instead.
+_FLAGS = (
+    ("--force (force=True)", "--force"),
+    ("force=True", "--force"),
+    ("resume=True", "--resume"),
+)
+
+
+def cli_words(message: str) -> str:
+    """``message`` with the library's keyword arguments replaced by the command line's flags."""
+    for api, flag in _FLAGS:
+        message = message.replace(api, flag)
+    return message
 
 
 class _Parser(argparse.ArgumentParser):
@@ -69,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     except (UserInputError, SolverFailure, ValueError, FileNotFoundError, FileExistsError) as err:
         if os.environ.get("DISTIL_JAX_DEBUG"):
             raise
-        print(f"distil-jax {command}: error: {err}", file=sys.stderr)
+        print(f"distil-jax {command}: error: {cli_words(str(err))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"distil-jax {command}: interrupted", file=sys.stderr)

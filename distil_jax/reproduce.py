@@ -1,9 +1,11 @@
-"""The whole case study as one resumable run: ``distil-jax reproduce [--quick] --out DIR``.
+"""The whole case study as one resumable run (paper §6; docs/studies.md).
 
-Stages, each writing its outputs under DIR before the next starts (SPEC §9 layout):
+:func:`reproduce` writes under ``out`` (the layout of docs/cli.md), each stage's outputs before
+the next starts:
 
 1. ``sequences/train.csv``, ``sequences/test.csv`` — the training and test disturbance sequences
-   (SPEC §7; seeds :data:`~distil_jax.disturbances.TRAINING_SEED` and ``TEST_SEED``).
+   (docs/model.md, Disturbance sequences; seeds :data:`~distil_jax.disturbances.TRAINING_SEED`
+   and ``TEST_SEED``).
 2. ``region/region.npz`` — the operating region under κ_mpc and its 1000-point discretisation.
 3. ``policies/{all_nonoise,all,reg,sel}.eqx`` + ``.json`` — the four trained policies
    (checkpoints ``.ckpt`` beside them while training).
@@ -12,37 +14,21 @@ Stages, each writing its outputs under DIR before the next starts (SPEC §9 layo
 
 **Resuming.** A stage whose output exists (and loads) is not redone, so an interrupted run picks
 up where it stopped — a policy in training resumes from its last checkpoint, bit-identically.
-``DIR/reproduce.json`` records the preset and seed; re-running into a DIR made with other
-settings is refused. **Never destroying results.** When DIR already holds a finished run
+``out/reproduce.json`` records the preset and seed; re-running into a directory made with other
+settings is refused. **Never destroying results.** When ``out`` already holds a finished run
 (``results.json``), a re-run is refused unless ``force=True``; then the earlier contents are moved
-to ``DIR/previous/<timestamp>/`` (nothing is deleted) and the study starts afresh.
+to ``out/previous/<timestamp>/`` (nothing is deleted) and the study starts afresh.
 
-**κ_reg's λ1 (a measured deviation from SPEC §4).** With SPEC's λ1 = 0.01 (λ2 = 0.99) the
-penalty's gradient (≈ 0.01 per parameter) dominates the objective's at our objective's scale (J
-over the 20-minute horizon ≈ 1e-4–1e-3): after the paper's 2750 iterations every |H| sat at
-RMSProp's noise floor (largest 0.000994 < 0.001, W0 ≈ 5e-4: a constant controller) — nothing
-is selected, for either output-bias initialisation. With λ1 = 0.001 five measurements stand
-clear of the floor (|H| 0.1–0.6 against < 0.001) and the rest collapse, which is the
-behaviour the paper describes; with λ1 = 1e-4, 21 survive. The study therefore runs κ_reg with
-λ1 = 0.001 (``ReproducePreset.reg_l1``) in a penalised phase of the 2000 + 750 iterations it
-was calibrated with (``reg_schedule``: with 5000 + 1000 penalised iterations the penalty pruned
-all but one measurement, T9, and the ratio to κ_mpc rose from 3.1 to 15) and says so in
-results.md; ``distil-jax train --preset reg`` keeps SPEC's 0.01 (``--l1`` overrides it). The
-unpenalised retrain on the selected measurements then runs the preset's ``schedule``, like every
-other policy: retrained for 2000 + 750 iterations too, the same seven measurements gave a ratio
-to κ_mpc of 3.06 with the loss still falling; retrained for 5000 + 1000, 1.29.
-
-**Presets.** ``full`` is the paper's study: 100-change sequences, 10000 + 2000 iterations with
-minibatches of 4, then 8 (one batched solve each) and the step size decaying from 1e-3 to 1e-4
-over the last 2000 iterations (the paper's variance-reducing stage), κ_reg run twice (penalised,
-then retrained), ≥ 100 noise and 20 extreme-noise realisations. The paper stopped "where the
-objective stopped improving" (2000 + 750 at n_s = 1, 2); with that schedule our losses were
-still falling (see ``figures/training_loss.png`` of such a run). In trial runs on the test
-sequence the ratio to κ_mpc was 1.48 for κ_all^no-noise at 2000 + 750, n_s = 1, 2, and 1.13–1.20
-for κ_all at n_s = 4, 8; at 5000 + 1000 it was 1.08 for κ_all and 1.27 for κ_sel, and κ_sel's
-loss was still falling: at 10000 + 2000 κ_sel gave 1.19.
-``quick`` (for CI and a first look, labelled as such in every output) uses 8-change sequences,
-a 300-point region and 40 + 10 training iterations.
+**Presets** (:data:`PRESETS`; docs/training.md, Training, gives the reasons). ``full`` is the
+study: 100-change sequences, a 1000-point region, 10000 + 2000 iterations with minibatches of 4,
+then 8 (one batched solve each) and the step size decaying from 1e-3 to 1e-4 over the last 2000
+iterations (the paper's variance-reducing stage), ≥ 100 noise and 20 extreme-noise realisations.
+κ_reg is penalised with λ1 = 0.001 (``reg_l1``) instead of the paper's 0.01, which at this
+objective's scale drives every |H| below the selection threshold, for the 2000 + 750 iterations
+that λ1 goes with (``reg_schedule``: λ1 and the penalised phase's length set the sparsity
+together); the unpenalised retrain on the selected measurements then runs ``schedule``, like every
+other policy. results.md states the deviation. ``quick`` (for CI and a first look, labelled as
+such in every output) uses 8-change sequences, a 300-point region and 40 + 10 iterations.
 """
 
 from __future__ import annotations
@@ -80,9 +66,9 @@ class ReproducePreset:
     n_noise: int = 100
     n_extreme: int = 20
     horizon: float | None = None  # None: the training preset's default
-    reg_l1: float = 1e-3  # κ_reg's λ1 (SPEC: 0.01; see the module doc)
+    reg_l1: float = 1e-3  # κ_reg's λ1 (the paper's: 0.01; see the module doc)
     # κ_reg's penalised phase; None = ``schedule``. λ1 and the length of the penalised phase set
-    # the sparsity together; λ1 = 1e-3 was calibrated at 2000 + 750 iterations. The unpenalised
+    # the sparsity together (λ1 = 1e-3 goes with 2000 + 750 iterations); the unpenalised
     # retrain runs ``schedule`` (module doc).
     reg_schedule: tuple[tuple[int, int], ...] | None = ((2000, 4), (750, 8))
 
@@ -113,8 +99,8 @@ def _log(msg: str) -> None:
 
 
 def _prepare_dir(out: str, preset: ReproducePreset, seed: int, force: bool) -> dict:
-    """Create/validate DIR; handle --force by moving earlier contents aside. Returns the state."""
-    check_output_dir(out)
+    """Create/validate ``out``; with ``force``, move earlier contents aside. Returns the state."""
+    check_output_dir(out, what="out")
     state_path = os.path.join(out, "reproduce.json")
     finished = os.path.exists(os.path.join(out, "results.json"))
     state = None
@@ -123,11 +109,11 @@ def _prepare_dir(out: str, preset: ReproducePreset, seed: int, force: bool) -> d
             with open(state_path) as f:
                 state = json.load(f)
         except (OSError, json.JSONDecodeError) as err:
-            raise UserInputError(f"{state_path} is unreadable ({err}); use --force.") from None
+            raise UserInputError(f"{state_path} is unreadable ({err}); use force=True.") from None
     elif os.path.isdir(out) and os.listdir(out) and not force:
         raise UserInputError(
-            f"--out {out} is a non-empty directory not made by `distil-jax reproduce`; choose "
-            "another directory (or --force to move its contents to previous/)."
+            f"{out} is a non-empty directory not made by `distil-jax reproduce` or reproduce(); "
+            "choose another directory (or force=True to move its contents to previous/)."
         )
     same = (
         state is not None and state.get("preset") == preset.to_json() and state.get("seed") == seed
@@ -139,17 +125,17 @@ def _prepare_dir(out: str, preset: ReproducePreset, seed: int, force: bool) -> d
         for entry in os.listdir(out):
             if entry != "previous":
                 shutil.move(os.path.join(out, entry), os.path.join(backup, entry))
-        _log(f"--force: earlier contents of {out} moved to {backup}")
+        _log(f"earlier contents of {out} moved to {backup}")
         state = None
     elif finished:
         raise UserInputError(
-            f"{out} already holds a finished study (results.json); use --force to run again "
+            f"{out} already holds a finished study (results.json); use force=True to run again "
             "(the earlier results are kept under previous/)."
         )
     elif state is not None and not same:
         raise UserInputError(
             f"{out} holds an unfinished run with other settings (preset {state['preset']['name']},"
-            f" seed {state.get('seed')}); resume it with those settings or use --force."
+            f" seed {state.get('seed')}); resume it with those settings or use force=True."
         )
     os.makedirs(out, exist_ok=True)
     if state is None:
@@ -308,10 +294,10 @@ def reproduce(
     from .report import LABELS, draw_policy_figures, findings, results_markdown
     from .studies import PAPER_SELECTION, PAPER_TABLE5, evaluate_mpc, evaluate_policy, ratios_to_mpc
 
-    check_seed(seed, "--seed")
+    check_seed(seed)
     preset = PRESETS["quick" if quick else "full"]
     if not os.fspath(out).strip():
-        raise UserInputError("--out must name the study's directory; got an empty path.")
+        raise UserInputError("out must name the study's directory; got an empty path.")
     out = os.path.abspath(os.fspath(out))
     state = _prepare_dir(out, preset, seed, force)
     column = Column() if column is None else column

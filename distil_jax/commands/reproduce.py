@@ -1,4 +1,4 @@
-"""``distil-jax reproduce [--quick] --out DIR``: the paper's study end to end (SPEC §9)."""
+"""``distil-jax reproduce [--quick] --out DIR``: the paper's study end to end (docs/cli.md)."""
 
 from __future__ import annotations
 
@@ -30,8 +30,15 @@ def register(sub) -> None:
 def run(args) -> int:
     import json
 
+    from .._io import check_output_dir
+    from ..errors import UserInputError, check_seed
     from ..reproduce import reproduce
 
+    # The library checks these too, in its own words; checked here they name the flags.
+    check_seed(args.seed, "--seed")
+    if not args.out.strip():
+        raise UserInputError("--out must name the study's directory; got an empty path.")
+    check_output_dir(args.out, what="--out")
     results = reproduce(
         args.out,
         quick=args.quick,

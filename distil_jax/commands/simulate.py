@@ -1,16 +1,16 @@
-"""``distil-jax simulate``: one closed-loop run through a disturbance CSV (SPEC §9).
+"""``distil-jax simulate``: one closed-loop run through a disturbance CSV (docs/cli.md).
 
-The run starts from the equimolar state (SPEC §7). ``--controller`` is ``mpc`` (the NMPC,
-:class:`distil_jax.nmpc.NMPC`, sampled every 30 s with its output held), ``constant:LT,VB``, or
-the path of a saved policy. Saved policies are static feedback laws trained with the policy
-inside the vector field, so they are simulated the same way (continuous closed loop, as in the
-studies); the CSV samples that run every 30 s. The output CSV has the header
+The run starts from the equimolar state (docs/model.md, Disturbance sequences). ``--controller``
+is ``mpc`` (the NMPC, :class:`distil_jax.nmpc.NMPC`, sampled every 30 s with its output held),
+``constant:LT,VB``, or the path of a saved policy. Saved policies are static feedback laws
+trained with the policy inside the vector field, so they are simulated the same way (continuous
+closed loop, as in the studies); the CSV samples that run every 30 s. The output CSV has the header
 ``t,x1..xn,M1..Mn,LT,VB,F,zF,qF`` (inputs as applied to the plant, i.e. after ``--gain-error``)
 and is written atomically, never over an existing file without ``--force`` (nor ever over the
 input sequence or a saved policy); rows every 30 s, and a last row at ``--t-end`` if that is
 off the 30 s grid (the run's end, where the objectives are read). ``--t-end`` may not pass the
 sequence's last row. The last stdout line is a JSON object with ``cumulative_objective`` (∫ l dt
-from 15 min, SPEC §2) and ``total_objective``.
+from 15 min; docs/model.md, Objective) and ``total_objective``.
 
 ``--noise``: ``none``; ``sample`` (one truncated-normal realisation from ``--seed``, held);
 ``extreme`` (every entry at ± its bound, signs from ``--seed``). The NMPC receives the exact
@@ -98,7 +98,9 @@ def run(args) -> int:
     from ..errors import SolverFailure, UserInputError
     from ..measurements import NoiseModel
 
-    check_output_file(args.out, force=args.force, protect=(args.disturbances,))
+    check_output_file(
+        args.out, what="--out", force=args.force, protect=(args.disturbances,), force_word="--force"
+    )
     check_seed(args.seed, "--seed")
     column = Column()
     seq = read_disturbances(args.disturbances)
@@ -182,7 +184,7 @@ def run(args) -> int:
     if t_end <= COST_START:
         print(
             f"distil-jax simulate: warning: the run ends at t = {t_end:g} min, before the "
-            f"objective starts (t = {COST_START:g} min, SPEC §2): cumulative_objective is 0.",
+            f"objective starts (t = {COST_START:g} min): cumulative_objective is 0.",
             file=sys.stderr,
         )
     if kind == "mpc":
