@@ -92,7 +92,7 @@ def run(args) -> int:
     plot_disturbances(
         sequence,
         out / "disturbances.png",
-        column=column,
+        plant=column,
         title=f"Training disturbance sequence (seed {seed})",
     )
     plot_region_violin(region, out / "violin.png", column=column)
