@@ -3,8 +3,8 @@
 Every function takes plain arrays (times in minutes, states ``z`` as rows ``[x_1..x_n, M_1..M_n]``,
 inputs as rows ``[L_T, V_B]``), draws on a given ``ax`` (or a new figure) and returns the figure.
 ``save(fig, path)`` writes a PNG atomically. The disturbance profile (Fig. 2) is drawn by
-:func:`distil_jax.disturbances.plot_sequence` and the violin plot (Fig. 3) by
-:func:`distil_jax.region.plot_violin`.
+:func:`distil_jax.disturbances.plot_disturbances` and the violin plot (Fig. 3) by
+:func:`distil_jax.region.plot_region_violin`.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""The study's report: results.md beside the paper's Table 5, and every figure (SPEC §8–§9)."""
+"""The study's report: results.md beside the paper's Table 5, and every figure
+(docs/studies.md)."""
 
 from __future__ import annotations
 
@@ -73,7 +74,7 @@ def results_markdown(results: Mapping[str, Any]) -> str:
     if quick:
         lines.append(
             "> **Quick preset**: short sequences and few training iterations, for CI and a first "
-            "look. The numbers below are NOT comparable with the paper; run without `--quick`."
+            "look. The numbers below are NOT comparable with the paper; run the full preset."
         )
         lines.append("")
     meta = results.get("run", {})
@@ -83,7 +84,7 @@ def results_markdown(results: Mapping[str, Any]) -> str:
         f"distil_jax {meta.get('version', '?')}, jax {meta.get('jax', '?')}."
     )
     lines.append("")
-    lines.append("## Cumulative objective on the test sequence (SPEC §2, from t = 15 min)")
+    lines.append("## Cumulative objective on the test sequence (from t = 15 min)")
     lines.append("")
     lines.append(
         "| controller | no noise | one noise realisation | mean over noise (n) | "
@@ -153,7 +154,7 @@ def results_markdown(results: Mapping[str, Any]) -> str:
     dev = results.get("deviations", {}).get("reg_l1")
     if dev:
         lines.append(
-            f"Note: κ_reg was trained with λ1 = {dev['used']:g} (SPEC: {dev['spec']:g}): "
+            f"Note: κ_reg was trained with λ1 = {dev['used']:g} (the paper: {dev['spec']:g}): "
             f"{dev['why']}."
         )
         lines.append("")

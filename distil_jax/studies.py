@@ -1,8 +1,9 @@
-"""The paper's studies (§6, SPEC §8): every controller on the test sequence.
+"""The paper's studies (§6; docs/studies.md): every controller on the test sequence.
 
 For each NN policy (continuous closed loop, the policy inside the vector field as in training):
 
-* ``no_noise`` — cumulative objective (SPEC §2, from t = 15 min) without measurement noise;
+* ``no_noise`` — cumulative objective (from t = 15 min; docs/model.md, Objective) without
+  measurement noise;
 * ``one_noise`` — with one constant noise realisation (the same one for every policy);
 * ``mean_noise`` — mean over ``n_noise`` (≥ 100) constant realisations, one batched solve;
 * ``extreme_mean`` / ``extreme_worst`` — every noise entry at ± its bound, signs drawn per
