@@ -1,28 +1,39 @@
 """Operating region (paper §5.2.2 steps 1–3): NMPC run, fit, Sobol + Iman–Conover, the file."""
 
 import json
+from pathlib import Path
+from types import SimpleNamespace
+from typing import ClassVar
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy import stats
 
+import distil_jax as dj
 from distil_jax import cli
 from distil_jax.column import Column
+from distil_jax.disturbances import SequenceSettings
 from distil_jax.errors import UserInputError
 from distil_jax.measurements import NoiseModel
+from distil_jax.progress import AbstractProgressMeter, Progress
 from distil_jax.region import (
     REGION_FORMAT_VERSION,
     RegionFit,
     RegionSettings,
+    build_region,
     fit_region,
     iman_conover,
     load_region,
+    plot_region_violin,
     sample_noise,
     sample_region,
     sample_truncated_mvn,
     save_region,
     spearman_from_pearson,
 )
+
+PAPER_REGION = Path(__file__).resolve().parents[1] / "results" / "paper" / "region" / "region.npz"
 
 
 def _spearman(X):
@@ -305,3 +316,149 @@ def test_load_region_errors(region, tmp_path):
         load_region(variant("d.npz", initial_states=bad))
     with pytest.raises(UserInputError, match="25-stage column; the column has 41 stages"):
         load_region(p, Column(n_stages=41, feed_stage=21))
+
+
+def test_the_committed_region_is_reproduced_from_its_run():
+    # The fit of the committed NMPC run and the points of its sampling seed, recomputed. The
+    # points agree up to round-off: the sorted values of every coordinate to 1e-12, and all but
+    # a few entries exactly (a last-bit change can swap two near-equal Iman–Conover ranks).
+    col = Column()
+    region = load_region(PAPER_REGION, col)
+    tr = region.trajectory
+    fit, kept = fit_region(col, tr.t, tr.z, keep_from=15.0, truncation=3.0)
+    np.testing.assert_array_equal(kept, tr.kept)
+    for name in ("T_mean", "T_cov", "M_mean", "M_cov"):
+        np.testing.assert_allclose(getattr(fit, name), getattr(region.fit, name), rtol=1e-12)
+    pts = sample_region(col, region.fit, region.n_points, region.metadata["sampling_seed"])
+    for name in ("initial_states", "noise", "T_points", "M_points"):
+        got, want = pts[name], getattr(region, name)
+        np.testing.assert_allclose(np.sort(got, axis=0), np.sort(want, axis=0), atol=1e-12)
+        assert np.mean(got == want) > 0.99, name
+    np.testing.assert_array_equal(pts["T_target_corr"], region.T_target_corr)
+
+
+# --------------------------------------------------------------------------- any plant
+class Cascade(dj.AbstractPlant):
+    """Two gravity-drained tanks in series: the first is fed q, its outflow k·d·√h1 feeds the
+    second, which drains k·√h2."""
+
+    state_names: ClassVar[tuple[str, ...]] = ("h1", "h2")
+    input_names: ClassVar[tuple[str, ...]] = ("q",)
+    disturbance_names: ClassVar[tuple[str, ...]] = ("valve",)
+    measurement_names: ClassVar[tuple[str, ...]] = ("h1", "h2", "valve")
+    # Inputs and disturbances: nominal, min, max.
+    u_nominal: ClassVar[np.ndarray] = np.array([0.5])
+    u_min: ClassVar[np.ndarray] = np.array([0.0])
+    u_max: ClassVar[np.ndarray] = np.array([1.0])
+    d_nominal: ClassVar[np.ndarray] = np.array([1.0])
+    d_min: ClassVar[np.ndarray] = np.array([0.8])
+    d_max: ClassVar[np.ndarray] = np.array([1.2])
+    k: float = 0.5
+
+    def dynamics(self, z, u, d, ops):
+        out1 = self.k * d[0] * ops.sqrt(z[0])
+        return ops.concat([u[0] - out1, out1 - self.k * ops.sqrt(z[1])])
+
+    def outputs(self, z, d, ops):
+        return ops.concat([z[0], z[1], d[0]])
+
+    def cost(self, z, u, ops):
+        return (z[1] - 1.0) ** 2
+
+    def is_physical(self, z):
+        return jnp.all(jnp.isfinite(z)) & jnp.all(z > 0)
+
+    def initial_state(self):
+        return jnp.asarray([1.0, 1.0])
+
+
+class HoldNominal:
+    """An NMPC stand-in for the cascade: holds u_nominal and records one 'solve' per sample."""
+
+    sample_time, horizon, n_intervals = 0.5, 1.0, 2
+
+    def __init__(self, plant):
+        self.u = np.asarray(plant.u_nominal)
+        self.reset()
+
+    def reset(self):
+        self.stats = []
+
+    def __call__(self, t, z, y, d):
+        self.stats.append(SimpleNamespace(wall_time=0.0, iterations=1, success=True))
+        return self.u
+
+    def summary(self):
+        return {"n_solves": len(self.stats), "n_failures": 0}
+
+
+class CountingMeter(AbstractProgressMeter):
+    def __init__(self):
+        self.total, self.ticks = None, 0
+
+    def start(self, total, desc, unit="it", initial=0):
+        meter = self
+        meter.total = total
+
+        class Ticks(Progress):
+            def update(self, n=1, **postfix):
+                meter.ticks += n
+
+        return Ticks()
+
+
+@pytest.fixture(scope="module")
+def cascade_region():
+    plant = Cascade()
+    meter = CountingMeter()
+    region = build_region(
+        plant,
+        seed=3,
+        sequence_settings=SequenceSettings(n_changes=10),
+        settings=RegionSettings(n_points=64),
+        nmpc=HoldNominal(plant),
+        progress=meter,
+    )
+    return plant, region, meter
+
+
+def test_a_user_plant_gets_one_normal_over_its_states(cascade_region):
+    plant, region, meter = cascade_region
+    tr, f = region.trajectory, region.fit
+    assert meter.total == tr.t.size - 1 and meter.ticks == meter.total
+    np.testing.assert_allclose(f.T_mean, tr.z[tr.kept].mean(axis=0), rtol=1e-12)
+    np.testing.assert_allclose(f.T_cov, np.cov(tr.z[tr.kept], rowvar=False), rtol=1e-12)
+    assert f.M_mean.shape == (0,) and f.M_cov.shape == (0, 0) and region.M_points.shape == (64, 0)
+    assert f.T_cov[0, 1] != 0.0  # the two levels move together: Iman–Conover has work to do
+    X = region.initial_states
+    assert X.shape == (64, 2) and np.all(X > 0)
+    assert np.all(np.abs(X - f.T_mean) <= 3 * f.T_std)
+    np.testing.assert_array_equal(X, region.T_points)
+    np.testing.assert_array_equal(region.noise, np.zeros((64, 3)))  # the plant has no noise
+    assert region.metadata["plant"]["state_names"] == ["h1", "h2"]
+    assert "column" not in region.metadata
+    fig = plot_region_violin(region, plant=plant)
+    assert [t.get_text() for t in fig.axes[0].get_xticklabels()] == ["h1", "h2"]
+
+
+def test_a_user_plant_region_file(cascade_region, region, tmp_path):
+    plant, cascade, _ = cascade_region
+    p = save_region(tmp_path / "cascade.npz", cascade)
+    back = load_region(p, plant)
+    np.testing.assert_array_equal(back.initial_states, cascade.initial_states)
+    np.testing.assert_array_equal(back.fit.T_cov, cascade.fit.T_cov)
+    assert back.fit.M_mean.shape == (0,)
+    with pytest.raises(UserInputError, match="not a column's"):
+        load_region(p, Column())
+    column_file = save_region(tmp_path / "column.npz", region)
+    with pytest.raises(UserInputError, match=r"plant with 50 states; the plant \(Cascade\) has 2"):
+        load_region(column_file, plant)
+    with pytest.raises(ValueError, match="plant with 50 states"):
+        plot_region_violin(region, plant=plant)
+
+
+def test_a_sampled_state_outside_the_plant_is_refused():
+    plant = Cascade()
+    fit = RegionFit(np.array([0.05, 1.0]), np.diag([0.1, 0.01]), np.zeros(0), np.zeros((0, 0)), 3.0)
+    with pytest.raises(ValueError, match=r"outside the physical state space \(point \d+"):
+        sample_region(plant, fit, 64, 0)

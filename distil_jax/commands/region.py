@@ -8,8 +8,8 @@ Writes into ``--out DIR``:
 * ``train_sequence.csv`` — the training disturbance sequence (docs/cli.md, File formats);
 * ``disturbances.png`` (paper Fig. 2) and ``violin.png`` (paper Fig. 3).
 
-``--quick`` uses a training sequence of 10 changes (≈ 70 simulated minutes instead of ≈ 540) for
-CI and smoke tests; everything else is the same.
+``--quick`` uses a training sequence of 10 changes instead of 100, for CI and smoke tests;
+everything else is the same.
 """
 
 from __future__ import annotations
@@ -95,7 +95,7 @@ def run(args) -> int:
         plant=column,
         title=f"Training disturbance sequence (seed {seed})",
     )
-    plot_region_violin(region, out / "violin.png", column=column)
+    plot_region_violin(region, out / "violin.png", plant=column)
     s = region.metadata["nmpc"]["summary"]
     print(
         json.dumps(
