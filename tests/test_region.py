@@ -19,13 +19,16 @@ from distil_jax.measurements import NoiseModel
 from distil_jax.progress import AbstractProgressMeter, Progress
 from distil_jax.region import (
     REGION_FORMAT_VERSION,
+    ColumnCoordinates,
     RegionFit,
     RegionSettings,
+    StateCoordinates,
     build_region,
     fit_region,
     iman_conover,
     load_region,
     plot_region_violin,
+    region_coordinates,
     sample_noise,
     sample_region,
     sample_truncated_mvn,
@@ -448,7 +451,7 @@ def test_a_user_plant_region_file(cascade_region, region, tmp_path):
     np.testing.assert_array_equal(back.initial_states, cascade.initial_states)
     np.testing.assert_array_equal(back.fit.T_cov, cascade.fit.T_cov)
     assert back.fit.M_mean.shape == (0,)
-    with pytest.raises(UserInputError, match="not a column's"):
+    with pytest.raises(UserInputError, match="not for a column: its 2 states"):
         load_region(p, Column())
     column_file = save_region(tmp_path / "column.npz", region)
     with pytest.raises(UserInputError, match=r"plant with 50 states; the plant \(Cascade\) has 2"):
@@ -462,3 +465,17 @@ def test_a_sampled_state_outside_the_plant_is_refused():
     fit = RegionFit(np.array([0.05, 1.0]), np.diag([0.1, 0.01]), np.zeros(0), np.zeros((0, 0)), 3.0)
     with pytest.raises(ValueError, match=r"outside the physical state space \(point \d+"):
         sample_region(plant, fit, 64, 0)
+
+
+def test_region_coordinates_per_plant(monkeypatch):
+    assert isinstance(region_coordinates(Column()), ColumnCoordinates)
+    assert isinstance(region_coordinates(Cascade()), StateCoordinates)
+    with pytest.raises(TypeError, match="plant must be an AbstractPlant"):
+        region_coordinates(object())
+    # A plant's own region_coordinates() is used (and checked).
+    mine = StateCoordinates(Cascade())
+    monkeypatch.setattr(Cascade, "region_coordinates", lambda self: mine, raising=False)
+    assert region_coordinates(Cascade()) is mine
+    monkeypatch.setattr(Cascade, "region_coordinates", lambda self: None)
+    with pytest.raises(TypeError, match=r"region_coordinates\(\) must return"):
+        region_coordinates(Cascade())

@@ -117,7 +117,10 @@ class ColumnCoordinates(AbstractRegionCoordinates):
     def mismatch(self, n_first, n_states):
         n = self.column.n_stages
         if n_states != 2 * n_first:
-            return f"the region is not a column's ({n_states} states, {n_first} fitted first)."
+            return (
+                f"the region is not for a column: its {n_states} states are not two per "
+                f"fitted temperature ({n_first})."
+            )
         if n_first != n:
             return f"the region is for a {n_first}-stage column; the column has {n} stages."
         return None
