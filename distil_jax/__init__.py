@@ -21,6 +21,7 @@ from .closed_loop import (
 )
 from .column import Column
 from .controllers import ConstantController, SampledController
+from .cstr import CSTR
 from .disturbances import (
     TEST_SEED,
     TRAINING_SEED,
@@ -55,6 +56,7 @@ __all__ = [
     "AbstractPolicy",
     "AbstractProgressMeter",
     "AbstractStatefulPolicy",
+    "CSTR",
     "ClosedLoopSolution",
     "Column",
     "ConstantController",

@@ -15,11 +15,18 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from distil_jax import cli
+from distil_jax import _equations, cli
 from distil_jax.closed_loop import simulate_sampled
 from distil_jax.column import Column
 from distil_jax.controllers import ConstantController, SampledController
+from distil_jax.cstr import CSTR
 from distil_jax.nmpc import NMPC
+from distil_jax.nmpc.model import (
+    CASADI_OPS,
+    casadi_measurements,
+    casadi_rhs,
+    casadi_stage_cost,
+)
 
 D_NOM = np.array([1.0, 0.5, 1.0])
 D_STEP = np.array([1.2, 0.4, 0.8])  # every disturbance at the end of its range
@@ -51,6 +58,61 @@ class _Replay:
 
     def __call__(self, t, z, y, d):
         return self.U[min(int(round(t / self.h)), len(self.U) - 1)]
+
+
+def _column_functions_from_the_balances(col):
+    """The column's CasADi rhs and stage cost built directly from the shared balances (the
+    NMPC's model before it took any plant): the generic path must give the same expressions."""
+    import casadi as ca
+
+    num = lambda a: float(a) if np.ndim(a) == 0 else ca.DM(np.asarray(a, dtype=float))
+    p = col.params()
+    p = p._replace(
+        **{k: num(v) for k, v in p._asdict().items() if k not in ("n_stages", "feed_stage")}
+    )
+    z, u, d = ca.SX.sym("z", col.n_states), ca.SX.sym("u", 2), ca.SX.sym("d", 3)
+    rhs = _equations.column_rhs(p, z, u, d, CASADI_OPS)
+    cost = _equations.stage_cost(
+        z[0],
+        z[col.n_stages - 1],
+        u,
+        num(col.u_nominal),
+        num(col.x_bottom_ref),
+        num(col.x_top_ref),
+        num(col.input_weight),
+    )
+    return (z, u, d), rhs, cost
+
+
+def test_generic_casadi_model_gives_the_columns_expressions(col):
+    (z, u, d), rhs, cost = _column_functions_from_the_balances(col)
+    f, ell = casadi_rhs(col), casadi_stage_cost(col)
+    assert str(f(z, u, d)) == str(rhs)
+    assert str(ell(z, u)) == str(cost)
+    assert f.n_instructions() == 574 and ell.n_instructions() == 22  # the NLP's size is unchanged
+
+
+def test_casadi_measurements_equal_the_jax_ones(col):
+    rng = np.random.default_rng(0)
+    z = np.concatenate([rng.uniform(0.01, 0.99, 25), rng.uniform(0.3, 0.7, 25)])
+    d = np.array([1.1, 0.45, 0.9])
+    y = np.asarray(casadi_measurements(col)(z, d)).ravel()
+    np.testing.assert_allclose(y, np.asarray(col.measurements(z, d)), rtol=0, atol=1e-15)
+
+
+def test_state_bounds_are_the_plants():
+    cstr = CSTR()
+    with pytest.raises(ValueError, match="x_min are the column's composition"):
+        NMPC(cstr, x_min=0.0)
+    with pytest.raises(ValueError, match="for the column give x_min/x_max/M_min"):
+        NMPC(Column(), z_min=0.0)
+    ctrl = NMPC(cstr, sample_time=0.1, horizon=1.0, z_min=[0.0, 250.0])
+    np.testing.assert_array_equal(ctrl.z_min, [0.0, 250.0])
+    np.testing.assert_array_equal(ctrl.z_max, [np.inf, np.inf])
+    with pytest.raises(ValueError, match="z_min <= z_max"):
+        NMPC(cstr, z_min=[0.0, 400.0], z_max=[1.0, 300.0])
+    with pytest.raises(ValueError, match="must be a distil_jax AbstractPlant"):
+        NMPC("column")
 
 
 def test_formulation_sizes_and_protocol(nmpc, col):

@@ -1,30 +1,31 @@
-"""The NMPC baseline κ_mpc (paper §5.1, SPEC §6) on CasADi + IPOPT.
+"""The NMPC baseline κ_mpc (paper §5.1; docs/nmpc.md) on CasADi + IPOPT, for any plant.
 
 Direct transcription of the optimal-control problem over the horizon with **implicit Euler** on the
-shared model (:func:`distil_jax.nmpc.model.casadi_rhs`, the same balances the JAX plant
-integrates): with ``h`` the sample time and ``N = horizon / h`` intervals (20 min / 0.5 min = 40,
-i.e. the paper's N_H = 41 time points ``t_0 … t_N``),
+plant's own model (:func:`distil_jax.nmpc.model.casadi_rhs`, the same equations the JAX simulator
+integrates): with ``h`` the sample time and ``N = horizon / h`` intervals (for the column
+20 min / 0.5 min = 40, i.e. the paper's N_H = 41 time points ``t_0 … t_N``),
 
-    min   Σ_{k=0}^{N-1} h · l(z_{k+1}, u_k)                    (SPEC §2 at the discrete points)
+    min   Σ_{k=0}^{N-1} h · l(z_{k+1}, u_k)                    (the stage cost at the points)
     s.t.  z_{k+1} = z_k + h f(z_{k+1}, u_k, d)                  k = 0 … N-1   (implicit Euler)
           z_0 = measured state,  d = current disturbance held over the horizon
-          u_min ≤ u_k ≤ u_max,  0 ≤ x_{k+1} ≤ 1,  M_{k+1} ≥ 0
+          u_min ≤ u_k ≤ u_max,  z_min ≤ z_{k+1} ≤ z_max
 
+The state bounds default to none; for the column they are 0 ≤ x ≤ 1, M ≥ 0 (docs/nmpc.md).
 The integral of the stage cost is the right-endpoint rectangle rule, consistent with implicit
 Euler: the input ``u_k`` held over ``[t_k, t_{k+1}]`` is charged with the state it produces at
 ``t_{k+1}``; the state cost at ``t_0`` cannot be influenced and is left out. The first input
 ``u_0`` is applied for one sample (zero-order hold), then the problem is solved again (receding
 horizon).
 
-Accuracy of the prediction (tested in ``tests/test_nmpc.py``): one implicit-Euler step per 30-s
-sample is first-order accurate and misrepresents the fast liquid-hydraulic modes (τ_L = 0.063 min
-per tray). For a mode with time constant τ the exact one-sample response to a held input is
-(1 − e^{−r}) of its quasi-steady displacement and implicit Euler's r/(1 + r), r = h/τ: at most
-≈ 23 % of the exact change apart (r ≈ 2), stable for every r. Measured against the plant
-simulator (Tsit5, rtol 1e-6) over the first sample: 15–20 % of the one-sample change of the state
-(‖·‖∞ ≈ 0.007 after a step of all three disturbances to their range ends from the steady state,
-≈ 0.03 from the equimolar start); the error halves with the step (first order). The tests assert
-≤ 30 % and the first-order decrease.
+Accuracy of the column's prediction (tested in ``tests/test_nmpc.py``): one implicit-Euler step per
+30-s sample is first-order accurate and misrepresents the fast liquid-hydraulic modes (τ_L = 0.063
+min per tray). For a mode with time constant τ the exact one-sample response to a held input is (1 −
+e^{−r}) of its quasi-steady displacement and implicit Euler's r/(1 + r), r = h/τ: at most ≈ 23 % of
+the exact change apart (r ≈ 2), stable for every r. Measured against the plant simulator (Tsit5,
+rtol 1e-6) over the first sample: 15–20 % of the one-sample change of the state (‖·‖∞ ≈ 0.007 after
+a step of all three disturbances to their range ends from the steady state, ≈ 0.03 from the
+equimolar start); the error halves with the step (first order). The tests assert ≤ 30 % and the
+first-order decrease.
 
 Speed (``benchmarks/bench_online.py`` times it): the NLP is built once in SX and solved with
 ``expand=True``, IPOPT's exact Hessian and MUMPS; each solve is warm-started from the previous
@@ -53,6 +54,7 @@ import casadi as ca
 import numpy as np
 
 from ..column import Column
+from ..plant import AbstractPlant
 from .model import casadi_rhs, casadi_stage_cost
 
 __all__ = ["NMPC", "NMPCSolveRecord", "NMPCPrediction"]
@@ -94,7 +96,7 @@ def _interrupts_reach_the_caller():
 class NMPCSolveRecord:
     """One IPOPT solve: sample time ``t`` (min), IPOPT ``status`` string, ``success``,
     ``iterations``, ``wall_time`` (s, measured around the solver call), ``objective`` (the
-    discretised SPEC §2 cost over the horizon, NaN if the solve raised) and the ``u`` applied."""
+    discretised stage cost over the horizon, NaN if the solve raised) and the ``u`` applied."""
 
     t: float
     status: str
@@ -102,7 +104,7 @@ class NMPCSolveRecord:
     iterations: int
     wall_time: float
     objective: float
-    u: tuple[float, float]
+    u: tuple[float, ...]
 
 
 @dataclass(frozen=True)
@@ -110,7 +112,7 @@ class NMPCPrediction:
     """The open-loop plan of the last successful solve.
 
     ``t``: (N+1,) minutes from the solve's sample time; ``z``: (N+1, n_states) with ``z[0]`` the
-    measured state; ``u``: (N, 2), ``u[k]`` held on ``[t[k], t[k+1]]``.
+    measured state; ``u``: (N, n_u), ``u[k]`` held on ``[t[k], t[k+1]]``.
     """
 
     t: np.ndarray
@@ -129,18 +131,98 @@ def _vector(value, size: int, name: str) -> np.ndarray:
     return arr
 
 
+def _state_bounds(plant, z_min, z_max, x_min, x_max, M_min) -> tuple[np.ndarray, np.ndarray]:
+    """(z_min, z_max) of the NLP's state bounds: ``z_min``/``z_max`` for any plant (scalars or
+    (n_z,), default unbounded); for the column, 0 ≤ x ≤ 1 and M ≥ 0 from ``x_min``/``x_max``/
+    ``M_min`` instead (the column's default bounds)."""
+    nz = plant.n_states
+    column_bounds = {"x_min": x_min, "x_max": x_max, "M_min": M_min}
+    if not isinstance(plant, Column):
+        given = [k for k, v in column_bounds.items() if v is not None]
+        if given:
+            raise ValueError(
+                f"{', '.join(given)} are the column's composition and holdup bounds; give "
+                f"z_min/z_max (shape ({nz},)) for a {type(plant).__name__}."
+            )
+        lo = _vector(-np.inf if z_min is None else z_min, nz, "z_min")
+        hi = _vector(np.inf if z_max is None else z_max, nz, "z_max")
+        _check_ordered("z_min", "z_max", lo, hi)
+        return lo, hi
+    if z_min is not None or z_max is not None:
+        raise ValueError("for the column give x_min/x_max/M_min, not z_min/z_max.")
+    n = plant.n_stages
+    x_lo = _vector(0.0 if x_min is None else x_min, n, "x_min")
+    x_hi = _vector(1.0 if x_max is None else x_max, n, "x_max")
+    M_lo = _vector(0.0 if M_min is None else M_min, n, "M_min")
+    _check_ordered("x_min", "x_max", x_lo, x_hi)
+    return np.concatenate([x_lo, M_lo]), np.concatenate([x_hi, np.full(n, np.inf)])
+
+
+def _check_ordered(lo_name: str, hi_name: str, lo: np.ndarray, hi: np.ndarray) -> None:
+    if np.any(lo > hi):
+        raise ValueError(
+            f"bounds must satisfy {lo_name} <= {hi_name} entrywise; got {lo_name}={lo} and "
+            f"{hi_name}={hi}."
+        )
+
+
+def _check_settings(sample_time, horizon, max_iter, tol, mu_init, objective_scale) -> int:
+    """Raise ValueError for a bad setting; return the number of intervals N = horizon / h."""
+    h, H = float(sample_time), float(horizon)
+    if not (math.isfinite(h) and h > 0):
+        raise ValueError(f"sample_time must be a finite number > 0 (minutes); got {sample_time!r}.")
+    if not (math.isfinite(H) and H > 0):
+        raise ValueError(f"horizon must be a finite number > 0 (minutes); got {horizon!r}.")
+    N = round(H / h)
+    if N < 1 or abs(N * h - H) > 1e-9 * max(H, 1.0):
+        raise ValueError(
+            f"horizon must be a whole multiple of sample_time; got horizon={H} min and "
+            f"sample_time={h} min (ratio {H / h:g})."
+        )
+    if not (isinstance(max_iter, int) and max_iter >= 1):
+        raise ValueError(f"max_iter must be an integer >= 1; got {max_iter!r}.")
+    for name, value in (("tol", tol), ("mu_init", mu_init), ("objective_scale", objective_scale)):
+        if not (math.isfinite(float(value)) and float(value) > 0):
+            raise ValueError(f"{name} must be a finite number > 0; got {value!r}.")
+    return N
+
+
+def _ipopt_options(max_iter, tol, mu_init, objective_scale, extra) -> dict[str, Any]:
+    options = {
+        "print_level": 0,
+        "sb": "yes",
+        "max_iter": max_iter,
+        "tol": float(tol),
+        "mu_init": float(mu_init),
+        "hessian_approximation": "exact",
+        "linear_solver": "mumps",
+        # The column's cost is ~1e-5 near the set-point (squares of 1e-3 deviations): scale it
+        # up so IPOPT's relative tolerances resolve the input penalty (fewer iterations, too).
+        "obj_scaling_factor": float(objective_scale),
+        "mumps_pivot_order": 0,  # AMD: ~25 % faster than MUMPS' automatic choice on the column
+        # Keep the shifted warm start where it is (the column's x_25 ≈ 0.99 lies 0.01 below its
+        # bound).
+        "bound_push": 1e-8,
+        "bound_frac": 1e-8,
+    }
+    options.update(extra or {})
+    return options
+
+
 class NMPC:
-    """Receding-horizon NMPC with full-state feedback; a
-    :class:`~distil_jax.controllers.SampledController`.
+    """Receding-horizon NMPC with full-state feedback for any
+    :class:`~distil_jax.AbstractPlant`; a :class:`~distil_jax.controllers.SampledController`.
 
     ``u = ctrl(t, z, y, d)`` solves the problem above from the exact state ``z`` (n_states,) with
-    the current disturbance ``d`` = [F, z_F, q_F] held over the horizon; ``y`` (the noisy
-    measurements) is ignored — the paper's κ_mpc sees the true state. Returns u = [L_T, V_B]
-    (kmol/min), always inside ``[u_min, u_max]``.
+    the current disturbance ``d`` (n_d,) held over the horizon; ``y`` (the noisy measurements) is
+    ignored — the paper's κ_mpc sees the true state. Returns u (n_u,), always inside
+    ``[u_min, u_max]`` (for the column u = [L_T, V_B] in kmol/min).
 
-    Arguments (keywords): ``sample_time`` h (min, 0.5 = 30 s), ``horizon`` (min, 20; a multiple
-    of h), ``u_min``/``u_max`` (default: the column's input bounds), ``x_min``/``x_max``
-    (composition bounds, default 0/1, scalars or per stage), ``M_min`` (holdup lower bound,
+    Arguments: ``plant`` (default: the paper's column) and, as keywords, ``sample_time`` h (in
+    the plant's time unit, minutes for the shipped plants; 0.5 = 30 s), ``horizon`` (20; a
+    multiple of h), ``u_min``/``u_max`` (default: the plant's input bounds), ``z_min``/``z_max``
+    (state bounds, scalars or (n_z,), default none) or, for the column only, ``x_min``/``x_max``
+    (composition bounds, default 0/1, scalars or per stage) and ``M_min`` (holdup lower bound,
     default 0), ``max_iter`` (IPOPT iteration limit per solve), ``tol`` (IPOPT ``tol``),
     ``mu_init`` (initial barrier parameter; small because every solve but the first is
     warm-started), ``objective_scale`` (IPOPT ``obj_scaling_factor``), ``warm_start`` (shifted
@@ -151,19 +233,23 @@ class NMPC:
     :attr:`n_failures` the number of failed solves, :meth:`summary` a dict of timing/iteration
     statistics and :attr:`prediction` the last successful plan. :meth:`reset` clears all of it
     (the warm start, the held input and the records) before a new run.
+
+    Raises ValueError for a bad setting or bounds, or set-up IPOPT rejects.
     """
 
     def __init__(
         self,
-        column: Column | None = None,
+        plant: AbstractPlant | None = None,
         *,
         sample_time: float = 0.5,
         horizon: float = 20.0,
         u_min=None,
         u_max=None,
-        x_min=0.0,
-        x_max=1.0,
-        M_min=0.0,
+        z_min=None,
+        z_max=None,
+        x_min=None,
+        x_max=None,
+        M_min=None,
         max_iter: int = 100,
         tol: float = 1e-8,
         mu_init: float = 1e-4,
@@ -171,88 +257,45 @@ class NMPC:
         warm_start: bool = True,
         ipopt_options: dict[str, Any] | None = None,
     ):
-        column = Column() if column is None else column
-        if not isinstance(column, Column):
-            raise ValueError(f"column must be a distil_jax Column; got {type(column).__name__}.")
-        h = float(sample_time)
-        H = float(horizon)
-        if not (math.isfinite(h) and h > 0):
+        plant = Column() if plant is None else plant
+        if not isinstance(plant, AbstractPlant):
             raise ValueError(
-                f"sample_time must be a finite number > 0 (minutes); got {sample_time!r}."
+                f"plant must be a distil_jax AbstractPlant (e.g. a Column); got "
+                f"{type(plant).__name__}."
             )
-        if not (math.isfinite(H) and H > 0):
-            raise ValueError(f"horizon must be a finite number > 0 (minutes); got {horizon!r}.")
-        N = round(H / h)
-        if N < 1 or abs(N * h - H) > 1e-9 * max(H, 1.0):
-            raise ValueError(
-                f"horizon must be a whole multiple of sample_time; got horizon={H} min and "
-                f"sample_time={h} min (ratio {H / h:g})."
-            )
-        if not (isinstance(max_iter, int) and max_iter >= 1):
-            raise ValueError(f"max_iter must be an integer >= 1; got {max_iter!r}.")
-        for name, value in (
-            ("tol", tol),
-            ("mu_init", mu_init),
-            ("objective_scale", objective_scale),
-        ):
-            if not (math.isfinite(float(value)) and float(value) > 0):
-                raise ValueError(f"{name} must be a finite number > 0; got {value!r}.")
+        N = _check_settings(sample_time, horizon, max_iter, tol, mu_init, objective_scale)
+        nu = plant.n_inputs
+        self.plant = plant
         self.max_iter = max_iter
-        n = column.n_stages
-        self.column = column
-        self.sample_time = h
-        self.horizon = H
+        self.sample_time = float(sample_time)
+        self.horizon = float(horizon)
         self.n_intervals = N
-        self.u_min = _vector(column.u_min if u_min is None else u_min, 2, "u_min")
-        self.u_max = _vector(column.u_max if u_max is None else u_max, 2, "u_max")
-        x_lo = _vector(x_min, n, "x_min")
-        x_hi = _vector(x_max, n, "x_max")
-        M_lo = _vector(M_min, n, "M_min")
-        for lo_name, hi_name, lo, hi in (
-            ("u_min", "u_max", self.u_min, self.u_max),
-            ("x_min", "x_max", x_lo, x_hi),
-        ):
-            if np.any(lo > hi):
-                raise ValueError(
-                    f"bounds must satisfy {lo_name} <= {hi_name} entrywise; got {lo_name}={lo} "
-                    f"and {hi_name}={hi}."
-                )
+        self.u_min = _vector(plant.u_min if u_min is None else u_min, nu, "u_min")
+        self.u_max = _vector(plant.u_max if u_max is None else u_max, nu, "u_max")
+        _check_ordered("u_min", "u_max", self.u_min, self.u_max)
         if np.any(~np.isfinite(self.u_min)) or np.any(~np.isfinite(self.u_max)):
             raise ValueError("input bounds u_min/u_max must be finite.")
-        self.z_min = np.concatenate([x_lo, M_lo])
-        self.z_max = np.concatenate([x_hi, np.full(n, np.inf)])
+        self.z_min, self.z_max = _state_bounds(plant, z_min, z_max, x_min, x_max, M_min)
         self.warm_start = bool(warm_start)
-        self._u_nominal = np.clip(np.asarray(column.u_nominal, float), self.u_min, self.u_max)
-
-        options = {
-            "print_level": 0,
-            "sb": "yes",
-            "max_iter": max_iter,
-            "tol": float(tol),
-            "mu_init": float(mu_init),
-            "hessian_approximation": "exact",
-            "linear_solver": "mumps",
-            # The cost is ~1e-5 near the set-point (squares of 1e-3 deviations): scale it up so
-            # IPOPT's relative tolerances resolve the input penalty (fewer iterations, too).
-            "obj_scaling_factor": float(objective_scale),
-            "mumps_pivot_order": 0,  # AMD: ~25 % faster than MUMPS' automatic choice here
-            # Keep the shifted warm start where it is (x_25 ≈ 0.99 lies 0.01 below its bound).
-            "bound_push": 1e-8,
-            "bound_frac": 1e-8,
-        }
-        options.update(ipopt_options or {})
-        self.ipopt_options = options
+        self._u_nominal = np.clip(np.asarray(plant.u_nominal, float), self.u_min, self.u_max)
+        self.ipopt_options = _ipopt_options(max_iter, tol, mu_init, objective_scale, ipopt_options)
         self._build()
         self.reset()
 
+    @property
+    def column(self) -> AbstractPlant:
+        """The plant (the name from when the NMPC was the column's only)."""
+        return self.plant
+
     # ------------------------------------------------------------------ the NLP
     def _build(self) -> None:
-        nz, N, h = self.column.n_states, self.n_intervals, self.sample_time
-        f = casadi_rhs(self.column)
-        cost = casadi_stage_cost(self.column)
+        plant, N, h = self.plant, self.n_intervals, self.sample_time
+        nz, nu = plant.n_states, plant.n_inputs
+        f = casadi_rhs(plant)
+        cost = casadi_stage_cost(plant)
         z0 = ca.SX.sym("z0", nz)
-        d = ca.SX.sym("d", 3)
-        U = ca.SX.sym("U", 2, N)
+        d = ca.SX.sym("d", plant.n_disturbances)
+        U = ca.SX.sym("U", nu, N)
         Z = ca.SX.sym("Z", nz, N)  # Z[:, k] = z_{k+1}
         g, J = [], 0
         z_prev = z0
@@ -284,12 +327,13 @@ class NMPC:
         self._ng = nz * N
 
     def _pack(self, U: np.ndarray, Z: np.ndarray) -> np.ndarray:
-        """(N, 2) inputs and (N, nz) states z_1..z_N → the interleaved decision vector."""
+        """(N, n_u) inputs and (N, n_z) states z_1..z_N → the interleaved decision vector."""
         return np.concatenate([U, Z], axis=1).reshape(-1)
 
     def _unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        blocks = np.asarray(w, dtype=float).reshape(self.n_intervals, 2 + self.column.n_states)
-        return blocks[:, :2].copy(), blocks[:, 2:].copy()
+        nu = self.plant.n_inputs
+        blocks = np.asarray(w, dtype=float).reshape(self.n_intervals, nu + self.plant.n_states)
+        return blocks[:, :nu].copy(), blocks[:, nu:].copy()
 
     # ------------------------------------------------------------------ controller protocol
     def reset(self) -> None:
@@ -318,30 +362,31 @@ class NMPC:
         w0 = self._pack(U, Z)
         return np.clip(w0, self._lbw, self._ubw)
 
-    def __call__(self, t: float, z, y=None, d=None) -> np.ndarray:
-        """One receding-horizon step: solve from state ``z`` with disturbance ``d``, return u_0."""
-        nz = self.column.n_states
+    def _check_call(self, z, d) -> tuple[np.ndarray, np.ndarray]:
+        plant = self.plant
+        nz, nd = plant.n_states, plant.n_disturbances
         z = np.asarray(z, dtype=float)
         if z.shape != (nz,):
             raise ValueError(
-                f"NMPC needs the full state z = [x_1..x_n, M_1..M_n] of shape ({nz},); "
+                f"NMPC needs the full state z = {_names(plant.state_names)} of shape ({nz},); "
                 f"got shape {z.shape}."
             )
+        d_names = _names(plant.disturbance_names)
         if d is None:
-            raise ValueError("NMPC needs the current disturbance d = [F, z_F, q_F]; got None.")
+            raise ValueError(f"NMPC needs the current disturbance d = {d_names}; got None.")
         d = np.asarray(d, dtype=float)
-        if d.shape != (3,):
-            raise ValueError(f"d must have shape (3,) = [F, z_F, q_F]; got shape {d.shape}.")
+        if d.shape != (nd,):
+            raise ValueError(f"d must have shape ({nd},) = {d_names}; got shape {d.shape}.")
         if not (np.all(np.isfinite(z)) and np.all(np.isfinite(d))):
             raise ValueError("NMPC got a non-finite state or disturbance.")
+        return z, d
 
-        w0 = self._initial_guess(z)
+    def _solve(self, w0: np.ndarray, p: np.ndarray):
+        """One IPOPT solve: (status, success, iterations, objective, w or None, wall seconds)."""
         start = time.perf_counter()
         try:
             with _interrupts_reach_the_caller():
-                sol = self._solver(
-                    x0=w0, p=np.concatenate([z, d]), lbx=self._lbw, ubx=self._ubw, lbg=0.0, ubg=0.0
-                )
+                sol = self._solver(x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=0.0, ubg=0.0)
             st = self._solver.stats()
             status = str(st.get("return_status", "unknown"))
             success = bool(st.get("success", False))
@@ -367,7 +412,13 @@ class NMPC:
                 f"IPOPT rejected the NMPC set-up ({status}); check ipopt_options "
                 f"{self.ipopt_options}."
             )
+        return status, success, iterations, objective, w, wall
 
+    def __call__(self, t: float, z, y=None, d=None) -> np.ndarray:
+        """One receding-horizon step: solve from state ``z`` with disturbance ``d``, return u_0."""
+        z, d = self._check_call(z, d)
+        w0 = self._initial_guess(z)
+        status, success, iterations, objective, w, wall = self._solve(w0, np.concatenate([z, d]))
         if success:
             U, Z = self._unpack(w)
             self._guess = (U, Z)
@@ -388,7 +439,7 @@ class NMPC:
                 iterations=iterations,
                 wall_time=wall,
                 objective=objective,
-                u=(float(u[0]), float(u[1])),
+                u=tuple(float(v) for v in u),
             )
         )
         return u.copy()
@@ -418,6 +469,13 @@ class NMPC:
 
     def __repr__(self) -> str:
         return (
-            f"NMPC(sample_time={self.sample_time}, horizon={self.horizon}, "
-            f"N_H={self.n_intervals + 1}, u_min={self.u_min.tolist()}, u_max={self.u_max.tolist()})"
+            f"NMPC({type(self.plant).__name__}, sample_time={self.sample_time}, "
+            f"horizon={self.horizon}, N_H={self.n_intervals + 1}, u_min={self.u_min.tolist()}, "
+            f"u_max={self.u_max.tolist()})"
         )
+
+
+def _names(names: tuple[str, ...]) -> str:
+    """``[a, b, c]``, or ``[a, ..., z]`` for long lists (the column's 50 states)."""
+    shown = names if len(names) <= 6 else (names[0], names[1], "...", names[-1])
+    return "[" + ", ".join(shown) + "]"
