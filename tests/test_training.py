@@ -1,6 +1,7 @@
 """Training: presets, the jitted step, skipping bad steps, elastic net + retrain, resume."""
 
 import glob
+import io
 import json
 import math
 import os
@@ -55,6 +56,26 @@ def test_presets_follow_spec():
     cfg = tr.preset("all").with_overrides(iterations=10, batch=4)
     assert cfg.schedule == ((10, 4),)
     assert tr.TrainingConfig.from_json(reg.to_json()) == reg
+
+
+def test_the_config_records_the_solver_options_of_the_run():
+    import diffrax
+
+    from distil_jax.closed_loop import SolverOptions
+
+    opts = SolverOptions(solver=diffrax.Tsit5(), rtol=1e-7, batching="vmap")
+    cfg = tr.preset("all", solver=opts)
+    saved = json.loads(json.dumps(cfg.to_json()))
+    assert saved["solver"]["solver"] == "Tsit5" and saved["solver"]["rtol"] == 1e-7
+    assert "rtol" not in saved  # one place for the tolerances
+    assert tr.TrainingConfig.from_json(saved) == cfg
+    assert tr.LossSpec.of(cfg).solver == opts
+    # A config saved with top-level tolerances (before SolverOptions was recorded) still reads.
+    del saved["solver"]
+    saved.update(rtol=1e-5, atol=1e-9)
+    assert tr.TrainingConfig.from_json(saved).solver == SolverOptions(rtol=1e-5, atol=1e-9)
+    with pytest.raises(ValueError, match="solver must be a SolverOptions"):
+        tr.TrainingConfig(solver=diffrax.Tsit5())
 
 
 def test_jitted_step_does_not_retrace(column, states):
@@ -379,6 +400,43 @@ def test_a_checkpoint_written_before_retrain_schedule_existed_resumes(column, st
     assert _leaves_equal(resumed.policy, full.policy)
 
 
+def test_a_checkpoint_of_the_previous_format_resumes(column, states, tmp_path):
+    """Format 1: the tolerances as top-level rtol/atol, RMSProp's state beside the counters and
+    no step guard in it; converted on reading, the run resumes exactly."""
+    config = tr.preset(
+        "all", horizon=0.5, schedule=((4, 2),), learning_rate=1e-2, final_learning_rate=1e-3
+    )
+    ckpt = tmp_path / "old.ckpt"
+    _interrupted_run(column, states, config, ckpt, (0, 2), seed=1)
+    header, payload = checkpoint.read(str(ckpt))
+    template = (
+        tr.TrainState.initial(tr.initial_policy(column, config, 1), tr.make_optimizer(config)),
+        None,
+    )
+    state, _ = eqx.tree_deserialise_leaves(io.BytesIO(payload), template)
+    params = eqx.filter(state.policy, eqx.is_inexact_array)
+    rmsprop_state = state.opt_state.inner_state.inner_state  # inside apply_if_finite's
+    old_opt = checkpoint._FORMAT_1_OPTIM.init(params)
+    old_opt = old_opt._replace(count=jnp.asarray(2, jnp.int32), inner_state=rmsprop_state)
+    old_state = (params, old_opt, jnp.zeros((), jnp.int64), state.n_failed_trajectories)
+    solver = header["config"].pop("solver")
+    header["config"].update(rtol=solver["rtol"], atol=solver["atol"])
+    header["format"] = 1
+    buf = io.BytesIO()
+    eqx.tree_serialise_leaves(buf, (old_state, None))
+    head = json.dumps(header).encode()
+    ckpt.write_bytes(
+        checkpoint.CHECKPOINT_MAGIC + len(head).to_bytes(8, "little") + head + buf.getvalue()
+    )
+    assert tr.checkpoint_progress(ckpt) == (2, 4)
+    resumed = tr.train(
+        column, config, states, seed=1, progress=False, checkpoint_path=ckpt, resume=True
+    )
+    full = tr.train(column, config, states, seed=1, progress=False)
+    assert _leaves_equal(resumed.policy, full.policy)
+    np.testing.assert_array_equal(resumed.history["loss"], full.history["loss"])
+
+
 def test_bad_inputs_raise(column, states):
     with pytest.raises(UserInputError, match="unknown preset 'best'"):
         tr.preset("best")
@@ -452,3 +510,30 @@ def test_a_given_policy_is_what_the_result_config_describes(column, states):
     assert res.config.names == ("T1",) and res.config.width == 4
     assert res.policy.measurement_names == ("T1",)
     assert tr.TrainingConfig.from_json(res.config.to_json()) == res.config
+
+
+def test_progress_goes_to_the_meter_given(column, states):
+    from distil_jax.progress import AbstractProgressMeter, Progress
+
+    class Recorder(AbstractProgressMeter):
+        def start(self, total, desc, unit="it", initial=0):
+            self.started = (total, desc, initial)
+            self.updates, self.closed = [], False
+            meter = self
+
+            class _P(Progress):
+                def update(self, n=1, **postfix):
+                    meter.updates.append((n, postfix))
+
+                def close(self):
+                    meter.closed = True
+
+            return _P()
+
+    rec = Recorder()
+    cfg = tr.preset("all", horizon=0.2, schedule=((2, 1),))
+    tr.train(column, cfg, states, seed=0, progress=rec)
+    assert rec.started == (2, "train all", 0) and rec.closed
+    assert [n for n, _ in rec.updates] == [1, 1] and set(rec.updates[0][1]) == {"loss", "skipped"}
+    with pytest.raises(TypeError, match="progress must be True, False or an AbstractProgress"):
+        tr.train(column, cfg, states, seed=0, progress="yes")

@@ -128,48 +128,40 @@ def load_region_file(path: str, column) -> tuple:
     return states, noise
 
 
-def run(args) -> int:
-    from .. import parallel
-
-    # A worker of a `--processes N` run joins the others before any JAX work.
-    worker = parallel.initialize()
-
-    import jax
-
-    from .._io import check_output_dir
-    from ..column import Column
+def _config(args):
+    """The training config of the command line (a preset with the flags' overrides)."""
     from ..errors import UserInputError
-    from ..policy_io import policy_paths, save_training_result
-    from ..training import checkpoint_progress, open_loop_states, preset, train
+    from ..training import preset
 
-    config = preset(args.preset)
     overrides = {}
-    if args.horizon is not None:
-        overrides["horizon"] = args.horizon
-    if args.l1 is not None:
-        overrides["l1"] = args.l1
-    if args.learning_rate is not None:
-        overrides["learning_rate"] = args.learning_rate
+    for name in ("horizon", "l1", "learning_rate"):
+        if getattr(args, name) is not None:
+            overrides[name] = getattr(args, name)
     for name in ("iterations", "batch", "retrain_iterations"):
         v = getattr(args, name)
         if v is not None and v < 1:
             flag = "--" + name.replace("_", "-")
             raise UserInputError(f"{flag} must be a positive integer; got {v}.")
-    config = config.with_overrides(iterations=args.iterations, batch=args.batch, **overrides)
-    if args.retrain_iterations is not None:
-        if not config.penalised:
-            raise UserInputError(
-                "--retrain-iterations applies to a penalised run (--preset reg, or --l1 > 0), "
-                "which selects measurements and then retrains on them."
-            )
-        retrain = ((args.retrain_iterations, config.schedule[-1][1]),)
-        config = dataclasses.replace(config, retrain_schedule=retrain)
-    if args.checkpoint_every < 1:
+    config = preset(args.preset).with_overrides(
+        iterations=args.iterations, batch=args.batch, **overrides
+    )
+    if args.retrain_iterations is None:
+        return config
+    if not config.penalised:
         raise UserInputError(
-            "--checkpoint-every must be a positive number of iterations; got "
-            f"{args.checkpoint_every}."
+            "--retrain-iterations applies to a penalised run (--preset reg, or --l1 > 0), "
+            "which selects measurements and then retrains on them."
         )
-    check_seed(args.seed, "--seed")
+    retrain = ((args.retrain_iterations, config.schedule[-1][1]),)
+    return dataclasses.replace(config, retrain_schedule=retrain)
+
+
+def _checkpoint_path(args) -> str:
+    """``OUT.ckpt``, after checking that the run may write ``OUT.eqx``/``.json`` and it."""
+    from .._io import check_output_dir
+    from ..errors import UserInputError
+    from ..policy_io import policy_paths
+
     leaves, meta = policy_paths(args.out)
     stem = leaves[: -len(".eqx")]  # policy_paths: stem + ".eqx"
     if os.path.basename(stem) in ("", ".", ".."):
@@ -181,22 +173,71 @@ def run(args) -> int:
     if args.resume and not os.path.exists(ckpt):
         raise UserInputError(f"--resume: no checkpoint at {ckpt}.")
     if not args.resume and not args.force and os.path.exists(ckpt):
-        try:
-            done, total = checkpoint_progress(ckpt)
-            progress = f" ({done} of {total} iterations)"
-        except UserInputError:  # not readable as one: still never clobbered
-            done, total, progress = 0, None, ""
-        if done == total:
-            raise FileExistsError(
-                f"the checkpoint {ckpt} is of a finished run ({total} iterations) whose policy "
-                "files are not there: --resume saves that policy again without training, or "
-                "pass --force to start afresh (the checkpoint is then overwritten)."
-            )
+        _refuse_checkpoint(ckpt)
+    return ckpt
+
+
+def _refuse_checkpoint(ckpt: str) -> None:
+    """Raise FileExistsError naming what the existing checkpoint ``ckpt`` is of."""
+    from ..errors import UserInputError
+    from ..training import checkpoint_progress
+
+    try:
+        done, total = checkpoint_progress(ckpt)
+        progress = f" ({done} of {total} iterations)"
+    except UserInputError:  # not readable as one: still never clobbered
+        done, total, progress = 0, None, ""
+    if done == total:
         raise FileExistsError(
-            f"a checkpoint of an unfinished run{progress} exists at {ckpt}: "
-            "continue it with --resume, or pass --force to start afresh (the checkpoint is then "
-            "overwritten)."
+            f"the checkpoint {ckpt} is of a finished run ({total} iterations) whose policy "
+            "files are not there: --resume saves that policy again without training, or "
+            "pass --force to start afresh (the checkpoint is then overwritten)."
         )
+    raise FileExistsError(
+        f"a checkpoint of an unfinished run{progress} exists at {ckpt}: "
+        "continue it with --resume, or pass --force to start afresh (the checkpoint is then "
+        "overwritten)."
+    )
+
+
+def _initial_states(args, column, announce: bool) -> tuple:
+    """``(initial_states, noise_or_None)`` from ``--region``, else open-loop states."""
+    import jax
+
+    from ..training import open_loop_states
+
+    if args.region is not None:
+        return load_region_file(args.region, column)
+    if announce:
+        print(
+            "distil-jax train: no --region given; using 200 states of short open-loop runs "
+            "around the steady state as initial states.",
+            file=sys.stderr,
+        )
+    return open_loop_states(column, jax.random.PRNGKey(args.seed + 7919), 200), None
+
+
+def run(args) -> int:
+    from .. import parallel
+
+    # A worker of a `--processes N` run joins the others before any JAX work.
+    worker = parallel.initialize()
+
+    import jax
+
+    from ..column import Column
+    from ..errors import UserInputError
+    from ..policy_io import save_training_result
+    from ..training import train
+
+    config = _config(args)
+    if args.checkpoint_every < 1:
+        raise UserInputError(
+            "--checkpoint-every must be a positive number of iterations; got "
+            f"{args.checkpoint_every}."
+        )
+    check_seed(args.seed, "--seed")
+    ckpt = _checkpoint_path(args)
     if args.processes < 1:
         raise UserInputError(f"--processes must be a positive integer; got {args.processes}.")
     if args.processes > 1 and not worker:
@@ -204,16 +245,7 @@ def run(args) -> int:
         return parallel.launch(["-m", "distil_jax.cli", *args.argv], args.processes)
     rank0 = jax.process_index() == 0
     column = Column()
-    if args.region is not None:
-        states, noise = load_region_file(args.region, column)
-    else:
-        if rank0:
-            print(
-                "distil-jax train: no --region given; using 200 states of short open-loop runs "
-                "around the steady state as initial states.",
-                file=sys.stderr,
-            )
-        states, noise = open_loop_states(column, jax.random.PRNGKey(args.seed + 7919), 200), None
+    states, noise = _initial_states(args, column, announce=rank0)
     result = train(
         column,
         config,
@@ -227,23 +259,14 @@ def run(args) -> int:
     )
     if not rank0:  # the same result as process 0's, which saves it
         return 0
-    summary = result.summary()
-    paths = save_training_result(
-        args.out,
-        result,
-        column=column,
-        extra={"region": args.region, "processes": jax.process_count()},
-        force=args.force,
-    )
-    print(
-        json.dumps(
-            {
-                "policy": paths[0],
-                "metadata": paths[1],
-                "preset": config.preset,
-                "selected_measurements": list(result.selected_names),
-                **summary,
-            }
-        )
-    )
+    extra = {"region": args.region, "processes": jax.process_count()}
+    paths = save_training_result(args.out, result, column=column, extra=extra, force=args.force)
+    summary = {
+        "policy": paths[0],
+        "metadata": paths[1],
+        "preset": config.preset,
+        "selected_measurements": list(result.selected_names),
+        **result.summary(),
+    }
+    print(json.dumps(summary))
     return 0

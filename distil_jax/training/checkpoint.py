@@ -185,12 +185,17 @@ def _read_format_1(payload, path, policy, optim, pen_template, skipped: list[boo
     (params, old, _, n_failed), pen = _deserialise(payload, template, path)
     trailing = sum(1 for _ in itertools.takewhile(bool, reversed(skipped)))
     new = TrainState.initial(eqx.combine(params, policy), optim)
-    opt_state = optax.tree_utils.tree_set(
-        new.opt_state,
-        count=jnp.asarray(len(skipped), jnp.int32),  # the iteration count and the schedule's
+    count = jnp.asarray(len(skipped), jnp.int32)  # iterations done: the schedule's count too
+    guard = new.opt_state.inner_state._replace(
         notfinite_count=jnp.asarray(trailing, jnp.int32),
         last_finite=jnp.asarray(not (skipped and skipped[-1])),
         total_notfinite=jnp.asarray(sum(skipped), jnp.int32),
-        nu=optax.tree_utils.tree_get(old, "nu"),
+        inner_state=old.inner_state,  # RMSProp's statistics
+    )
+    schedules = new.opt_state.hyperparams_states
+    opt_state = new.opt_state._replace(
+        count=count,
+        hyperparams_states={k: s._replace(count=count) for k, s in schedules.items()},
+        inner_state=guard,
     )
     return dataclasses.replace(new, opt_state=opt_state, n_failed_trajectories=n_failed), pen

@@ -10,6 +10,7 @@ import math
 from typing import Any
 
 import diffrax
+import jax.numpy as jnp
 import optax
 
 from ..closed_loop import SolverOptions
@@ -60,9 +61,11 @@ class Phase:
             return optax.constant_schedule(lr0)
         last = self.schedule[-1][0]
         decay = optax.exponential_decay(lr0, max(1, last - 1), lr1 / lr0)
-        return optax.join_schedules(
+        schedule = optax.join_schedules(
             [optax.constant_schedule(lr0), decay], [self.n_iterations - last]
         )
+        # The count as float64: optax's int32 count would make the decayed value float32.
+        return lambda count: schedule(jnp.asarray(count, jnp.float64))
 
 
 @dataclasses.dataclass(frozen=True)
