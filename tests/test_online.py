@@ -1,4 +1,5 @@
-"""Online forms of a trained policy: NumPy evaluation and the CasADi export."""
+"""Online forms of a trained static policy: jitted, NumPy and the CasADi export (the stateful
+forms: tests/test_stateful.py)."""
 
 import equinox as eqx
 import jax
@@ -94,7 +95,7 @@ def test_other_policies_are_refused(column):
             return jnp.array([2.7, 3.2]) + 0.0 * self.selection(y).sum()
 
     p = Constant(select_measurements(column, ["T1"]))
-    with pytest.raises(TypeError, match="MLPPolicy; got Constant"):
+    with pytest.raises(TypeError, match="MLPPolicy and StatefulMLPPolicy; got Constant"):
         NumpyPolicy(p)
     with pytest.raises(TypeError, match="MLPPolicy"):
         to_casadi(p)
@@ -138,12 +139,16 @@ def test_jit_policy_takes_any_policy_and_copies_its_weights(column):
     with pytest.raises(TypeError, match="AbstractPolicy; got function"):
         JitPolicy(lambda y: y)
 
-    class Three(Linear):
+    class Scalar(Linear):
         def __call__(self, y):
-            return jnp.zeros(3)
+            return jnp.sum(y)
 
-    with pytest.raises(ValueError, match=r"return 2 inputs .*returned \(3,\)"):
-        JitPolicy(Three(p.selection, p.w), n_candidates=column.n_measurements)
+    with pytest.raises(ValueError, match=r"return a vector of inputs; it returned \(\)"):
+        JitPolicy(Scalar(p.selection, p.w), n_candidates=column.n_measurements)
+    # A static policy has no states: state is empty, reset does nothing, dt plays no part.
+    assert f.state.shape == (0,) and f.n_controller_states == 0
+    f.reset()
+    np.testing.assert_allclose(f(y), expected, rtol=0, atol=1e-15)
 
 
 def test_use_synchronous_dispatch_refuses_once_jax_has_started():
@@ -159,12 +164,25 @@ def test_use_synchronous_dispatch_in_a_fresh_process():
     code = (
         "import distil_jax as dj, numpy as np, jax\n"
         "dj.online.use_synchronous_dispatch()\n"
-        "from jax._src import xla_bridge\n"
         "col = dj.Column()\n"
         "f = dj.JitPolicy(dj.MLPPolicy(col, jax.random.PRNGKey(0)))\n"
         "u = f(np.asarray(col.measurements(col.steady_state(), col.d_nominal)))\n"
-        "print(xla_bridge._CPU_ENABLE_ASYNC_DISPATCH.value, u.shape)\n"
+        "print(jax.config.read('jax_cpu_enable_async_dispatch'), u.shape)\n"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.split() == ["False", "(2,)"]
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_measurements_the_policy_reads_are_refused(column, bad):
+    policy = MLPPolicy(column, jax.random.PRNGKey(1), names=["T5", "T10", "T16", "T21"], width=8)
+    y = _measurement_vectors(column)[0]
+    y_bad = y.copy()
+    y_bad[9] = bad  # T10
+    forms = {"numpy": NumpyPolicy(policy), "jit": JitPolicy(policy)}
+    for form in forms.values():
+        with pytest.raises(ValueError, match=rf"measurement T10 \(entry 9\) is {bad}: .*refused"):
+            form(y_bad)
+        np.testing.assert_allclose(form(y), policy(y), rtol=0, atol=1e-13)  # still usable
+
