@@ -1,15 +1,24 @@
 """Saving and loading trained policies (leaves + JSON metadata beside them).
 
 A policy saved as ``PATH`` is two files: ``PATH.eqx`` (``eqx.tree_serialise_leaves`` of the
-:class:`~distil_jax.policy.MLPPolicy`) and ``PATH.json`` (metadata). ``PATH`` may be given with
-or without the ``.eqx`` suffix. The metadata holds the format version, the policy class, the
-selected measurement names, the width, the column structure and input bounds, the training
-configuration, the seed, a loss-history summary (and the full history), the package version and
-the SHA-256 of the leaves file.
+:class:`~distil_jax.policy.MLPPolicy` or :class:`~distil_jax.policy.StatefulMLPPolicy`) and
+``PATH.json`` (metadata). ``PATH`` may be given with or without the ``.eqx`` suffix. The metadata
+holds the format version, the policy class, the selected measurement names, the width (and
+``n_memory`` for a stateful policy), the output box (``output_bounds``; ``u_max`` is its upper
+end), the number and names of the candidate measurements, the plant, the training configuration,
+the seed, a loss-history summary (and the full history), the package version and the SHA-256 of
+the leaves file.
+
+The plant: for a :class:`~distil_jax.Column` its structure (``column``: ``n_stages``,
+``feed_stage``), from which :func:`load_policy` rebuilds a column with the paper's parameters;
+for any other plant its class name and input names (``plant``), and ``column`` is null — such a
+policy is loaded by passing the plant (``load_policy(path, plant)``). Files written before the
+output box, the candidate names and ``n_memory`` were stored (the paper's policies) load as
+before: their box is the paper's (½u_max, u_max).
 
 Loading rebuilds the architecture from the metadata and checks, before anything is returned: the
-format version, the leaves file's size and hash (truncated or corrupt files), the column's
-measurement names and input bounds against the metadata (mismatched architecture), and the
+format version, the leaves file's size and hash (truncated or corrupt files), the plant's
+measurements and the policy's output box against the metadata (mismatched architecture), and the
 deserialisation itself. Any failure is a :class:`~distil_jax.errors.UserInputError` with one
 clear line — never a half-built policy. Existing files are never overwritten without
 ``force=True``. Both files are written to temporary files and renamed into place.
@@ -32,7 +41,9 @@ from ._io import atomic_write
 from ._version import __version__
 from .column import Column
 from .errors import UserInputError
-from .policy import AbstractPolicy, MLPPolicy
+from .measurements import select_measurements
+from .plant import AbstractPlant
+from .policy import AbstractPolicy, MLPPolicy, StatefulMLPPolicy
 
 __all__ = [
     "FORMAT_VERSION",
@@ -45,6 +56,8 @@ __all__ = [
 
 FORMAT_VERSION = 1
 _FORMAT_NAME = "distil_jax.policy"
+#: The policy classes a file can hold, by the name stored as ``policy_class``.
+_CLASSES = {"MLPPolicy": MLPPolicy, "StatefulMLPPolicy": StatefulMLPPolicy}
 
 
 def policy_paths(path: str | os.PathLike) -> tuple[str, str]:
@@ -68,10 +81,37 @@ def _jsonable(x: Any) -> Any:
     return x
 
 
+def _one_plant(plant: AbstractPlant | None, column: Column | None) -> AbstractPlant | None:
+    # ``column=`` is the older name of ``plant=``; both may not be given.
+    if plant is not None and column is not None and plant is not column:
+        raise ValueError("give the plant once: plant= or column=, not both.")
+    plant = column if plant is None else plant
+    if plant is not None and not isinstance(plant, AbstractPlant):
+        raise TypeError(f"plant must be an AbstractPlant; got {type(plant).__name__}.")
+    return plant
+
+
+def _fits(plant: AbstractPlant, n_candidates: int, names, low, high) -> bool:
+    """Whether ``plant`` has the policy's candidate count, its measurement names and its box."""
+    p_low, p_high = (np.asarray(b, dtype=float) for b in plant.policy_output_bounds())
+    return (
+        plant.n_measurements == n_candidates
+        and all(name in plant.measurement_names for name in names)
+        and p_low.shape == np.shape(low)
+        and np.allclose(p_low, low)
+        and np.allclose(p_high, high)
+    )
+
+
+def _plant_words(plant: AbstractPlant) -> str:
+    return "column" if isinstance(plant, Column) else f"plant ({type(plant).__name__})"
+
+
 def save_policy(
     path: str | os.PathLike,
     policy: AbstractPolicy,
     *,
+    plant: AbstractPlant | None = None,
     column: Column | None = None,
     training_config: dict | None = None,
     seed: int | None = None,
@@ -80,16 +120,24 @@ def save_policy(
     extra: dict | None = None,
     force: bool = False,
 ) -> tuple[str, str]:
-    """Save ``policy`` (an :class:`MLPPolicy`) as ``path`` (.eqx + .json); returns both paths.
+    """Save ``policy`` as ``path`` (.eqx + .json; module doc); returns both paths.
 
-    ``column``: the column the policy was built for (default: the SPEC column); its structure is
-    stored, and a column whose candidate measurements or input bounds do not fit the policy is
-    refused (ValueError). Raises FileExistsError if either file exists and not ``force``.
+    **Arguments:** ``policy``: an :class:`MLPPolicy` or a :class:`StatefulMLPPolicy`.
+    ``plant`` (or its older name ``column``): the plant the policy was built for (default: the
+    paper's column); a column's structure is stored, another plant's class and input names.
+    ``training_config``, ``seed``, ``loss_history``, ``loss_summary``, ``extra``: stored in the
+    metadata as given. ``force``: overwrite existing files.
+
+    **Raises** TypeError for another policy class; ValueError if the plant's candidate
+    measurements or the policy's output box do not fit the policy; FileExistsError if either file
+    exists and not ``force``.
     """
-    if not isinstance(policy, MLPPolicy):
+    policy_class = next((k for k, v in _CLASSES.items() if type(policy) is v), None)
+    if policy_class is None:
         raise TypeError(
-            f"save_policy stores MLPPolicy modules; got {type(policy).__name__}. Serialise "
-            "custom policies with eqx.tree_serialise_leaves directly."
+            f"save_policy stores MLPPolicy and StatefulMLPPolicy modules; got "
+            f"{type(policy).__name__}. Serialise custom policies with "
+            "eqx.tree_serialise_leaves directly."
         )
     leaves_path, meta_path = policy_paths(path)
     existing = [p for p in (leaves_path, meta_path) if os.path.exists(p)]
@@ -97,33 +145,39 @@ def save_policy(
         raise FileExistsError(
             f"refusing to overwrite the existing policy {existing[0]}; pass --force (force=True)."
         )
-    default_column = column is None
-    column = Column() if default_column else column
-    names = column.measurement_names
-    if (
-        column.n_measurements != policy.n_candidates
-        or not np.allclose(np.asarray(column.u_max), policy.u_max)
-        or any(name not in names for name in policy.measurement_names)
+    plant = _one_plant(plant, column)
+    default_plant = plant is None
+    plant = Column() if default_plant else plant
+    low, high = np.asarray(policy.u_low, float), np.asarray(policy.u_high, float)
+    if not _fits(plant, policy.n_candidates, policy.measurement_names, low, high) or (
+        select_measurements(plant, policy.measurement_names).indices != policy.selection.indices
     ):
+        p_low, p_high = (np.asarray(b).tolist() for b in plant.policy_output_bounds())
         raise ValueError(
-            f"the policy was built for {policy.n_candidates} candidate measurements and u_max = "
-            f"{list(policy.u_max)}; the column "
-            + ("(by default the SPEC column) " if default_column else "")
-            + f"has {column.n_measurements} and {np.asarray(column.u_max).tolist()}: pass the "
-            "policy's own column, save_policy(path, policy, column=col)."
+            f"the policy was built for {policy.n_candidates} candidate measurements and the "
+            f"output box ({low.tolist()}, {high.tolist()}); the {_plant_words(plant)} "
+            + ("(by default the paper's column) " if default_plant else "")
+            + f"has {plant.n_measurements} and ({p_low}, {p_high}): pass the policy's own "
+            "plant, save_policy(path, policy, plant=...)."
         )
     buf = io.BytesIO()
     eqx.tree_serialise_leaves(buf, policy)
     payload = buf.getvalue()
+    is_column = isinstance(plant, Column)
     meta = {
         "format": _FORMAT_NAME,
         "format_version": FORMAT_VERSION,
-        "policy_class": "MLPPolicy",
+        "policy_class": policy_class,
         "measurement_names": list(policy.measurement_names),
         "width": int(policy.width),
-        "u_max": list(policy.u_max),
+        "u_max": list(policy.u_high),
+        "output_bounds": {"low": list(policy.u_low), "high": list(policy.u_high)},
         "n_candidates": int(policy.n_candidates),
-        "column": {"n_stages": column.n_stages, "feed_stage": column.feed_stage},
+        "candidate_names": list(plant.measurement_names),
+        "column": (
+            {"n_stages": plant.n_stages, "feed_stage": plant.feed_stage} if is_column else None
+        ),
+        "plant": {"class": type(plant).__name__, "input_names": list(plant.input_names)},
         "training_config": training_config,
         "seed": seed,
         "loss_summary": loss_summary,
@@ -132,6 +186,8 @@ def save_policy(
         "leaves_sha256": hashlib.sha256(payload).hexdigest(),
         "leaves_bytes": len(payload),
     }
+    if isinstance(policy, StatefulMLPPolicy):
+        meta["n_memory"] = int(policy.n_memory)
     if extra:
         meta["extra"] = extra
     atomic_write(leaves_path, payload)
@@ -164,31 +220,71 @@ def read_metadata(path: str | os.PathLike) -> dict:
     return meta
 
 
-def load_policy(path: str | os.PathLike, column: Column | None = None) -> tuple[MLPPolicy, dict]:
+def _architecture(meta: dict) -> dict:
+    """The policy's class and constructor arguments, and its output box, from the metadata
+    (files without ``output_bounds`` have the paper's box (½u_max, u_max))."""
+    cls = _CLASSES.get(meta["policy_class"])
+    if cls is None:
+        raise ValueError(f"unknown policy class {meta['policy_class']!r}")
+    arch = {
+        "cls": cls,
+        "names": [str(n) for n in meta["measurement_names"]],
+        "width": int(meta["width"]),
+        "n_candidates": int(meta["n_candidates"]),
+    }
+    if cls is StatefulMLPPolicy:
+        arch["n_memory"] = int(meta["n_memory"])
+    bounds = meta.get("output_bounds")
+    if bounds is None:
+        high = np.asarray([float(v) for v in meta["u_max"]])
+        arch["low"], arch["high"] = 0.5 * high, high
+    else:
+        arch["low"] = np.asarray([float(v) for v in bounds["low"]])
+        arch["high"] = np.asarray([float(v) for v in bounds["high"]])
+    return arch
+
+
+def _saved_plant(meta: dict, meta_path: str) -> AbstractPlant:
+    """The plant rebuilt from the metadata: a column of the saved structure."""
+    structure = meta.get("column")
+    if structure is None:
+        kind = (meta.get("plant") or {}).get("class", "another plant")
+        raise UserInputError(
+            f"policy {meta_path} was saved for a {kind} plant, which cannot be rebuilt from the "
+            "file: pass the plant, load_policy(path, plant)."
+        )
+    try:
+        return Column(n_stages=structure["n_stages"], feed_stage=structure["feed_stage"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise UserInputError(f"policy metadata {meta_path}: bad column: {err}") from None
+
+
+def load_policy(
+    path: str | os.PathLike,
+    plant: AbstractPlant | None = None,
+    *,
+    column: Column | None = None,
+) -> tuple[AbstractPolicy, dict]:
     """Load a policy saved by :func:`save_policy`; returns ``(policy, metadata)``.
 
-    ``column`` (default: a column of the saved structure with SPEC parameters) must provide the
-    saved measurement names and the same input bounds. Raises UserInputError on any problem.
+    ``plant`` (or its older name ``column``; default: a column of the saved structure with the
+    paper's parameters, which a policy saved for another plant needs instead) must provide the
+    saved candidate measurements and the policy's output box. The policy is an
+    :class:`MLPPolicy` or a :class:`StatefulMLPPolicy`, as saved.
+
+    **Raises** UserInputError on any problem with the files or the plant.
     """
     leaves_path, meta_path = policy_paths(path)
     meta = read_metadata(path)
     if not os.path.exists(leaves_path):
         raise UserInputError(f"policy leaves file {leaves_path} is missing.")
     try:
-        names = [str(n) for n in meta["measurement_names"]]
-        width = int(meta["width"])
-        u_max = [float(v) for v in meta["u_max"]]
-        n_cand = int(meta["n_candidates"])
-        structure = meta["column"]
-        if meta["policy_class"] != "MLPPolicy":
-            raise ValueError(f"unknown policy class {meta['policy_class']!r}")
+        arch = _architecture(meta)
     except (KeyError, TypeError, ValueError) as err:
         raise UserInputError(f"policy metadata {meta_path} is incomplete: {err}") from None
-    if column is None:
-        try:
-            column = Column(n_stages=structure["n_stages"], feed_stage=structure["feed_stage"])
-        except (KeyError, TypeError, ValueError) as err:
-            raise UserInputError(f"policy metadata {meta_path}: bad column: {err}") from None
+    plant = _one_plant(plant, column)
+    if plant is None:
+        plant = _saved_plant(meta, meta_path)
     with open(leaves_path, "rb") as f:
         payload = f.read()
     if len(payload) != meta.get("leaves_bytes") or (
@@ -198,20 +294,32 @@ def load_policy(path: str | os.PathLike, column: Column | None = None) -> tuple[
             f"policy file {leaves_path} is truncated or corrupt (size/hash differ from "
             f"{meta_path})."
         )
-    if column.n_measurements != n_cand or not np.allclose(np.asarray(column.u_max), u_max):
+    n_cand, low, high = arch["n_candidates"], arch["low"], arch["high"]
+    candidates = meta.get("candidate_names")
+    p_low, p_high = (np.asarray(b, dtype=float) for b in plant.policy_output_bounds())
+    if (
+        plant.n_measurements != n_cand
+        or (candidates is not None and list(plant.measurement_names) != list(candidates))
+        or p_low.shape != low.shape
+        or not (np.allclose(p_low, low) and np.allclose(p_high, high))
+    ):
         raise UserInputError(
-            f"policy {leaves_path} was trained for {n_cand} candidate measurements and "
-            f"u_max = {u_max}; the column has {column.n_measurements} and "
-            f"{np.asarray(column.u_max).tolist()} (mismatched architecture)."
+            f"policy {leaves_path} was trained for {n_cand} candidate measurements and the "
+            f"output box ({low.tolist()}, {high.tolist()}); the {_plant_words(plant)} has "
+            f"{plant.n_measurements} and ({p_low.tolist()}, {p_high.tolist()}) (mismatched "
+            "architecture)."
         )
+    kwargs = {"names": arch["names"], "width": arch["width"], "output_bias": "zero"}
+    if "n_memory" in arch:
+        kwargs["n_memory"] = arch["n_memory"]
     try:
         # The template's values are replaced by the saved leaves; a zero output bias builds it
-        # for any column (the nominal bias needs u_max/2 < u_nominal < u_max).
-        template = MLPPolicy(
-            column, jax.random.PRNGKey(0), names=names, width=width, output_bias="zero"
-        )
+        # for any plant (the nominal bias needs u_nominal strictly inside the output box).
+        template = arch["cls"](plant, jax.random.PRNGKey(0), **kwargs)
     except ValueError as err:
-        raise UserInputError(f"policy {leaves_path} does not fit this column: {err}") from None
+        raise UserInputError(
+            f"policy {leaves_path} does not fit this {_plant_words(plant)}: {err}"
+        ) from None
     try:
         policy = eqx.tree_deserialise_leaves(io.BytesIO(payload), template)
     except Exception as err:  # shape/dtype mismatch or unreadable payload
@@ -229,6 +337,7 @@ def save_training_result(
     path: str | os.PathLike,
     result,
     *,
+    plant: AbstractPlant | None = None,
     column: Column | None = None,
     extra: dict | None = None,
     force: bool = False,
@@ -238,6 +347,7 @@ def save_training_result(
     return save_policy(
         path,
         result.policy,
+        plant=plant,
         column=column,
         training_config=result.config.to_json(),
         seed=result.seed,
