@@ -2,15 +2,18 @@
 
 The run starts from the equimolar state (docs/model.md, Disturbance sequences). ``--controller``
 is ``mpc`` (the NMPC, :class:`distil_jax.nmpc.NMPC`, sampled every 30 s with its output held),
-``constant:LT,VB``, or the path of a saved policy. Saved policies are static feedback laws
-trained with the policy inside the vector field, so they are simulated the same way (continuous
-closed loop, as in the studies); the CSV samples that run every 30 s. The output CSV has the header
-``t,x1..xn,M1..Mn,LT,VB,F,zF,qF`` (inputs as applied to the plant, i.e. after ``--gain-error``)
-and is written atomically, never over an existing file without ``--force`` (nor ever over the
-input sequence or a saved policy); rows every 30 s, and a last row at ``--t-end`` if that is
-off the 30 s grid (the run's end, where the objectives are read). ``--t-end`` may not pass the
-sequence's last row. The last stdout line is a JSON object with ``cumulative_objective`` (∫ l dt
-from 15 min; docs/model.md, Objective) and ``total_objective``.
+``constant:LT,VB``, or the path of a saved policy. Saved policies are feedback laws trained with
+the policy inside the vector field, so they are simulated the same way (continuous closed loop, as
+in the studies); a policy with internal states (``StatefulMLPPolicy``) has them integrated with
+the column from its initial state. The CSV samples that run every 30 s. The output CSV has the
+header ``t,x1..xn,M1..Mn,LT,VB,F,zF,qF`` (inputs as applied to the plant, i.e. after
+``--gain-error``) and is written atomically, never over an existing file without ``--force`` (nor
+ever over the input sequence or a saved policy); rows every 30 s, and a last row at ``--t-end``
+if that is off the 30 s grid (the run's end, where the objectives are read). ``--t-end`` may not
+pass the sequence's last row. The last stdout line is a JSON object with
+``cumulative_objective`` (∫ l dt from 15 min; docs/model.md, Objective) and ``total_objective``;
+for a policy with internal states also ``controller_states``, its states c at the end of the run
+(the CSV keeps its columns).
 
 ``--noise``: ``none``; ``sample`` (one truncated-normal realisation from ``--seed``, held);
 ``extreme`` (every entry at ± its bound, signs from ``--seed``). The NMPC receives the exact
@@ -144,6 +147,7 @@ def run(args) -> int:
             ) from None
         t, z, u, d = (np.asarray(a) for a in (sol.ts, sol.zs, sol.us, sol.ds))
         cumulative, total = float(sol.cumulative_objective), float(sol.total_objective)
+        c_end = np.asarray(sol.cs)[-1]
     else:
         res = simulate_sampled(
             column,
@@ -181,6 +185,8 @@ def run(args) -> int:
         "total_objective": total,
         "objective_from": COST_START,
     }
+    if kind == "policy" and c_end.size:
+        report["controller_states"] = c_end.tolist()
     if t_end <= COST_START:
         print(
             f"distil-jax simulate: warning: the run ends at t = {t_end:g} min, before the "
