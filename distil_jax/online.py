@@ -78,23 +78,27 @@ class _Measurements:
 
     def __init__(self, n: int, index, names: tuple[str, ...]):
         self.n, self.index, self.names = n, np.asarray(index, dtype=np.intp), names
+        # All candidates in their own order: no gather needed.
+        self._all = self.index.shape[0] == n and np.array_equal(self.index, np.arange(n))
 
-    def __call__(self, y: Any) -> np.ndarray:
+    def __call__(self, y: Any) -> tuple[np.ndarray, np.ndarray]:
+        """``(y, read)``: ``y`` as a float64 array and the entries the policy reads."""
         y = np.asarray(y, dtype=float)
         if y.shape != (self.n,):
             raise ValueError(
                 f"the policy takes the full candidate-measurement vector of shape ({self.n},); "
                 f"got shape {y.shape}."
             )
-        read = y[self.index]
-        if not np.all(np.isfinite(read)):
+        read = y if self._all else y[self.index]
+        if not np.isfinite(read).all():
             j = int(np.flatnonzero(~np.isfinite(read))[0])
+            name = self.names[j] if len(self.names) == len(self.index) else "#"
             raise ValueError(
-                f"measurement {self.names[j]} (entry {int(self.index[j])}) is "
+                f"measurement {name} (entry {int(self.index[j])}) is "
                 f"{float(read[j])}: a non-finite measurement the policy reads is refused (hold "
                 "the last input)."
             )
-        return y
+        return y, read
 
 
 def _check_timing(dt, substeps) -> tuple[float, int]:
@@ -240,12 +244,16 @@ class JitPolicy(_StatefulForm):
         c0 = np.asarray(policy.initial_controller_state(), dtype=float)
         self._setup(n, _read_indices(policy, n), policy.measurement_names, c0, dt, substeps)
         frozen, dt, substeps = _frozen(policy), self.dt, self.substeps
+        if self.n_controller_states == 0:
+            self._fn = jax.jit(lambda y: frozen(y))
+            u, c1 = np.asarray(self._fn(np.zeros(n))), self._c0  # compile now, and check
+        else:
 
-        def step(y, c):
-            return frozen.output(y, c), advance_controller_state(frozen, y, c, dt, substeps)
+            def step(y, c):
+                return frozen.output(y, c), advance_controller_state(frozen, y, c, dt, substeps)
 
-        self._fn = jax.jit(step)
-        u, c1 = (np.asarray(a) for a in self._fn(np.zeros(n), self._c0))  # compile now, check
+            self._fn = jax.jit(step)
+            u, c1 = (np.asarray(a) for a in self._fn(np.zeros(n), self._c0))
         if u.ndim != 1 or u.shape[0] < 1:
             raise ValueError(f"the policy must return a vector of inputs; it returned {u.shape}.")
         if c1.shape != c0.shape:
@@ -255,9 +263,12 @@ class JitPolicy(_StatefulForm):
             )
 
     def __call__(self, y: Any) -> np.ndarray:
-        u, c = self._fn(self._check(y), self._c)
+        y, _ = self._check(y)
+        if self.n_controller_states == 0:
+            return np.array(self._fn(y))  # a writable copy, not a read-only view of JAX's buffer
+        u, c = self._fn(y, self._c)
         self._c = np.array(c)
-        return np.array(u)  # a writable copy, not a read-only view of JAX's buffer
+        return np.array(u)
 
     def __repr__(self) -> str:
         return _repr("JitPolicy", self.measurement_names, _state_words(self))
@@ -371,15 +382,11 @@ class NumpyPolicy(_StatefulForm):
         n = int(policy.n_candidates)
         c0 = np.asarray(policy.initial_controller_state(), dtype=float)
         self._setup(n, w.index, policy.measurement_names, c0, dt, substeps)
-        # All candidates in their own order: no gather needed.
-        identity = w.index.shape[0] == n and np.array_equal(w.index, np.arange(n))
-        self._index = None if identity else w.index
         self._h = self.dt / self.substeps
 
     def __call__(self, y: Any) -> np.ndarray:
-        y = self._check(y)
+        _, zeta = self._check(y)
         w = self._w
-        zeta = y if self._index is None else y[self._index]
         if not self.n_controller_states:
             return w.output(w.hidden(zeta, None))
         u = w.output(w.hidden(zeta, self._c))
