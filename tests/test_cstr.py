@@ -19,7 +19,7 @@ from distil_jax.nmpc.model import casadi_measurements, casadi_rhs, casadi_stage_
 
 DT = 0.1  # NMPC sample time, min (6 s): the unstable mode (≈ 2.8 /min) needs h·λ well below 1
 HORIZON = 5.0  # min: the closed-loop objective's horizon, in training and in the comparison
-OPTIONS = dj.SolverOptions(max_steps=2048)  # an untrained policy's ignition transient is stiff
+OPTIONS = dj.SolverOptions(max_steps=2048)  # a runaway transient is stiff
 # Four start states and constant disturbances [C_Af, T_f] within the plant's ranges.
 EVAL_Z = np.array([[0.4, 345.0], [0.6, 355.0], [0.45, 358.0], [0.55, 342.0]])
 EVAL_D = np.array([[1.1, 355.0], [0.9, 345.0], [1.0, 360.0], [1.05, 340.0]])
