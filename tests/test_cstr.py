@@ -156,7 +156,9 @@ def _policy_objectives(cstr, policy) -> np.ndarray:
 @pytest.mark.slow
 def test_trained_policy_beats_the_untrained_one_and_nears_the_nmpc(cstr):
     """300 RMSProp steps of 4 closed-loop trajectories each, from states around the set point,
-    each disturbance drawn from 15 levels of its range, no noise."""
+    each disturbance drawn from 15 levels of its range, no noise. Objectives over 5 min from
+    four start-and-disturbance cases: the policies in the continuous loop (the training's
+    objective), the NMPC sampled every 6 s."""
     k1, k2 = jax.random.split(jax.random.PRNGKey(1))
     starts = jnp.stack(
         [
