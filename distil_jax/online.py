@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from collections.abc import Callable
 from typing import Any
 
@@ -102,13 +103,13 @@ class _Measurements:
 
 
 def _check_timing(dt, substeps) -> tuple[float, int]:
-    if not (isinstance(dt, int | float) and not isinstance(dt, bool) and math.isfinite(dt)):
+    if not (isinstance(dt, numbers.Real) and not isinstance(dt, bool) and math.isfinite(dt)):
         raise ValueError(f"the sample time dt must be a finite number of minutes; got {dt!r}.")
     if dt <= 0:
         raise ValueError(f"the sample time dt must be > 0 minutes; got {dt}.")
-    if not isinstance(substeps, int) or isinstance(substeps, bool) or substeps < 1:
+    if not isinstance(substeps, numbers.Integral) or isinstance(substeps, bool) or substeps < 1:
         raise ValueError(f"substeps must be a positive integer; got {substeps!r}.")
-    return float(dt), substeps
+    return float(dt), int(substeps)
 
 
 def _rk4_step(rate, c, h):

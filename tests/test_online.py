@@ -185,4 +185,3 @@ def test_non_finite_measurements_the_policy_reads_are_refused(column, bad):
         with pytest.raises(ValueError, match=rf"measurement T10 \(entry 9\) is {bad}: .*refused"):
             form(y_bad)
         np.testing.assert_allclose(form(y), policy(y), rtol=0, atol=1e-13)  # still usable
-
