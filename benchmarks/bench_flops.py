@@ -62,10 +62,10 @@ def matmul_peak(n: int = 1024, repeats: int = 5) -> float:
 
 def vector_field_flops(column, policy, noise, d) -> tuple[float, float]:
     """(flops, transcendentals) of one evaluation of the closed loop's vector field."""
-    from distil_jax import closed_loop
+    from distil_jax.closed_loop import _checks, vector_field
 
-    term = closed_loop._policy_term(column)
-    dist = closed_loop._as_sequence(d, 0.0, 1.0)
+    term = vector_field.policy_term(column)
+    dist = _checks.as_sequence(column, d)
     args = (policy, noise, dist, jnp.ones(2), -jnp.inf)
     y0 = jnp.concatenate([column.equimolar_state(), jnp.zeros(2)])
     compiled = jax.jit(lambda y: term.vf(0.0, y, args)).lower(y0).compile()
@@ -117,7 +117,7 @@ def minimal_loop(column, static, solver, z0s, noises, ds, horizon: float, n_step
     stages = int(np.max(np.nonzero(b)[0])) + 1
     a = [np.asarray(row) for row in tab.a_lower]
     c = np.asarray(tab.c)
-    term = closed_loop._joint_policy_term(column, d_shared=False)
+    term = closed_loop.vector_field.joint_policy_term(column, d_shared=False)
     B, n = z0s.shape[0], column.n_states
     y0 = jnp.concatenate([jnp.asarray(z0s).T, jnp.zeros((2, B))])
     dt = horizon / n_steps
@@ -168,14 +168,14 @@ def time_breakdown(setup, z0s, noises, ds, repeats: int) -> dict:
     max_steps = opts.max_steps or closed_loop.default_max_steps(horizon)
 
     def linear(theta):
-        sol = closed_loop._solve(
+        sol = closed_loop.options.solve(
             term,
             y0,
             theta,
             0.0,
             horizon,
             diffrax.SaveAt(t1=True),
-            closed_loop._pid(opts, joint=B > 1),
+            closed_loop.options.pid_controller(opts, joint=B > 1),
             opts,
             max_steps,
         )

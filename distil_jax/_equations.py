@@ -61,18 +61,13 @@ def vle(x: Any, alpha: Any) -> Any:
     return alpha * x / (1 + (alpha - 1) * x)
 
 
-def column_rhs(p: ColumnParams, z: Any, u: Any, d: Any, ops: ArrayOps) -> Any:
-    """dz/dt of the LV-controlled column (paper §4.1.1–4.1.2; docs/model.md "Column").
-
-    z = [x_1..x_n, M_1..M_n], u = [L_T, V_B], d = [F, z_F, q_F]. Returns [dx/dt, dM/dt].
-    """
+def column_flows(p: ColumnParams, z: Any, u: Any, d: Any, ops: ArrayOps) -> tuple[Any, ...]:
+    """The internal flows ``(V, L_trays, D, B)``: vapour leaving stages 1..n-1, liquid leaving
+    trays 2..n-1, distillate and bottoms (paper §4.1.1)."""
     n, nf = p.n_stages, p.feed_stage
-    x = z[0:n]
     M = z[n : 2 * n]
-    LT, VB = u[0], u[1]
-    F, zF, qF = d[0], d[1], d[2]
-
-    y = vle(x, p.alpha)
+    VB = u[1]
+    F, qF = d[0], d[2]
     # Vapour leaving stages 1..n-1 (constant molar flow, feed vapour joins from N_F upwards).
     above_feed = ops.const((np.arange(1, n) >= nf).astype(float))
     V = VB + (1 - qF) * F * above_feed
@@ -81,6 +76,22 @@ def column_rhs(p: ColumnParams, z: Any, u: Any, d: Any, ops: ArrayOps) -> Any:
     # Level control (LV configuration): product flows from the end holdups.
     D = p.D_s + p.K_D * (M[n - 1] - p.M0[n - 1])
     B = p.B_s + p.K_B * (M[0] - p.M0[0])
+    return V, L_trays, D, B
+
+
+def column_rhs(p: ColumnParams, z: Any, u: Any, d: Any, ops: ArrayOps) -> Any:
+    """dz/dt of the LV-controlled column (paper §4.1.1–4.1.2; docs/model.md "Column").
+
+    z = [x_1..x_n, M_1..M_n], u = [L_T, V_B], d = [F, z_F, q_F]. Returns [dx/dt, dM/dt].
+    """
+    n, nf = p.n_stages, p.feed_stage
+    x = z[0:n]
+    M = z[n : 2 * n]
+    LT = u[0]
+    F, zF = d[0], d[1]
+
+    y = vle(x, p.alpha)
+    V, L_trays, D, B = column_flows(p, z, u, d, ops)
 
     # Liquid falling from stage i+1 to stage i, for i = 1..n-1 (the last one is the reflux).
     L_down = ops.concat([L_trays, LT])

@@ -49,7 +49,8 @@ class Column(AbstractPlant):
     State ``z = [x_1..x_n, M_1..M_n]`` (light-component liquid mole fractions and holdups, kmol),
     inputs ``u = [L_T, V_B]`` (kmol/min), disturbances ``d = [F, z_F, q_F]``. Time in minutes.
 
-    Every number is a keyword argument with the paper's default (docs/model.md), e.g. Skogestad's column A is
+    Every number is a keyword argument with the paper's default (docs/model.md), e.g.
+    Skogestad's column A is
     ``Column(n_stages=41, feed_stage=21, alpha=1.5, LT_nominal=2.70629, VB_nominal=3.20629)``.
     ``L0`` (nominal liquid flows of trays 2..n-1) defaults to ``LT_nominal + q_F⁰ F⁰`` on trays
     at or below the feed and ``LT_nominal`` above it; ``V0`` (nominal vapour flow, used by the
@@ -113,51 +114,31 @@ class Column(AbstractPlant):
         x_top_ref=0.99,
         input_weight=1e-3,
     ):
-        if not isinstance(n_stages, numbers.Integral) or isinstance(n_stages, bool):
-            raise ValueError(f"n_stages must be an integer >= 3; got {n_stages!r}.")
-        if n_stages < 3:
-            raise ValueError(
-                f"n_stages must be >= 3 (reboiler, one tray, condenser); got {n_stages}."
-            )
-        if not isinstance(feed_stage, numbers.Integral) or not 2 <= feed_stage <= n_stages - 1:
-            raise ValueError(
-                f"feed_stage must be an integer tray index in 2..{n_stages - 1} "
-                f"(1 = reboiler, {n_stages} = condenser); got {feed_stage!r}."
-            )
-        n = int(n_stages)
+        n = _check_structure(n_stages, feed_stage)
         self.n_stages = n
         self.feed_stage = int(feed_stage)
-
-        _check_scalar("alpha", alpha, low=1.0, low_open=True)
-        _check_scalar("tau_L", tau_L, low=0.0, low_open=True)
-        _check_scalar("lam", lam)
-        for name, v in (("D_s", D_s), ("B_s", B_s), ("K_D", K_D), ("K_B", K_B)):
-            _check_scalar(name, v, low=0.0)
-        _check_scalar("LT_nominal", LT_nominal, low=0.0)
-        _check_scalar("VB_nominal", VB_nominal, low=0.0)
-        _check_scalar("T_bL", T_bL, low=0.0, low_open=True)
-        _check_scalar("T_bH", T_bH, low=0.0, low_open=True)
-        if is_concrete(T_bL) and is_concrete(T_bH) and not float(T_bH) > float(T_bL):
-            raise ValueError(
-                f"T_bH (heavy boiling point) must exceed T_bL; got T_bL={T_bL}, T_bH={T_bH}."
-            )
-
+        _check_scalars(
+            alpha=alpha,
+            tau_L=tau_L,
+            lam=lam,
+            D_s=D_s,
+            B_s=B_s,
+            K_D=K_D,
+            K_B=K_B,
+            LT_nominal=LT_nominal,
+            VB_nominal=VB_nominal,
+            T_bL=T_bL,
+            T_bH=T_bH,
+        )
         self.alpha = as_f64(alpha, (), "alpha")
         self.tau_L = as_f64(tau_L, (), "tau_L")
         self.lam = as_f64(lam, (), "lam")
         self.M0 = as_f64(M0, (n,), "M0", broadcast=True)
         _check_scalar("M0", self.M0, low=0.0, low_open=True)
         self.u_nominal = as_f64((LT_nominal, VB_nominal), (2,), "u_nominal")
-        d_nominal = as_f64(d_nominal, (3,), "d_nominal")
+        self.d_nominal = as_f64(d_nominal, (3,), "d_nominal")
         if L0 is None:
-            tray = np.arange(2, n)
-            if is_concrete(LT_nominal) and is_concrete(d_nominal):
-                F0, qF0 = float(d_nominal[0]), float(d_nominal[2])
-                L0 = np.where(tray <= feed_stage, float(LT_nominal) + qF0 * F0, float(LT_nominal))
-            else:
-                L0 = jnp.where(
-                    tray <= feed_stage, LT_nominal + d_nominal[2] * d_nominal[0], LT_nominal
-                )
+            L0 = _default_L0(n, self.feed_stage, LT_nominal, self.d_nominal)
         self.L0 = as_f64(L0, (n - 2,), "L0", broadcast=True)
         _check_scalar("L0", self.L0, low=0.0)
         self.V0 = as_f64(VB_nominal if V0 is None else V0, (), "V0")
@@ -170,43 +151,13 @@ class Column(AbstractPlant):
         self.T_bH = as_f64(T_bH, (), "T_bH")
         self.u_min = as_f64(u_min, (2,), "u_min")
         self.u_max = as_f64(u_max, (2,), "u_max")
-        self.d_nominal = d_nominal
         self.d_min = as_f64(d_min, (3,), "d_min")
         self.d_max = as_f64(d_max, (3,), "d_max")
         self.x_bottom_ref = as_f64(x_bottom_ref, (), "x_bottom_ref")
         self.x_top_ref = as_f64(x_top_ref, (), "x_top_ref")
         self.input_weight = as_f64(input_weight, (), "input_weight")
         _check_scalar("input_weight", self.input_weight, low=0.0)
-
-        for lo_name, hi_name, lo, hi in (
-            ("u_min", "u_max", self.u_min, self.u_max),
-            ("d_min", "d_max", self.d_min, self.d_max),
-        ):
-            if is_concrete(lo) and is_concrete(hi) and np.any(np.asarray(lo) > np.asarray(hi)):
-                raise ValueError(f"{lo_name} must be <= {hi_name} entrywise; got {lo} and {hi}.")
-        if is_concrete(self.u_min) and np.any(np.asarray(self.u_min) < 0):
-            raise ValueError(f"u_min must be >= 0 (flows are non-negative); got {self.u_min}.")
-        if is_concrete(self.d_min) and is_concrete(self.d_max):
-            lo, hi = np.asarray(self.d_min), np.asarray(self.d_max)
-            if lo[0] < 0 or lo[1] < 0 or hi[1] > 1 or lo[2] < 0 or hi[2] > 1:
-                raise ValueError(
-                    "disturbance ranges must satisfy F >= 0, 0 <= z_F <= 1, 0 <= q_F <= 1; "
-                    f"got d_min={lo}, d_max={hi}."
-                )
-            if is_concrete(self.d_nominal):
-                d0 = np.asarray(self.d_nominal)
-                if np.any(d0 < lo) or np.any(d0 > hi):
-                    raise ValueError(
-                        f"d_nominal must lie within [d_min, d_max] = [{lo.tolist()}, "
-                        f"{hi.tolist()}] entrywise; got {d0.tolist()}."
-                    )
-        if is_concrete(self.u_nominal) and is_concrete(self.u_min) and is_concrete(self.u_max):
-            u0, lo, hi = (np.asarray(a) for a in (self.u_nominal, self.u_min, self.u_max))
-            if np.any(u0 < lo) or np.any(u0 > hi):
-                raise ValueError(
-                    f"the nominal inputs [LT_nominal, VB_nominal] = {u0.tolist()} must lie within "
-                    f"[u_min, u_max] = [{lo.tolist()}, {hi.tolist()}] entrywise."
-                )
+        _check_ranges(self)
         _check_scalar("x_bottom_ref", self.x_bottom_ref, low=0.0, high=1.0)
         _check_scalar("x_top_ref", self.x_top_ref, low=0.0, high=1.0)
 
@@ -315,6 +266,12 @@ class Column(AbstractPlant):
         x, M = z[:n], z[n:]
         return jnp.all(jnp.isfinite(z)) & jnp.all((x >= 0.0) & (x <= 1.0)) & jnp.all(M > 0.0)
 
+    def is_physical_steady_state(self, z, u, d):
+        """:meth:`is_physical` and every flow non-negative: L_T, V, the tray liquids, D, B."""
+        V, L_trays, D, B = _equations.column_flows(self.params(), z, u, d, _equations.JAX_OPS)
+        flows_ok = jnp.all(V >= 0) & jnp.all(L_trays >= 0) & (D >= 0) & (B >= 0) & (u[0] >= 0)
+        return self.is_physical(z) & flows_ok
+
     def check_state_values(self, z, what: str = "z") -> None:
         """Raise ValueError unless every state in ``z`` (..., 2n) is physical: finite,
         compositions x_i in [0, 1], holdups M_i > 0. Not checked (returns) if ``z`` is traced."""
@@ -395,6 +352,77 @@ class Column(AbstractPlant):
             if ua.shape == (2,) and not np.all(np.isfinite(ua) & (ua > 0)):
                 raise ValueError(f"steady_state: u = [L_T, V_B] must be finite and > 0; got {ua}.")
         return super().steady_state(u, d, **kwargs)
+
+
+def _check_structure(n_stages, feed_stage) -> int:
+    if not isinstance(n_stages, numbers.Integral) or isinstance(n_stages, bool):
+        raise ValueError(f"n_stages must be an integer >= 3; got {n_stages!r}.")
+    if n_stages < 3:
+        raise ValueError(f"n_stages must be >= 3 (reboiler, one tray, condenser); got {n_stages}.")
+    if not isinstance(feed_stage, numbers.Integral) or not 2 <= feed_stage <= n_stages - 1:
+        raise ValueError(
+            f"feed_stage must be an integer tray index in 2..{n_stages - 1} "
+            f"(1 = reboiler, {n_stages} = condenser); got {feed_stage!r}."
+        )
+    return int(n_stages)
+
+
+def _check_scalars(*, alpha, tau_L, lam, D_s, B_s, K_D, K_B, LT_nominal, VB_nominal, T_bL, T_bH):
+    _check_scalar("alpha", alpha, low=1.0, low_open=True)
+    _check_scalar("tau_L", tau_L, low=0.0, low_open=True)
+    _check_scalar("lam", lam)
+    for name, v in (("D_s", D_s), ("B_s", B_s), ("K_D", K_D), ("K_B", K_B)):
+        _check_scalar(name, v, low=0.0)
+    _check_scalar("LT_nominal", LT_nominal, low=0.0)
+    _check_scalar("VB_nominal", VB_nominal, low=0.0)
+    _check_scalar("T_bL", T_bL, low=0.0, low_open=True)
+    _check_scalar("T_bH", T_bH, low=0.0, low_open=True)
+    if is_concrete(T_bL) and is_concrete(T_bH) and not float(T_bH) > float(T_bL):
+        raise ValueError(
+            f"T_bH (heavy boiling point) must exceed T_bL; got T_bL={T_bL}, T_bH={T_bH}."
+        )
+
+
+def _default_L0(n: int, feed_stage: int, LT_nominal, d_nominal):
+    # Nominal tray liquid flows: L_T + q_F F below and at the feed, L_T above it.
+    tray = np.arange(2, n)
+    if is_concrete(LT_nominal) and is_concrete(d_nominal):
+        F0, qF0 = float(d_nominal[0]), float(d_nominal[2])
+        return np.where(tray <= feed_stage, float(LT_nominal) + qF0 * F0, float(LT_nominal))
+    return jnp.where(tray <= feed_stage, LT_nominal + d_nominal[2] * d_nominal[0], LT_nominal)
+
+
+def _check_ranges(col: Column) -> None:
+    """Bounds ordered, flows non-negative, disturbance ranges physical, nominal values inside."""
+    for lo_name, hi_name, lo, hi in (
+        ("u_min", "u_max", col.u_min, col.u_max),
+        ("d_min", "d_max", col.d_min, col.d_max),
+    ):
+        if is_concrete(lo) and is_concrete(hi) and np.any(np.asarray(lo) > np.asarray(hi)):
+            raise ValueError(f"{lo_name} must be <= {hi_name} entrywise; got {lo} and {hi}.")
+    if is_concrete(col.u_min) and np.any(np.asarray(col.u_min) < 0):
+        raise ValueError(f"u_min must be >= 0 (flows are non-negative); got {col.u_min}.")
+    if is_concrete(col.d_min) and is_concrete(col.d_max):
+        lo, hi = np.asarray(col.d_min), np.asarray(col.d_max)
+        if lo[0] < 0 or lo[1] < 0 or hi[1] > 1 or lo[2] < 0 or hi[2] > 1:
+            raise ValueError(
+                "disturbance ranges must satisfy F >= 0, 0 <= z_F <= 1, 0 <= q_F <= 1; "
+                f"got d_min={lo}, d_max={hi}."
+            )
+        if is_concrete(col.d_nominal):
+            d0 = np.asarray(col.d_nominal)
+            if np.any(d0 < lo) or np.any(d0 > hi):
+                raise ValueError(
+                    f"d_nominal must lie within [d_min, d_max] = [{lo.tolist()}, "
+                    f"{hi.tolist()}] entrywise; got {d0.tolist()}."
+                )
+    if is_concrete(col.u_nominal) and is_concrete(col.u_min) and is_concrete(col.u_max):
+        u0, lo, hi = (np.asarray(a) for a in (col.u_nominal, col.u_min, col.u_max))
+        if np.any(u0 < lo) or np.any(u0 > hi):
+            raise ValueError(
+                f"the nominal inputs [LT_nominal, VB_nominal] = {u0.tolist()} must lie within "
+                f"[u_min, u_max] = [{lo.tolist()}, {hi.tolist()}] entrywise."
+            )
 
 
 #: Physical range of each disturbance of the column: a feed flow is not negative, a mole fraction

@@ -25,12 +25,15 @@ class SampledController(Protocol):
 
 
 class ConstantController:
-    """u = [L_T, V_B] at all times (``--controller constant:LT,VB``)."""
+    """The same inputs u at all times (for the column ``--controller constant:LT,VB``)."""
 
     def __init__(self, u):
         u = np.asarray(u, dtype=float)
-        if u.shape != (2,) or not np.all(np.isfinite(u)):
-            raise ValueError(f"a constant controller needs two finite inputs [L_T, V_B]; got {u}.")
+        if u.ndim != 1 or u.size < 1 or not np.all(np.isfinite(u)):
+            raise ValueError(
+                f"a constant controller needs a 1-D array of finite inputs (for the column "
+                f"[L_T, V_B]); got {u}."
+            )
         self.u = u
 
     def reset(self) -> None:

@@ -1,4 +1,4 @@
-"""Piecewise-constant disturbance sequences d(t) (paper §4.2.2; docs/model.md "Disturbance sequences").
+"""Piecewise-constant disturbance sequences d(t) (paper §4.2.2; docs/model.md).
 
 For the column d = [F, z_F, q_F]; a sequence of any plant holds one value per disturbance.
 

@@ -164,6 +164,11 @@ class AbstractPlant(eqx.Module):
         """Whether ``z`` is a physical state, as a JAX boolean (here: finite)."""
         return jnp.all(jnp.isfinite(z))
 
+    def is_physical_steady_state(self, z, u, d) -> Bool[Array, ""]:
+        """Whether ``z`` is a physical steady state at (u, d) (here: :meth:`is_physical`; the
+        column also requires non-negative internal and product flows)."""
+        return self.is_physical(z)
+
     def check_state_values(self, z, what: str = "z") -> None:
         """Raise ValueError unless every state in the concrete ``z`` (..., n_z) is physical
         (:meth:`is_physical`); traced values are not checked."""
@@ -272,10 +277,12 @@ def _steady_state(plant: AbstractPlant, z0, u, d, rtol, atol, t_settle):
     )
     z = root.value
     residual = jnp.max(jnp.abs(plant.rhs(z, u, d)))
-    bad = (root.result != optx.RESULTS.successful) | ~(residual <= 1e-8) | ~plant.is_physical(z)
+    physical = plant.is_physical_steady_state(z, u, d)
+    bad = (root.result != optx.RESULTS.successful) | ~(residual <= 1e-8) | ~physical
     return eqx.error_if(
         z,
         bad,
         "steady_state: no physical steady state found (Newton's method did not converge to "
-        "residual <= 1e-8 at a physical state). The inputs/disturbances may admit none.",
+        "residual <= 1e-8 at a physical state, is_physical_steady_state). The inputs/"
+        "disturbances may admit none.",
     )

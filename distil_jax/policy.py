@@ -211,21 +211,9 @@ class MLPPolicy(AbstractPolicy):
         width: int = 30,
         output_bias: str = "nominal",
     ):
-        _check_width(width)
-        if output_bias not in ("nominal", "zero"):
-            raise ValueError(f"output_bias must be 'nominal' or 'zero'; got {output_bias!r}.")
-        self.selection = select_measurements(plant, names)
-        k, w = len(self.selection), int(width)
-        k0, k1 = jax.random.split(key)
-        low, high = (np.asarray(b, dtype=float) for b in plant.policy_output_bounds())
-        self.H = jnp.ones((k,), jnp.float64)
-        self.W0 = _glorot_uniform(k0, w, k)
-        self.b0 = jnp.zeros((w,), jnp.float64)
-        self.W1 = _glorot_uniform(k1, plant.n_inputs, w)
-        self.b1 = _output_bias(plant, self.W1, low, high, output_bias)
-        self.u_low = tuple(float(v) for v in low)
-        self.u_high = tuple(float(v) for v in high)
-        self.n_candidates = plant.n_measurements
+        layers = _two_layers(plant, jax.random.split(key), names, width, 0, output_bias)
+        for name, value in layers.items():
+            setattr(self, name, value)
 
     @property
     def width(self) -> int:
@@ -287,25 +275,15 @@ class StatefulMLPPolicy(AbstractStatefulPolicy):
         output_bias: str = "nominal",
         memory_scale: float = 0.01,
     ):
-        _check_width(width)
         if not isinstance(n_memory, numbers.Integral) or isinstance(n_memory, bool) or n_memory < 1:
             raise ValueError(f"n_memory must be a positive integer; got {n_memory!r}.")
-        if output_bias not in ("nominal", "zero"):
-            raise ValueError(f"output_bias must be 'nominal' or 'zero'; got {output_bias!r}.")
-        self.selection = select_measurements(plant, names)
-        k, w, nc = len(self.selection), int(width), int(n_memory)
+        nc = int(n_memory)
         k0, k1, k2 = jax.random.split(key, 3)
-        low, high = (np.asarray(b, dtype=float) for b in plant.policy_output_bounds())
-        self.H = jnp.ones((k,), jnp.float64)
-        self.W0 = _glorot_uniform(k0, w, k + nc)
-        self.b0 = jnp.zeros((w,), jnp.float64)
-        self.W1 = _glorot_uniform(k1, plant.n_inputs, w)
-        self.b1 = _output_bias(plant, self.W1, low, high, output_bias)
-        self.Wc = float(memory_scale) * _glorot_uniform(k2, nc, w)
+        layers = _two_layers(plant, (k0, k1), names, width, nc, output_bias)
+        for name, value in layers.items():
+            setattr(self, name, value)
+        self.Wc = float(memory_scale) * _glorot_uniform(k2, nc, int(width))
         self.bc = -0.5 * jnp.sum(self.Wc, axis=1)
-        self.u_low = tuple(float(v) for v in low)
-        self.u_high = tuple(float(v) for v in high)
-        self.n_candidates = plant.n_measurements
         self.n_memory = nc
 
     @property
@@ -336,6 +314,29 @@ class StatefulMLPPolicy(AbstractStatefulPolicy):
 
     def state_rhs_batch(self, ys, cs):
         return self.state_rhs(ys, cs)
+
+
+def _two_layers(plant: AbstractPlant, keys, names, width, n_extra: int, output_bias: str) -> dict:
+    """The fields of the two-layer sigmoid network: selection, H, W0 (over the selected
+    measurements and ``n_extra`` more inputs), b0, W1, b1 and the output box."""
+    _check_width(width)
+    if output_bias not in ("nominal", "zero"):
+        raise ValueError(f"output_bias must be 'nominal' or 'zero'; got {output_bias!r}.")
+    selection = select_measurements(plant, names)
+    k, w = len(selection), int(width)
+    low, high = (np.asarray(b, dtype=float) for b in plant.policy_output_bounds())
+    W1 = _glorot_uniform(keys[1], plant.n_inputs, w)
+    return {
+        "selection": selection,
+        "H": jnp.ones((k,), jnp.float64),
+        "W0": _glorot_uniform(keys[0], w, k + n_extra),
+        "b0": jnp.zeros((w,), jnp.float64),
+        "W1": W1,
+        "b1": _output_bias(plant, W1, low, high, output_bias),
+        "u_low": tuple(float(v) for v in low),
+        "u_high": tuple(float(v) for v in high),
+        "n_candidates": plant.n_measurements,
+    }
 
 
 def _check_width(width) -> None:

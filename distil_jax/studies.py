@@ -30,9 +30,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .closed_loop import simulate_batch, simulate_sampled
-from .column import Column
 from .disturbances import DisturbanceSequence
 from .measurements import NoiseModel
+from .plant import AbstractPlant
 from .policy import AbstractPolicy
 
 __all__ = [
@@ -75,7 +75,7 @@ def _save_times(sequence: DisturbanceSequence, dt: float) -> np.ndarray:
 
 
 def evaluate_policy(
-    column: Column,
+    plant: AbstractPlant,
     policy: AbstractPolicy,
     sequence: DisturbanceSequence,
     *,
@@ -89,9 +89,9 @@ def evaluate_policy(
     """All studies of one NN policy on ``sequence`` from the equimolar start (see module doc)."""
     if n_noise < 2 or n_extreme < 1:
         raise ValueError(f"need n_noise >= 2 and n_extreme >= 1; got {n_noise}, {n_extreme}.")
-    noise_model = NoiseModel(column) if noise_model is None else noise_model
+    noise_model = NoiseModel(plant) if noise_model is None else noise_model
     ts = jnp.asarray(_save_times(sequence, dt))
-    z0 = column.equimolar_state()
+    z0 = plant.initial_state()
     k_noise, k_extreme = jax.random.split(jax.random.PRNGKey(seed))
     etas = noise_model.sample(k_noise, (n_noise,))
     extremes = noise_model.extreme(k_extreme, (n_extreme,))
@@ -100,7 +100,7 @@ def evaluate_policy(
 
     def run(noise, gain=None):
         sol = simulate_batch(
-            column,
+            plant,
             policy,
             jnp.broadcast_to(z0, (noise.shape[0], z0.shape[0])),
             sequence,
@@ -117,7 +117,7 @@ def evaluate_policy(
     J_nom, J_noise, J_ext = J[0], J[1 : 1 + n_noise], J[1 + n_noise :]
     us = np.asarray(sol.us)
     u_noise, u_ext = us[1 : 1 + n_noise], us[1 + n_noise :]
-    span = np.asarray(column.u_max - column.u_min)
+    span = np.asarray(plant.u_max - plant.u_min)
     spread = (u_noise.max(axis=0) - u_noise.min(axis=0)).mean(axis=0) / span
     spread_ext = (u_ext.max(axis=0) - u_ext.min(axis=0)).mean(axis=0) / span
     sol_gain = run(zero, jnp.asarray(gain_error, jnp.float64))
@@ -131,8 +131,8 @@ def evaluate_policy(
         "extreme_worst": float(J_ext.max()),
         "n_extreme": int(n_extreme),
         "gain_error": float(np.asarray(sol_gain.cumulative_objective)[0]),
-        "noise_band_spread": {"LT": float(spread[0]), "VB": float(spread[1])},
-        "extreme_band_spread": {"LT": float(spread_ext[0]), "VB": float(spread_ext[1])},
+        "noise_band_spread": dict(zip(plant.input_names, map(float, spread), strict=True)),
+        "extreme_band_spread": dict(zip(plant.input_names, map(float, spread_ext), strict=True)),
         "total_objective_no_noise": float(np.asarray(sol.total_objective)[0]),
         "measurements": list(policy.measurement_names),
         "wall_seconds": time.perf_counter() - wall,
@@ -156,7 +156,7 @@ def evaluate_policy(
 
 
 def evaluate_mpc(
-    column: Column,
+    plant: AbstractPlant,
     sequence: DisturbanceSequence,
     *,
     gain_error=GAIN_ERROR,
@@ -171,12 +171,12 @@ def evaluate_mpc(
     traces: dict[str, np.ndarray] = {}
     wall = time.perf_counter()
     for label, gain in (("no_noise", None), ("gain_error", gain_error)):
-        ctrl = NMPC(column, sample_time=dt, **nmpc_options)
+        ctrl = NMPC(plant, sample_time=dt, **nmpc_options)
         res = simulate_sampled(
-            column,
+            plant,
             ctrl,
             sequence,
-            column.equimolar_state(),
+            plant.initial_state(),
             dt=dt,
             gain_error=None if gain is None else jnp.asarray(gain, jnp.float64),
             progress=progress,

@@ -159,7 +159,7 @@ def test_minimal_loop_probe_is_the_fixed_step_solve_of_the_closed_loop():
         params
     )
     sol = diffrax.diffeqsolve(
-        closed_loop._joint_policy_term(col, d_shared=False),
+        closed_loop.vector_field.joint_policy_term(col, d_shared=False),
         diffrax.Bosh3(),
         0.0,
         1.0,

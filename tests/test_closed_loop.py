@@ -335,8 +335,14 @@ def test_unphysical_inputs_are_named_before_the_solve(column, policy):
     ):
         with pytest.raises(ValueError, match=match):
             run(**kw)
-    with pytest.raises(ValueError, match=r"DisturbanceSequence values: zF = 2.0"):
-        DisturbanceSequence(jnp.array([0.0, 5.0]), jnp.array([[1.0, 2.0, 1.0]] * 2))
+    with pytest.raises(ValueError, match=r"DisturbanceSequence values must be finite"):
+        DisturbanceSequence(jnp.array([0.0, 5.0]), jnp.array([[1.0, jnp.nan, 1.0]] * 2))
+    # A sequence holds any numbers; the plant names what is unphysical where it is used.
+    bad_seq = DisturbanceSequence(jnp.array([0.0, 5.0]), jnp.array([[1.0, 2.0, 1.0]] * 2))
+    with pytest.raises(ValueError, match=r"disturbances: zF = 2.0 \(row 0\)"):
+        simulate(column, policy, z0, bad_seq, ts)
+    with pytest.raises(ValueError, match=r"the disturbance sequence has 2 disturbances"):
+        simulate(column, policy, z0, DisturbanceSequence([0.0, 5.0], [[1.0, 0.5]] * 2), ts)
     with pytest.raises(ValueError, match=r"disturbances: qF = 1.5 \(row 1\)"):
         simulate_batch(column, policy, jnp.stack([z0, z0]), jnp.array([d, [1.0, 0.5, 1.5]]), ts)
     with pytest.raises(ValueError, match="z0: holdups"):
@@ -407,7 +413,7 @@ def test_bad_inputs_raise(column, policy):
 
     with pytest.raises(ValueError, match="outside the input bounds"):
         simulate_sampled(column, Bad(np.array([3.5, 1.0])), column.d_nominal, z0, 1.0)
-    with pytest.raises(ValueError, match="expected two finite inputs"):
+    with pytest.raises(ValueError, match=r"expected 2 finite inputs \[LT, VB\]"):
         simulate_sampled(column, Bad(np.array([1.0, np.nan])), column.d_nominal, z0, 1.0)
     # Unused import guard: the diffrax result enum is what `result` holds.
     assert diffrax.RESULTS.successful is not None

@@ -7,24 +7,18 @@
   NMPC alike).
 """
 
-from .continuous import (
-    ClosedLoopSolution as ClosedLoopSolution,
-    batch_objective as batch_objective,
-    simulate as simulate,
-    simulate_batch as simulate_batch,
-    trajectory_objective as trajectory_objective,
-)
-from .options import (
-    COST_START as COST_START,
-    MAX_DEFAULT_CHECKPOINTS as MAX_DEFAULT_CHECKPOINTS,
-    SolverOptions as SolverOptions,
-    default_max_steps as default_max_steps,
-)
-from .sampled import (
-    SampledResult as SampledResult,
-    sample_times as sample_times,
-    simulate_sampled as simulate_sampled,
-)
+from .continuous import ClosedLoopSolution as ClosedLoopSolution
+from .continuous import batch_objective as batch_objective
+from .continuous import simulate as simulate
+from .continuous import simulate_batch as simulate_batch
+from .continuous import trajectory_objective as trajectory_objective
+from .options import COST_START as COST_START
+from .options import MAX_DEFAULT_CHECKPOINTS as MAX_DEFAULT_CHECKPOINTS
+from .options import SolverOptions as SolverOptions
+from .options import default_max_steps as default_max_steps
+from .sampled import SampledResult as SampledResult
+from .sampled import sample_times as sample_times
+from .sampled import simulate_sampled as simulate_sampled
 from .vector_field import plant_vector_field as plant_vector_field
 
 __all__ = [

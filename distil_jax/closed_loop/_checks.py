@@ -33,8 +33,9 @@ def as_sequence(plant: AbstractPlant, disturbances) -> DisturbanceSequence:
     d = jnp.asarray(disturbances, dtype=jnp.float64)
     if d.shape != (plant.n_disturbances,):
         raise ValueError(
-            f"disturbances must be a DisturbanceSequence or d = [{', '.join(plant.disturbance_names)}]"
-            f" of shape ({plant.n_disturbances},); got shape {d.shape}."
+            "disturbances must be a DisturbanceSequence or d = "
+            f"[{', '.join(plant.disturbance_names)}] of shape ({plant.n_disturbances},); got shape "
+            f"{d.shape}."
         )
     plant.check_disturbance_values(d, "disturbances")
     # A constant sequence; its times only need to bracket the run (no interior jumps).
@@ -130,7 +131,7 @@ def result_messages(result, members) -> list[str]:
     """diffrax's message for each listed member of a (batched) result."""
     msgs = []
     for b in members:
-        item = result if b is None else jax.tree_util.tree_map(lambda a: a[b], result)
+        item = result if b is None else jax.tree_util.tree_map(lambda a, b=b: a[b], result)
         if bool(item == diffrax.RESULTS.successful):
             msgs.append("non-finite values in the solution (successful solver exit)")
         else:

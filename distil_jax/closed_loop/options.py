@@ -1,6 +1,6 @@
 """How the closed loop is integrated: :class:`SolverOptions` and the one ``diffeqsolve`` call.
 
-The defaults and the measurements behind them are in docs/training.md ("Solver") and
+The defaults and the measurements behind them are in docs/simulation.md ("Solver") and
 ``benchmarks/README.md``: Bosh3 with a PI step-size controller at rtol 1e-6, atol 1e-8, reverse
 mode through ``RecursiveCheckpointAdjoint`` with a checkpoint at every step (up to
 :data:`MAX_DEFAULT_CHECKPOINTS`), and a batch solved as one joint ODE.

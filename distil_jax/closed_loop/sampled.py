@@ -59,7 +59,9 @@ class SampledResult:
     c: np.ndarray | None = None
 
 
-def _interval_solve(plant, y, u, dist, ta, tb, cost_start, opts, max_steps, policy=None, y_meas=None):
+def _interval_solve(
+    plant, y, u, dist, ta, tb, cost_start, opts, max_steps, policy=None, y_meas=None
+):
     """The plant over [ta, tb] with the input u held (and a policy's states driven by the held
     measurement ``y_meas``); returns (y(tb), ok, steps, rejected)."""
 
@@ -119,9 +121,23 @@ def _sampled_policy_scan(plant, policy, y0, noise, gain, dist, tgrid, cost_start
     return (cat(ys, y_end), cat(u_cs, u_c_end), cat(us, u_end), cat(ds, d_end), oks, steps, rej)
 
 
+#: Most samples one sampled-data run may have (the arrays it returns hold a row per sample).
+MAX_SAMPLES = 10_000_000
+
+
 def sample_times(t0: float, t_end: float, dt: float) -> np.ndarray:
-    """Sample instants t0, t0 + dt, ... and finally t_end (the last interval may be shorter)."""
-    n = int(math.ceil((t_end - t0) / dt - 1e-9))
+    """Sample instants t0, t0 + dt, ... and finally t_end (the last interval may be shorter).
+
+    **Raises** ValueError if that is more than :data:`MAX_SAMPLES` samples.
+    """
+    count = (t_end - t0) / dt
+    if not count <= MAX_SAMPLES:
+        raise ValueError(
+            f"a run from t = {t0:g} to {t_end:g} min sampled every {dt:g} min has {count:.3g} "
+            f"samples, more than the {MAX_SAMPLES:,} a run may have; shorten it or sample less "
+            "often."
+        )
+    n = int(math.ceil(count - 1e-9))
     grid = t0 + dt * np.arange(n + 1, dtype=float)
     grid[-1] = t_end
     return grid
@@ -189,19 +205,7 @@ def simulate_sampled(
     n = plant.n_states
 
     if isinstance(controller, AbstractPolicy):
-        c0 = controller.initial_controller_state()
-        y0 = jnp.concatenate([z0, jnp.zeros(2), c0])
-        out = _sampled_policy_scan(
-            plant, controller, y0, noise, gain, dist, jnp.asarray(grid), cs, opts, max_steps
-        )
-        ys, u_cs, us, ds, oks, steps, rej = (np.asarray(a) for a in out)
-        ctrl_seconds = np.zeros(grid.shape[0])
-        if not oks.all():
-            k = int(np.flatnonzero(~oks)[0])
-            raise SolverFailure(
-                f"simulate_sampled: plant solve failed on [{grid[k]:g}, {grid[k + 1]:g}] min "
-                f"(and {int((~oks).sum()) - 1} later intervals)."
-            )
+        out = _run_policy(plant, controller, z0, noise, gain, dist, grid, cs, opts, max_steps)
     else:
         if not (callable(controller) and hasattr(controller, "reset")):
             raise TypeError(
@@ -209,9 +213,10 @@ def simulate_sampled(
                 f"__call__(t, z, y, d)); got {type(controller).__name__}."
             )
         loop = _PythonLoop(plant, controller, noise, gain, dist, grid, cs, opts, max_steps)
-        ys, u_cs, us, ds, ctrl_seconds, steps, rej = loop.run(
+        out = loop.run(
             jnp.concatenate([z0, jnp.zeros(2)]), clip_tolerance, as_progress_meter(progress)
         )
+    ys, u_cs, us, ds, ctrl_seconds, steps, rej = out
 
     return SampledResult(
         t=grid,
@@ -231,6 +236,22 @@ def simulate_sampled(
             "solve_seconds": time.perf_counter() - wall,
         },
     )
+
+
+def _run_policy(plant, policy, z0, noise, gain, dist, grid, cs, opts, max_steps):
+    """A JAX policy in one jitted scan; the outputs as NumPy arrays (as :class:`_PythonLoop`)."""
+    y0 = jnp.concatenate([z0, jnp.zeros(2), policy.initial_controller_state()])
+    out = _sampled_policy_scan(
+        plant, policy, y0, noise, gain, dist, jnp.asarray(grid), cs, opts, max_steps
+    )
+    ys, u_cs, us, ds, oks, steps, rej = (np.asarray(a) for a in out)
+    if not oks.all():
+        k = int(np.flatnonzero(~oks)[0])
+        raise SolverFailure(
+            f"simulate_sampled: plant solve failed on [{grid[k]:g}, {grid[k + 1]:g}] min "
+            f"(and {int((~oks).sum()) - 1} later intervals)."
+        )
+    return ys, u_cs, us, ds, np.zeros(grid.shape[0]), steps, rej
 
 
 class _PythonLoop:
@@ -279,8 +300,15 @@ class _PythonLoop:
                 if k == N:
                     break
                 y, ok, st, rj = _interval_solve_jit(
-                    plant, y, jnp.asarray(us[k]), self.dist, jnp.asarray(grid[k]),
-                    jnp.asarray(grid[k + 1]), self.cs, self.opts, self.max_steps,
+                    plant,
+                    y,
+                    jnp.asarray(us[k]),
+                    self.dist,
+                    jnp.asarray(grid[k]),
+                    jnp.asarray(grid[k + 1]),
+                    self.cs,
+                    self.opts,
+                    self.max_steps,
                 )
                 steps[k], rej[k] = int(st), int(rj)
                 if not bool(ok):
