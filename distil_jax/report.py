@@ -13,7 +13,14 @@ from . import plots
 from .column import Column
 from .studies import PAPER_SELECTION, PAPER_TABLE5, PolicyEvaluation
 
-__all__ = ["LABELS", "results_markdown", "draw_policy_figures", "findings"]
+__all__ = [
+    "LABELS",
+    "results_markdown",
+    "objective_table",
+    "draw_policy_figures",
+    "draw_study_figures",
+    "findings",
+]
 
 LABELS = {
     "mpc": "κ_mpc",
@@ -22,8 +29,10 @@ LABELS = {
     "reg": "κ_reg",
     "sel": "κ_sel",
 }
+_ORDER = ("mpc", "all_nonoise", "all", "sel", "reg")  # the rows of results.md's tables
 _PAPER_RATIO = {"all": 1.21, "sel": 1.14, "reg": 1.87}
 _GOALS = {"all": 1.15, "sel": 1.10, "reg": 1.50}
+_STUDIES = ("no_noise", "one_noise", "mean_noise", "extreme_mean", "extreme_worst", "gain_error")
 
 
 def _f(v, digits=4) -> str:
@@ -62,40 +71,46 @@ def findings(controllers: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def results_markdown(results: Mapping[str, Any]) -> str:
-    """results.md: our table beside the paper's Table 5, ratios to κ_mpc, goals, findings."""
-    ctrl = results["controllers"]
-    mpc = ctrl["mpc"]["no_noise"]
+# ----------------------------------------------------------------------------- results.md
+
+
+def _header(results: Mapping[str, Any]) -> list[str]:
+    """The title, the quick preset's banner and the run's line."""
     quick = results.get("quick", False)
-    lines = []
     title = "# distil_jax reproduction of Turan & Jäschke"
-    lines.append(title + (" — QUICK PRESET (not the paper's settings)" if quick else ""))
-    lines.append("")
+    lines = [title + (" — QUICK PRESET (not the paper's settings)" if quick else ""), ""]
     if quick:
-        lines.append(
+        lines += [
             "> **Quick preset**: short sequences and few training iterations, for CI and a first "
-            "look. The numbers below are NOT comparable with the paper; run the full preset."
-        )
-        lines.append("")
+            "look. The numbers below are NOT comparable with the paper; run the full preset.",
+            "",
+        ]
     meta = results.get("run", {})
-    lines.append(
+    lines += [
         f"Run: preset `{results.get('preset')}`, seed {results.get('seed')}, wall time "
         f"{meta.get('wall_seconds', float('nan')) / 60:.1f} min on {meta.get('machine', '?')}; "
-        f"distil_jax {meta.get('version', '?')}, jax {meta.get('jax', '?')}."
-    )
-    lines.append("")
-    lines.append("## Cumulative objective on the test sequence (from t = 15 min)")
-    lines.append("")
-    lines.append(
+        f"distil_jax {meta.get('version', '?')}, jax {meta.get('jax', '?')}.",
+        "",
+    ]
+    return lines
+
+
+def objective_table(controllers: Mapping[str, Mapping[str, Any]]) -> str:
+    """The headline table: each controller's cumulative objectives beside the paper's Table 5.
+
+    **Arguments:** `controllers`, results.json's ``controllers`` (κ_mpc's included).
+
+    **Returns** the Markdown table (no trailing newline).
+    """
+    mpc = controllers["mpc"]["no_noise"]
+    lines = [
         "| controller | no noise | one noise realisation | mean over noise (n) | "
         "extreme mean / worst | gain error [1.1, 0.9] | ratio to κ_mpc (no noise) | "
-        "paper: no noise / one / mean | paper ratio |"
-    )
-    lines.append("|---|---|---|---|---|---|---|---|---|")
-    for key in ("mpc", "all_nonoise", "all", "sel", "reg"):
-        if key not in ctrl:
-            continue
-        m = ctrl[key]
+        "paper: no noise / one / mean | paper ratio |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for key in (k for k in _ORDER if k in controllers):
+        m = controllers[key]
         paper = PAPER_TABLE5.get(key, {})
         mean = f"{_f(m['mean_noise'])} ({m['n_noise']})" if "mean_noise" in m else "–"
         ext = f"{_f(m['extreme_mean'])} / {_f(m['extreme_worst'])}" if "extreme_mean" in m else "–"
@@ -105,88 +120,118 @@ def results_markdown(results: Mapping[str, Any]) -> str:
             f"{_f(m.get('gain_error'))} | {_f(m['no_noise'] / mpc, 3)} | {paper_cells} | "
             f"{_f(_PAPER_RATIO.get(key, 1.0 if key == 'mpc' else None), 2)} |"
         )
-    lines.append("")
-    lines.append("### Ratios to κ_mpc (no noise) for every study")
-    lines.append("")
-    lines.append(
+    return "\n".join(lines)
+
+
+def _ratio_table(controllers: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    lines = [
+        "### Ratios to κ_mpc (no noise) for every study",
+        "",
         "| controller | no noise | one noise | mean noise | extreme mean | extreme worst "
-        "| gain error |"
-    )
-    lines.append("|---|---|---|---|---|---|---|")
-    for key in ("mpc", "all_nonoise", "all", "sel", "reg"):
-        if key not in ctrl:
-            continue
-        r = ctrl[key].get("ratio_to_mpc", {})
-        cells = " | ".join(
-            _f(r.get(k), 3)
-            for k in (
-                "no_noise",
-                "one_noise",
-                "mean_noise",
-                "extreme_mean",
-                "extreme_worst",
-                "gain_error",
-            )
-        )
-        lines.append(f"| {LABELS[key]} | {cells} |")
-    lines.append("")
-    lines.append("### Goals (ratio to κ_mpc, no noise)")
-    lines.append("")
-    lines.append("| policy | ours | goal | paper | met |")
-    lines.append("|---|---|---|---|---|")
+        "| gain error |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for key in (k for k in _ORDER if k in controllers):
+        r = controllers[key].get("ratio_to_mpc", {})
+        lines.append(f"| {LABELS[key]} | {' | '.join(_f(r.get(k), 3) for k in _STUDIES)} |")
+    return lines + [""]
+
+
+def _goals_table(controllers: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    mpc = controllers["mpc"]["no_noise"]
+    lines = [
+        "### Goals (ratio to κ_mpc, no noise)",
+        "",
+        "| policy | ours | goal | paper | met |",
+        "|---|---|---|---|---|",
+    ]
     for key, goal in _GOALS.items():
-        if key in ctrl:
-            r = ctrl[key]["no_noise"] / mpc
+        if key in controllers:
+            r = controllers[key]["no_noise"] / mpc
             lines.append(
                 f"| {LABELS[key]} | {r:.3f} | ≤ {goal:.2f} | {_PAPER_RATIO[key]:.2f} | "
                 f"{'yes' if r <= goal else f'no (by {r - goal:.3f})'} |"
             )
-    lines.append("")
+    return lines + [""]
+
+
+def _selection(results: Mapping[str, Any]) -> list[str]:
+    """κ_reg's selected measurements beside the paper's, and the λ1 deviation."""
+    lines = []
     sel = results.get("selected_measurements", {})
     if sel:
-        lines.append("## κ_reg's selected measurements")
-        lines.append("")
-        lines.append(f"- this run ({len(sel.get('reg', []))}): {', '.join(sel.get('reg', []))}")
-        lines.append(f"- paper ({len(PAPER_SELECTION)}): {', '.join(PAPER_SELECTION)}")
-        common = sorted(set(sel.get("reg", [])) & set(PAPER_SELECTION), key=_order)
-        lines.append(f"- in both: {', '.join(common) or '—'}")
-        lines.append("")
+        ours = sel.get("reg", [])
+        common = sorted(set(ours) & set(PAPER_SELECTION), key=_order)
+        lines += [
+            "## κ_reg's selected measurements",
+            "",
+            f"- this run ({len(ours)}): {', '.join(ours)}",
+            f"- paper ({len(PAPER_SELECTION)}): {', '.join(PAPER_SELECTION)}",
+            f"- in both: {', '.join(common) or '—'}",
+            "",
+        ]
     dev = results.get("deviations", {}).get("reg_l1")
     if dev:
-        lines.append(
+        lines += [
             f"Note: κ_reg was trained with λ1 = {dev['used']:g} (the paper: {dev['spec']:g}): "
-            f"{dev['why']}."
+            f"{dev['why']}.",
+            "",
+        ]
+    return lines
+
+
+def _findings_section(fnd: Mapping[str, Any]) -> list[str]:
+    """The paper's qualitative findings with their verdicts (:func:`findings`)."""
+    if not fnd:
+        return []
+    lines = ["## Qualitative findings of the paper, checked", ""]
+    g = fnd.get("sel_most_robust_to_gain_error")
+    if g:
+        vals = ", ".join(f"{LABELS[k]} {v:.4f}" for k, v in g["gain_error_objective"].items())
+        lines.append(
+            f"- κ_sel more robust than κ_all and κ_reg under the gain error: "
+            f"**{'holds' if g['holds'] else 'does not hold'}** ({vals})."
         )
-        lines.append("")
-    fnd = results.get("findings", {})
-    if fnd:
-        lines.append("## Qualitative findings of the paper, checked")
-        lines.append("")
-        g = fnd.get("sel_most_robust_to_gain_error")
-        if g:
-            vals = ", ".join(f"{LABELS[k]} {v:.4f}" for k, v in g["gain_error_objective"].items())
-            lines.append(
-                f"- κ_sel more robust than κ_all and κ_reg under the gain error: "
-                f"**{'holds' if g['holds'] else 'does not hold'}** ({vals})."
-            )
-        s = fnd.get("all_nonoise_more_noise_sensitive")
-        if s:
-            lines.append(
-                "- κ_all^no-noise's outputs more sensitive to noise than κ_all's (time-mean "
-                "range of the outputs over the noise realisations, fraction of the input span): "
-                f"**{s['verdict']}** — κ_all^no-noise L_T "
-                f"{s['spread_all_nonoise']['LT']:.4f}, V_B {s['spread_all_nonoise']['VB']:.4f}; "
-                f"κ_all L_T {s['spread_all']['LT']:.4f}, V_B {s['spread_all']['VB']:.4f} "
-                f"(ratio {s['ratio']:.2f})."
-            )
-        lines.append("")
-    figs = results.get("figures", [])
-    if figs:
-        lines.append("## Figures")
-        lines.append("")
-        for f in figs:
-            lines.append(f"- `figures/{os.path.basename(f)}`")
-        lines.append("")
+    s = fnd.get("all_nonoise_more_noise_sensitive")
+    if s:
+        lines.append(
+            "- κ_all^no-noise's outputs more sensitive to noise than κ_all's (time-mean "
+            "range of the outputs over the noise realisations, fraction of the input span): "
+            f"**{s['verdict']}** — κ_all^no-noise L_T "
+            f"{s['spread_all_nonoise']['LT']:.4f}, V_B {s['spread_all_nonoise']['VB']:.4f}; "
+            f"κ_all L_T {s['spread_all']['LT']:.4f}, V_B {s['spread_all']['VB']:.4f} "
+            f"(ratio {s['ratio']:.2f})."
+        )
+    return lines + [""]
+
+
+def _figure_list(figs: list[str]) -> list[str]:
+    if not figs:
+        return []
+    return ["## Figures", "", *(f"- `figures/{os.path.basename(f)}`" for f in figs), ""]
+
+
+def results_markdown(results: Mapping[str, Any]) -> str:
+    """results.md: our table beside the paper's Table 5, ratios to κ_mpc, goals, findings.
+
+    **Arguments:** `results`, the dictionary :func:`distil_jax.reproduce.reproduce` returns (and
+    writes to results.json).
+
+    **Returns** the Markdown text.
+    """
+    ctrl = results["controllers"]
+    lines = [
+        *_header(results),
+        "## Cumulative objective on the test sequence (from t = 15 min)",
+        "",
+        objective_table(ctrl),
+        "",
+        *_ratio_table(ctrl),
+        *_goals_table(ctrl),
+        *_selection(results),
+        *_findings_section(results.get("findings", {})),
+        *_figure_list(results.get("figures", [])),
+    ]
     return "\n".join(lines)
 
 
@@ -194,6 +239,78 @@ def _order(name: str) -> tuple[int, int]:
     if name.startswith("T") and name[1:].isdigit():
         return (0, int(name[1:]))
     return (1, ("F", "TF", "qF", "M1").index(name) if name in ("F", "TF", "qF", "M1") else 9)
+
+
+# ----------------------------------------------------------------------------- the figures
+
+
+def _input_figures(fig_dir, column, sequences, region, quick) -> list[str]:
+    """The two disturbance sequences (test first) and the operating region."""
+    from .disturbances import plot_disturbances
+    from .region import plot_region_violin
+
+    paths = []
+    for kind in ("test", "train"):
+        path = os.path.join(fig_dir, f"disturbances_{kind}.png")
+        title = ("test" if kind == "test" else "training") + " disturbance sequence"
+        plot_disturbances(
+            sequences[kind], path, plant=column, title=title + (" (quick)" if quick else "")
+        )
+        paths.append(path)
+    path = os.path.join(fig_dir, "region_violin.png")
+    plot_region_violin(region, path, column=column)
+    return paths + [path]
+
+
+def _comparison_figures(fig_dir, column, evals, loss_histories, selected) -> list[str]:
+    """The gain-error runs, the training losses and κ_reg's selection against the paper's."""
+    gain_runs = {
+        LABELS[k]: (evals[k].traces["t"], evals[k].traces["z_gain_error"])
+        for k in ("mpc", "all", "reg", "sel")
+    }
+    gain = plots.plot_gain_mismatch(column, gain_runs, title="input gain error [1.1 L_T, 0.9 V_B]")
+    losses = plots.plot_loss_curves({LABELS[k]: h for k, h in loss_histories.items()})
+    selection = plots.plot_selected_measurements(column, selected, reference=PAPER_SELECTION)
+    return [
+        plots.save(gain, os.path.join(fig_dir, "gain_error.png")),
+        plots.save(losses, os.path.join(fig_dir, "training_loss.png")),
+        plots.save(selection, os.path.join(fig_dir, "reg_selection.png")),
+    ]
+
+
+def draw_study_figures(
+    column: Column,
+    fig_dir: str,
+    *,
+    sequences: Mapping[str, Any],
+    region: Any,
+    evals: Mapping[str, PolicyEvaluation],
+    used: Mapping[str, list[str]],
+    loss_histories: Mapping[str, list],
+    selected: list[str],
+    quick: bool = False,
+) -> list[str]:
+    """Every figure of the study (docs/studies.md), saved as PNG under ``fig_dir``.
+
+    **Arguments:**
+
+    - `column`: the plant.
+    - `fig_dir`: the figures' directory.
+    - `sequences`: the ``"train"`` and ``"test"`` disturbance sequences.
+    - `region`: the operating region (:func:`distil_jax.region.build_region`).
+    - `evals`: each controller's studies, κ_mpc's (``"mpc"``) and the four policies'.
+    - `used`: each policy's measurement names.
+    - `loss_histories`: each policy's training loss history.
+    - `selected`: κ_reg's selected measurements.
+    - `quick`: label the sequences' figures as the quick preset's.
+
+    **Returns** the paths written: the sequences and the region, each controller's
+    (:func:`draw_policy_figures`), then the comparisons.
+    """
+    paths = _input_figures(fig_dir, column, sequences, region, quick)
+    for name, ev in evals.items():
+        paths += draw_policy_figures(column, name, ev, fig_dir, used=used.get(name))
+    return paths + _comparison_figures(fig_dir, column, evals, loss_histories, selected)
 
 
 def draw_policy_figures(

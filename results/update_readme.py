@@ -1,85 +1,93 @@
-"""Write the README's results section from results/paper/results.json (run after a full study
-has been copied to results/paper/): ``python results/update_readme.py``."""
+"""Write README.md's results section from results/paper/results.json: the headline table (our
+cumulative objectives beside the paper's Table 5), κ_reg's selection, the findings' verdicts and
+two figures. Run after a full study has been copied to results/paper/:
+``python results/update_readme.py``."""
 
 import json
 import pathlib
+import sys
+import textwrap
+
+from distil_jax.report import objective_table
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 START, END = "<!-- RESULTS START -->", "<!-- RESULTS END -->"
+README_LIMIT = 10_000  # characters: the README is a user's page
+
+INTRO = """## Results
+
+The full study, `distil-jax reproduce --out DIR`, is committed in `results/paper/` (policies,
+sequences, region, figures). Cumulative objective on the test sequence (from t = 15 min); our
+test sequence differs from the paper's, so compare the **ratios to κ_mpc** on the same sequence.
+Every study, the findings and the figures:
+[`results/paper/results.md`](results/paper/results.md)."""
+
+FIGURES = """| | |
+|---|---|
+| ![temperature_mpc](results/paper/figures/temperature_mpc.png) | \
+![temperature_sel](results/paper/figures/temperature_sel.png) |"""
 
 
-def section(r: dict, md: str) -> str:
-    table = md[md.index("| controller | no noise | one noise") : md.index("### Ratios")].strip()
-    goals = md[md.index("| policy | ours | goal") : md.index("## κ_reg's selected")].strip()
-    c = r["controllers"]
-    ge = {k: c[k]["gain_error"] / c["mpc"]["gain_error"] for k in ("all", "sel", "reg")}
-    f = r["findings"]
-    noise = f["all_nonoise_more_noise_sensitive"]
-    robust = f["sel_most_robust_to_gain_error"]
+def _names(names: list[str], last: str = " and ") -> str:
+    """``T1, T3 and F`` (``last`` before the last name), with q_F for qF."""
+    names = ["q_F" if n == "qF" else n for n in names]
+    return names[0] if len(names) == 1 else f"{', '.join(names[:-1])}{last}{names[-1]}"
+
+
+def _selection_and_findings(r: dict) -> str:
+    """κ_reg's selection against the paper's, and the verdicts of the paper's two findings."""
     sel = r["selected_measurements"]
-    schedule = " then ".join(
-        f"{it} iterations at minibatch {b}" for it, b in r["preset_settings"]["schedule"]
+    dev = r["deviations"]["reg_l1"]
+    text = (
+        f"κ_reg selected {_names(sel['reg'])} (the paper: {_names(sel['paper'], ', ')}), "
+        f"trained with λ1 = {dev['used']:g}"
     )
-    note = f"Note: {r['run_note']}." if r.get("run_note") else ""
-    reg_sched = r["preset_settings"].get("reg_schedule") or r["preset_settings"]["schedule"]
-    reg_schedule = " then ".join(f"{it} at minibatch {b}" for it, b in reg_sched)
-    pairs = [
-        ("disturbances_test", "region_violin"),
-        ("temperature_mpc", "temperature_all"),
-        ("temperature_sel", "temperature_reg"),
-        ("noise_output_all", "gain_error"),
-    ]
-    figures = "| | |\n|---|---|\n" + "\n".join(
-        f"| ![{a}](results/paper/figures/{a}.png) | ![{b}](results/paper/figures/{b}.png) |"
-        for a, b in pairs
-    )
-    return f"""## Results of the full study (committed in `results/paper/`)
+    if dev["used"] != dev["spec"]:
+        text += (
+            f" instead of the paper's {dev['spec']:g}, with which nothing is selected "
+            "([docs/training.md](docs/training.md#the-studys-preset))"
+        )
+    robust = r["findings"]["sel_most_robust_to_gain_error"]["holds"]
+    noise = r["findings"]["all_nonoise_more_noise_sensitive"]
+    if robust and noise["holds"]:
+        text += (
+            ". The paper's findings hold: κ_sel is the most robust to the gain error, and "
+            "κ_all^no-noise's inputs are more sensitive to noise than κ_all's."
+        )
+    else:
+        text += (
+            ". The paper's findings, checked: κ_sel the most robust to the gain error — "
+            f"**{'holds' if robust else 'does not hold'}**; κ_all^no-noise's inputs more "
+            f"sensitive to noise than κ_all's — **{noise['verdict']}**."
+        )
+    return textwrap.fill(text, width=99, break_long_words=False, break_on_hyphens=False)
 
-`distil-jax reproduce --out DIR` (copied here without its `evaluations/` cache) on this
-project's machine ({r["run"]["machine"]}), wall time
-{r["run"]["wall_seconds"] / 60:.1f} min, distil_jax {r["run"]["version"]}, jax {r["run"]["jax"]}.
-Our test sequence (seed 2, 100 changes, {r["sequences"]["test_t_end"]:.0f} min) differs from
-the paper's, so compare the **ratios to κ_mpc** on the same sequence. {note} The full table, every
-study and the findings: [`results/paper/results.md`](results/paper/results.md).
 
-{table}
+def section(r: dict) -> str:
+    """The results section (between the markers) from a study's results.json."""
+    table = objective_table(r["controllers"])
+    return f"{INTRO}\n\n{table}\n\n{_selection_and_findings(r)}\n\n{FIGURES}\n"
 
-{goals}
 
-* **κ_reg** selected {len(sel["reg"])} measurements ({", ".join(sel["reg"])}; the paper:
-  {", ".join(sel["paper"])}) with λ1 = {r["deviations"]["reg_l1"]["used"]:g}: SPEC's 0.01 drives
-  every |H| to RMSProp's noise floor, so nothing is selected (measured; see
-  `distil_jax/reproduce.py`).
-* **Gain error [1.1 L_T, 0.9 V_B]**: objective relative to κ_mpc's under the same error
-  ×{ge["all"]:.1f} (κ_all), ×{ge["sel"]:.1f} (κ_sel), ×{ge["reg"]:.1f} (κ_reg); κ_sel more robust
-  than κ_all and κ_reg: **{"holds" if robust["holds"] else "does not hold"}**.
-* **Noise sensitivity**: κ_all^no-noise's outputs vs κ_all's (time-mean band over 100
-  realisations, fraction of the input span, ratio {noise["ratio"]:.2f}): **{noise["verdict"]}**.
-* **Training runs tried** (ratios on the same test sequence): the paper's 2000 + 750 iterations
-  at minibatch 1 → 2 gave 1.48 (κ_all^no-noise); at 4 → 8, 1.13–1.20 (κ_all), 1.38–1.59 (κ_sel),
-  3.06 (κ_reg) with the losses still falling; 5000 + 1000 at 4 → 8 gave 1.08 (κ_all) and 1.27
-  (κ_sel), and κ_reg retrained for 5000 + 1000 on the same selection 1.29, where its retrain of
-  2000 + 750 had given 3.06; this run: {schedule} (κ_reg: the penalised phase {reg_schedule},
-  see above, then the retrain on the selected measurements as the others).
+def update(readme: pathlib.Path, results: pathlib.Path) -> str:
+    """Rewrite ``readme``'s results section from ``results`` (a results.json); returns the text.
 
-{figures}
-
-The committed policies run directly, e.g. `distil-jax simulate --controller
-results/paper/policies/sel --disturbances results/paper/sequences/test.csv --noise sample
---out sel.csv`.
-"""
+    Raises ``ValueError`` if the markers are missing or the README would exceed 10,000 characters.
+    """
+    text = readme.read_text()
+    if START not in text or END not in text:
+        raise ValueError(f"{readme} has no {START} ... {END} markers")
+    a, b = text.index(START) + len(START), text.index(END)
+    new = text[:a] + "\n" + section(json.loads(results.read_text())) + text[b:]
+    if len(new) > README_LIMIT:
+        raise ValueError(f"{readme} would be {len(new)} characters (> {README_LIMIT})")
+    readme.write_text(new)
+    return new
 
 
 def main() -> None:
-    paper = ROOT / "results" / "paper"
-    r = json.loads((paper / "results.json").read_text())
-    state = json.loads((paper / "reproduce.json").read_text())
-    r["run_note"] = state.get("note", "")
-    md = (paper / "results.md").read_text()
-    readme = ROOT / "README.md"
-    text = readme.read_text()
-    a, b = text.index(START) + len(START), text.index(END)
-    readme.write_text(text[:a] + "\n" + section(r, md) + text[b:])
+    readme = pathlib.Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT / "README.md"
+    update(readme, ROOT / "results" / "paper" / "results.json")
 
 
 if __name__ == "__main__":
