@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+from typing import Any, NamedTuple
 
 from ..errors import check_seed
 from ._args import floats
@@ -87,26 +88,25 @@ def parse_controller(spec: str, column):
     return "policy", policy
 
 
-def run(args) -> int:
-    import io
+class _Run(NamedTuple):
+    """One closed-loop run as the command writes it: the rows, the objectives and, for a policy
+    with internal states, its states c at the end (empty otherwise)."""
 
-    import jax
-    import jax.numpy as jnp
+    t: Any
+    z: Any
+    u: Any
+    d: Any
+    cumulative: float
+    total: float
+    c_end: Any
+
+
+def _checked_end(args, seq) -> float:
+    """The run's end in minutes: ``--t-end`` (default the sequence's last row), checked."""
     import numpy as np
 
-    from .._io import atomic_write, check_output_file
-    from ..closed_loop import COST_START, sample_times, simulate, simulate_sampled
-    from ..column import Column
-    from ..disturbances import read_disturbances
-    from ..errors import SolverFailure, UserInputError
-    from ..measurements import NoiseModel
+    from ..errors import UserInputError
 
-    check_output_file(
-        args.out, what="--out", force=args.force, protect=(args.disturbances,), force_word="--force"
-    )
-    check_seed(args.seed, "--seed")
-    column = Column()
-    seq = read_disturbances(args.disturbances)
     t_end = float(seq.t_end) if args.t_end is None else float(args.t_end)
     if not (np.isfinite(t_end) and t_end > 0):
         raise UserInputError(f"--t-end must be > 0 minutes; got {args.t_end}.")
@@ -116,53 +116,94 @@ def run(args) -> int:
             f"t = {float(seq.t_end):g} min, marks the end of the run); give --t-end <= "
             f"{float(seq.t_end):g} or extend the sequence."
         )
-    gain = None if args.gain_error is None else floats(args.gain_error, 2, "--gain-error")
+    return t_end
+
+
+def _checked_gain(spec: str | None) -> list[float] | None:
+    """The ``--gain-error`` factors (GL, GV), each > 0, or None."""
+    from ..errors import UserInputError
+
+    gain = None if spec is None else floats(spec, 2, "--gain-error")
     if gain is not None and not all(g > 0 for g in gain):
-        raise UserInputError(f"--gain-error factors must be > 0; got {args.gain_error}.")
-    kind, controller = parse_controller(args.controller, column)
-    key = jax.random.PRNGKey(args.seed)
+        raise UserInputError(f"--gain-error factors must be > 0; got {spec}.")
+    return gain
+
+
+def _noise(column, kind: str, seed: int):
+    """The held measurement noise for ``--noise`` ``kind`` (none, sample or extreme)."""
+    import jax
+
+    from ..measurements import NoiseModel
+
+    key = jax.random.PRNGKey(seed)
     noise_model = NoiseModel(column)
-    noise = {
+    return {
         "none": lambda: noise_model.zeros(),
         "sample": lambda: noise_model.sample(key),
         "extreme": lambda: noise_model.extreme(key),
-    }[args.noise]()
+    }[kind]()
+
+
+def _run_policy(args, column, policy, seq, t_end, noise, gain) -> _Run:
+    """A saved policy in the continuous closed loop, sampled every ``DT`` for the CSV."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from ..closed_loop import COST_START, sample_times, simulate
+    from ..errors import SolverFailure
+
+    ts = jnp.asarray(sample_times(0.0, t_end, DT))
     z0 = column.equimolar_state()
-    if kind == "policy":
-        ts = jnp.asarray(sample_times(0.0, t_end, DT))
-        try:
-            sol = simulate(
-                column, controller, z0, seq, ts, noise=noise, gain_error=gain, cost_start=COST_START
-            )
-        except SolverFailure as err:  # say it in the command line's terms
-            reason = "; ".join(err.reasons) or str(err)
-            raise SolverFailure(
-                f"the closed loop could not be integrated to t = {t_end:g} min ({reason})"
-                + (
-                    f"; with --gain-error {args.gain_error} the applied inputs may leave the "
-                    "range where the column model can be integrated."
-                    if gain is not None
-                    else "."
-                )
-            ) from None
-        t, z, u, d = (np.asarray(a) for a in (sol.ts, sol.zs, sol.us, sol.ds))
-        cumulative, total = float(sol.cumulative_objective), float(sol.total_objective)
-        c_end = np.asarray(sol.cs)[-1]
-    else:
-        res = simulate_sampled(
-            column,
-            controller,
-            seq,
-            z0,
-            t_end,
-            dt=DT,
-            noise=noise,
-            gain_error=gain,
-            cost_start=COST_START,
-            progress=args.progress,
+    try:
+        sol = simulate(
+            column, policy, z0, seq, ts, noise=noise, gain_error=gain, cost_start=COST_START
         )
-        t, z, u, d = res.t, res.z, res.u, res.d
-        cumulative, total = res.cumulative_objective, res.total_objective
+    except SolverFailure as err:  # say it in the command line's terms
+        reason = "; ".join(err.reasons) or str(err)
+        raise SolverFailure(
+            f"the closed loop could not be integrated to t = {t_end:g} min ({reason})"
+            + (
+                f"; with --gain-error {args.gain_error} the applied inputs may leave the "
+                "range where the column model can be integrated."
+                if gain is not None
+                else "."
+            )
+        ) from None
+    t, z, u, d = (np.asarray(a) for a in (sol.ts, sol.zs, sol.us, sol.ds))
+    cumulative, total = float(sol.cumulative_objective), float(sol.total_objective)
+    return _Run(t, z, u, d, cumulative, total, np.asarray(sol.cs)[-1])
+
+
+def _run_sampled(args, column, controller, seq, t_end, noise, gain) -> _Run:
+    """The NMPC or a constant input, sampled every ``DT`` with its output held."""
+    import numpy as np
+
+    from ..closed_loop import COST_START, simulate_sampled
+
+    res = simulate_sampled(
+        column,
+        controller,
+        seq,
+        column.equimolar_state(),
+        t_end,
+        dt=DT,
+        noise=noise,
+        gain_error=gain,
+        cost_start=COST_START,
+        progress=args.progress,
+    )
+    empty = np.zeros((0,))
+    return _Run(res.t, res.z, res.u, res.d, res.cumulative_objective, res.total_objective, empty)
+
+
+def _write_csv(path: str, column, run: _Run) -> int:
+    """Write the run's rows to ``path`` atomically (header in the module doc); returns the count."""
+    import io
+
+    import numpy as np
+
+    from .._io import atomic_write
+
     n = column.n_stages
     header = (
         ["t"]
@@ -170,36 +211,62 @@ def run(args) -> int:
         + [f"M{i}" for i in range(1, n + 1)]
         + ["LT", "VB", "F", "zF", "qF"]
     )
-    table = np.column_stack([t, z, u, d])
+    table = np.column_stack([run.t, run.z, run.u, run.d])
     buf = io.StringIO()
     np.savetxt(buf, table, delimiter=",", fmt="%.10g", header=",".join(header), comments="")
-    atomic_write(args.out, buf.getvalue(), make_dirs=False)
+    atomic_write(path, buf.getvalue(), make_dirs=False)
+    return int(table.shape[0])
+
+
+def _warn(message: str) -> None:
+    print(f"distil-jax simulate: warning: {message}", file=sys.stderr)
+
+
+def run(args) -> int:
+    """``distil-jax simulate`` (module doc): every check before the run, then the run, the CSV
+    and the JSON line on stdout; returns the exit code."""
+    from .._io import check_output_file
+    from ..closed_loop import COST_START
+    from ..column import Column
+    from ..disturbances import read_disturbances
+
+    check_output_file(
+        args.out, what="--out", force=args.force, protect=(args.disturbances,), force_word="--force"
+    )
+    check_seed(args.seed, "--seed")
+    column = Column()
+    seq = read_disturbances(args.disturbances)
+    t_end = _checked_end(args, seq)
+    gain = _checked_gain(args.gain_error)
+    kind, controller = parse_controller(args.controller, column)
+    noise = _noise(column, args.noise, args.seed)
+    simulate_one = _run_policy if kind == "policy" else _run_sampled
+    result = simulate_one(args, column, controller, seq, t_end, noise, gain)
+    rows = _write_csv(args.out, column, result)
     report = {
         "controller": args.controller,
         "out": args.out,
         "t_end": t_end,
-        "rows": int(table.shape[0]),
+        "rows": rows,
         "noise": args.noise,
         "gain_error": gain,
-        "cumulative_objective": cumulative,
-        "total_objective": total,
+        "cumulative_objective": result.cumulative,
+        "total_objective": result.total,
         "objective_from": COST_START,
     }
-    if kind == "policy" and c_end.size:
-        report["controller_states"] = c_end.tolist()
+    if result.c_end.size:
+        report["controller_states"] = result.c_end.tolist()
     if t_end <= COST_START:
-        print(
-            f"distil-jax simulate: warning: the run ends at t = {t_end:g} min, before the "
-            f"objective starts (t = {COST_START:g} min): cumulative_objective is 0.",
-            file=sys.stderr,
+        _warn(
+            f"the run ends at t = {t_end:g} min, before the objective starts "
+            f"(t = {COST_START:g} min): cumulative_objective is 0."
         )
     if kind == "mpc":
         report["nmpc"] = controller.summary()
         if controller.n_failures:
-            print(
-                f"distil-jax simulate: warning: {controller.n_failures} NMPC solves failed "
-                "(the previous input was held); see the 'nmpc' entry.",
-                file=sys.stderr,
+            _warn(
+                f"{controller.n_failures} NMPC solves failed (the previous input was held); "
+                "see the 'nmpc' entry."
             )
     print(json.dumps(report, default=float))
     return 0
