@@ -107,6 +107,83 @@ def _plant_words(plant: AbstractPlant) -> str:
     return "column" if isinstance(plant, Column) else f"plant ({type(plant).__name__})"
 
 
+def _policy_class(policy: AbstractPolicy) -> str:
+    """The name stored as ``policy_class``; TypeError for a class a file cannot hold."""
+    policy_class = next((k for k, v in _CLASSES.items() if type(policy) is v), None)
+    if policy_class is None:
+        raise TypeError(
+            f"save_policy stores MLPPolicy and StatefulMLPPolicy modules; got "
+            f"{type(policy).__name__}. Serialise custom policies with "
+            "eqx.tree_serialise_leaves directly."
+        )
+    return policy_class
+
+
+def _policy_plant(
+    policy: AbstractPolicy, plant: AbstractPlant | None, column: Column | None
+) -> AbstractPlant:
+    """The plant to store (default: the paper's column), checked to fit the policy."""
+    plant = _one_plant(plant, column)
+    default_plant = plant is None
+    plant = Column() if default_plant else plant
+    low, high = np.asarray(policy.u_low, float), np.asarray(policy.u_high, float)
+    if not _fits(plant, policy.n_candidates, policy.measurement_names, low, high) or (
+        select_measurements(plant, policy.measurement_names).indices != policy.selection.indices
+    ):
+        p_low, p_high = (np.asarray(b).tolist() for b in plant.policy_output_bounds())
+        raise ValueError(
+            f"the policy was built for {policy.n_candidates} candidate measurements and the "
+            f"output box ({low.tolist()}, {high.tolist()}); the {_plant_words(plant)} "
+            + ("(by default the paper's column) " if default_plant else "")
+            + f"has {plant.n_measurements} and ({p_low}, {p_high}): pass the policy's own "
+            "plant, save_policy(path, policy, plant=...)."
+        )
+    return plant
+
+
+def _metadata(
+    policy: AbstractPolicy,
+    plant: AbstractPlant,
+    payload: bytes,
+    *,
+    training_config: dict | None,
+    seed: int | None,
+    loss_history,
+    loss_summary: dict | None,
+    extra: dict | None,
+) -> dict:
+    """The metadata of ``policy`` saved for ``plant`` with the leaves ``payload`` (module doc);
+    the keyword arguments are stored as given (:func:`save_policy`)."""
+    is_column = isinstance(plant, Column)
+    meta = {
+        "format": _FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "policy_class": _policy_class(policy),
+        "measurement_names": list(policy.measurement_names),
+        "width": int(policy.width),
+        "u_max": list(policy.u_high),
+        "output_bounds": {"low": list(policy.u_low), "high": list(policy.u_high)},
+        "n_candidates": int(policy.n_candidates),
+        "candidate_names": list(plant.measurement_names),
+        "column": (
+            {"n_stages": plant.n_stages, "feed_stage": plant.feed_stage} if is_column else None
+        ),
+        "plant": {"class": type(plant).__name__, "input_names": list(plant.input_names)},
+        "training_config": training_config,
+        "seed": seed,
+        "loss_summary": loss_summary,
+        "loss_history": None if loss_history is None else np.asarray(loss_history, float),
+        "package_version": __version__,
+        "leaves_sha256": hashlib.sha256(payload).hexdigest(),
+        "leaves_bytes": len(payload),
+    }
+    if isinstance(policy, StatefulMLPPolicy):
+        meta["n_memory"] = int(policy.n_memory)
+    if extra:
+        meta["extra"] = extra
+    return meta
+
+
 def save_policy(
     path: str | os.PathLike,
     policy: AbstractPolicy,
@@ -132,64 +209,27 @@ def save_policy(
     measurements or the policy's output box do not fit the policy; FileExistsError if either file
     exists and not ``force``.
     """
-    policy_class = next((k for k, v in _CLASSES.items() if type(policy) is v), None)
-    if policy_class is None:
-        raise TypeError(
-            f"save_policy stores MLPPolicy and StatefulMLPPolicy modules; got "
-            f"{type(policy).__name__}. Serialise custom policies with "
-            "eqx.tree_serialise_leaves directly."
-        )
+    _policy_class(policy)
     leaves_path, meta_path = policy_paths(path)
     existing = [p for p in (leaves_path, meta_path) if os.path.exists(p)]
     if existing and not force:
         raise FileExistsError(
-            f"refusing to overwrite the existing policy {existing[0]}; pass --force (force=True)."
+            f"refusing to overwrite the existing policy {existing[0]}; pass force=True."
         )
-    plant = _one_plant(plant, column)
-    default_plant = plant is None
-    plant = Column() if default_plant else plant
-    low, high = np.asarray(policy.u_low, float), np.asarray(policy.u_high, float)
-    if not _fits(plant, policy.n_candidates, policy.measurement_names, low, high) or (
-        select_measurements(plant, policy.measurement_names).indices != policy.selection.indices
-    ):
-        p_low, p_high = (np.asarray(b).tolist() for b in plant.policy_output_bounds())
-        raise ValueError(
-            f"the policy was built for {policy.n_candidates} candidate measurements and the "
-            f"output box ({low.tolist()}, {high.tolist()}); the {_plant_words(plant)} "
-            + ("(by default the paper's column) " if default_plant else "")
-            + f"has {plant.n_measurements} and ({p_low}, {p_high}): pass the policy's own "
-            "plant, save_policy(path, policy, plant=...)."
-        )
+    plant = _policy_plant(policy, plant, column)
     buf = io.BytesIO()
     eqx.tree_serialise_leaves(buf, policy)
     payload = buf.getvalue()
-    is_column = isinstance(plant, Column)
-    meta = {
-        "format": _FORMAT_NAME,
-        "format_version": FORMAT_VERSION,
-        "policy_class": policy_class,
-        "measurement_names": list(policy.measurement_names),
-        "width": int(policy.width),
-        "u_max": list(policy.u_high),
-        "output_bounds": {"low": list(policy.u_low), "high": list(policy.u_high)},
-        "n_candidates": int(policy.n_candidates),
-        "candidate_names": list(plant.measurement_names),
-        "column": (
-            {"n_stages": plant.n_stages, "feed_stage": plant.feed_stage} if is_column else None
-        ),
-        "plant": {"class": type(plant).__name__, "input_names": list(plant.input_names)},
-        "training_config": training_config,
-        "seed": seed,
-        "loss_summary": loss_summary,
-        "loss_history": None if loss_history is None else np.asarray(loss_history, float),
-        "package_version": __version__,
-        "leaves_sha256": hashlib.sha256(payload).hexdigest(),
-        "leaves_bytes": len(payload),
-    }
-    if isinstance(policy, StatefulMLPPolicy):
-        meta["n_memory"] = int(policy.n_memory)
-    if extra:
-        meta["extra"] = extra
+    meta = _metadata(
+        policy,
+        plant,
+        payload,
+        training_config=training_config,
+        seed=seed,
+        loss_history=loss_history,
+        loss_summary=loss_summary,
+        extra=extra,
+    )
     atomic_write(leaves_path, payload)
     atomic_write(meta_path, json.dumps(_jsonable(meta), indent=1).encode())
     return leaves_path, meta_path
