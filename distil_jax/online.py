@@ -1,26 +1,25 @@
 """Trained policies for online use: a jitted form, evaluation outside JAX, and export to CasADi.
 
 In operation a controller is called once per sample with one fresh measurement vector (a NumPy
-array from the plant's data system) and must return the inputs. A jitted JAX call costs its
-per-call overhead there — far more than the ≈ 2 kflop of the network. Measured on this 2-core CPU
-(``benchmarks/bench_online.py``), NumPy in and out:
+array from the plant's data system) and must return the inputs. A jitted JAX call then costs its
+per-call dispatch overhead, far more than the ≈ 2 kflop of the network; the forms below trade
+generality for a smaller overhead. The measured per-call times are in ``benchmarks/README.md``
+(made by ``benchmarks/bench_online.py``) and ``docs/simulation.md`` (Online use).
 
-* with JAX's default *asynchronous* CPU dispatch ≈ 35–50 µs: XLA hands a computation it deems
-  non-trivial (the policy's matrix–vector products) to a worker thread, and fetching the result
-  waits for that thread to wake up;
-* with *synchronous* dispatch (:func:`use_synchronous_dispatch`, once at the start of the
-  controller process) ≈ 10–16 µs: the call runs in the calling thread. JAX's floor is ≈ 7 µs for an
-  identity function with NumPy in and out.
+* :class:`JitPolicy` — the jitted form of any :class:`~distil_jax.policy.AbstractPolicy`, NumPy in
+  and out, compiled once at construction. In a controller process, call
+  :func:`use_synchronous_dispatch` once at the start: with JAX's default asynchronous CPU
+  dispatch the policy's matrix–vector products go to a worker thread, and fetching the result
+  waits for that thread; synchronous dispatch runs the call in the calling thread.
 
-:class:`JitPolicy` is the jitted form of any :class:`~distil_jax.policy.AbstractPolicy`, NumPy in
-and out, compiled once at construction. For the network policies
-(:class:`~distil_jax.policy.MLPPolicy` and :class:`~distil_jax.policy.StatefulMLPPolicy`) two
-more forms compute the very same function:
+For the network policies (:class:`~distil_jax.policy.MLPPolicy` and
+:class:`~distil_jax.policy.StatefulMLPPolicy`) two more forms compute the very same function:
 
-* :class:`NumpyPolicy` — NumPy only, ≈ 3–6 µs per call for the static network: the diagonal gain
-  H and the sigmoids' affine parts are folded into the weights once, so a call is two
-  matrix–vector products and two ``tanh`` (σ(x) = ½ + ½ tanh(x/2)), and the output transform
-  ``low + (high − low) σ`` becomes one multiply–add.
+* :class:`NumpyPolicy` — NumPy only, so a call has no JAX dispatch at all: the form for a
+  network policy in a Python controller process. The diagonal gain H and the sigmoids' affine
+  parts are folded into the weights once, so a call is two matrix–vector products and two
+  ``tanh`` (σ(x) = ½ + ½ tanh(x/2)), and the output transform ``low + (high − low) σ`` becomes
+  one multiply–add.
 * :func:`to_casadi` — a ``casadi.Function`` with the weights as constants, to embed the policy in
   CasADi models (e.g. to simulate or verify it next to the NMPC) or to generate self-contained C
   code for a PLC or embedded target with ``Function.generate()``.
@@ -138,8 +137,9 @@ def use_synchronous_dispatch() -> None:
     """Make jitted CPU calls of this process run inline, in the calling thread.
 
     Sets JAX's ``jax_cpu_enable_async_dispatch`` off. For a controller process that calls a
-    small jitted policy once per sample, this cuts the call from ≈ 35–50 µs to ≈ 10–16 µs (module
-    doc); a training process gains nothing from it. JAX reads the flag once, when it creates its
+    small jitted policy once per sample, this removes the wait for JAX's worker thread from every
+    call (module doc; the measured times are in ``benchmarks/README.md``); a training process
+    gains nothing from it. JAX reads the flag once, when it creates its
     CPU backend, so call this before the first JAX computation (right after the imports);
     afterwards it raises instead of silently doing nothing.
 
@@ -217,8 +217,8 @@ class JitPolicy(_StatefulForm):
     The policy's weights are constants of the compiled function (later changes to ``policy`` do
     not reach it), compiled at construction. A vector of any other shape is refused before the
     call, so operation never pauses to recompile. Each call returns a new float64 array of the
-    inputs (``[L_T, V_B]`` for the column) and then advances the policy's states c. See
-    :func:`use_synchronous_dispatch` for the per-call time.
+    inputs (``[L_T, V_B]`` for the column) and then advances the policy's states c. In a
+    controller process, :func:`use_synchronous_dispatch` cuts the per-call overhead.
 
     **Raises** TypeError for a non-policy; ValueError for a bad ``n_candidates``, ``dt`` or
     ``substeps``, or a policy that does not return a vector of inputs.
