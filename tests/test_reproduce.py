@@ -3,6 +3,7 @@
 import json
 import math
 import os
+import pathlib
 import shutil
 import subprocess
 import sys
@@ -184,3 +185,27 @@ def test_the_full_study_trains_reg_with_a_short_penalty_and_a_full_retrain():
         assert cfg.final_learning_rate == full.final_learning_rate
     quick = training_config("reg", PRESETS["quick"])
     assert quick.phase_schedule(0) == quick.phase_schedule(1) == PRESETS["quick"].schedule
+
+
+def test_update_readme_writes_the_headline_results_only(tmp_path):
+    import importlib.util
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    spec = importlib.util.spec_from_file_location(
+        "update_readme", os.path.join(root, "results", "update_readme.py")
+    )
+    update_readme = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(update_readme)
+    readme = tmp_path / "README.md"
+    shutil.copy(os.path.join(root, "README.md"), readme)
+    results = os.path.join(root, "results", "paper", "results.json")
+    text = update_readme.update(readme, pathlib.Path(results))
+    assert len(text) <= 10_000 and readme.read_text() == text
+    assert update_readme.update(readme, pathlib.Path(results)) == text  # idempotent
+    r = json.loads(pathlib.Path(results).read_text())
+    section = text[text.index(update_readme.START) : text.index(update_readme.END)]
+    assert "| κ_sel | " in section and "results/paper/results.md" in section
+    assert r["run"]["machine"] not in section and "wall time" not in section
+    readme.write_text("no markers")
+    with pytest.raises(ValueError, match="markers"):
+        update_readme.update(readme, pathlib.Path(results))
