@@ -293,10 +293,10 @@ class Column(AbstractPlant):
                     f"{what}: {rule}; state {k} has {symbol}_{i + 1} = {float(values[k, i])!r}."
                 )
 
-    def check_disturbance_values(self, values, what: str = "disturbances") -> None:
-        """Raise ValueError unless every row ``[F, zF, qF]`` of ``values`` (..., 3) is finite and
-        in its physical range (F ≥ 0, 0 ≤ zF ≤ 1, 0 ≤ qF ≤ 1). A traced array is not checked."""
-        check_disturbance_rows(values, what)
+    def physical_disturbance_range(self) -> tuple[np.ndarray, np.ndarray]:
+        """F ≥ 0, 0 ≤ z_F ≤ 1, 0 ≤ q_F ≤ 1 (:data:`PHYSICAL_DISTURBANCE_RANGES`)."""
+        lo, hi = zip(*PHYSICAL_DISTURBANCE_RANGES.values(), strict=True)
+        return np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
 
     def noise_std_bound(self) -> tuple[np.ndarray, np.ndarray]:
         """Truncated-normal noise per measurement (docs/model.md "Measurements and noise"):
@@ -428,19 +428,3 @@ def _check_ranges(col: Column) -> None:
 #: Physical range of each disturbance of the column: a feed flow is not negative, a mole fraction
 #: and the feed liquid fraction lie in [0, 1].
 PHYSICAL_DISTURBANCE_RANGES = {"F": (0.0, math.inf), "zF": (0.0, 1.0), "qF": (0.0, 1.0)}
-
-
-def check_disturbance_rows(values, what: str = "disturbances") -> None:
-    """Raise ValueError unless every row ``[F, zF, qF]`` of ``values`` (..., 3) is finite and in
-    its physical range (:data:`PHYSICAL_DISTURBANCE_RANGES`). A traced array is not checked."""
-    if not is_concrete(values):
-        return
-    v = np.asarray(values, dtype=float).reshape(-1, 3)
-    for j, (key, (a, b)) in enumerate(PHYSICAL_DISTURBANCE_RANGES.items()):
-        bad = ~(np.isfinite(v[:, j]) & (v[:, j] >= a) & (v[:, j] <= b))
-        if np.any(bad):
-            k = int(np.argmax(bad))
-            raise ValueError(
-                f"{what}: {key} = {float(v[k, j])!r} (row {k}) must be finite and in its "
-                f"physical range [{a}, {b}] (d = [F, zF, qF])."
-            )

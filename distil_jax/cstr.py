@@ -220,19 +220,9 @@ class CSTR(AbstractPlant):
                 "mol/L and T > 0 K)."
             )
 
-    def check_disturbance_values(self, values, what: str = "disturbances") -> None:
-        """Raise ValueError unless every row [C_Af, T_f] of the concrete ``values`` (..., 2) is
-        finite with C_Af ≥ 0 mol/L and T_f > 0 K; traced values are not checked."""
-        if not is_concrete(values):
-            return
-        v = np.asarray(values, dtype=float).reshape(-1, 2)
-        bad = ~np.isfinite(v) | np.stack([v[:, 0] < 0, v[:, 1] <= 0], axis=1)
-        if np.any(bad):
-            k, j = np.argwhere(bad)[0]
-            raise ValueError(
-                f"{what}: {self.disturbance_names[j]} = {float(v[k, j])!r} (row {k}) must be "
-                "finite, C_Af >= 0 mol/L and T_f > 0 K."
-            )
+    def physical_disturbance_range(self) -> tuple[np.ndarray, np.ndarray]:
+        """C_Af ≥ 0 mol/L and T_f ≥ 0 K."""
+        return np.array([0.0, 0.0]), np.array([np.inf, np.inf])
 
     def noise_std_bound(self) -> tuple[np.ndarray, np.ndarray]:
         """Truncated-normal noise: concentrations σ = 0.005 mol/L (|η| ≤ 0.015), temperatures

@@ -180,18 +180,27 @@ class AbstractPlant(eqx.Module):
             k = int(np.argmin(ok))
             raise ValueError(f"{what}: state {k} is not physical: {arr[k].tolist()}.")
 
+    def physical_disturbance_range(self) -> tuple[np.ndarray, np.ndarray]:
+        """The physical range of each disturbance (low, high) as NumPy arrays: any value a
+        sequence may hold, wider than the operating range [d_min, d_max] (here: unbounded)."""
+        nd = self.n_disturbances
+        return np.full(nd, -np.inf), np.full(nd, np.inf)
+
     def check_disturbance_values(self, values, what: str = "disturbances") -> None:
-        """Raise ValueError unless every row of the concrete ``values`` (..., n_d) is finite
-        (plants with physical ranges override this); traced values are not checked."""
+        """Raise ValueError unless every row of the concrete ``values`` (..., n_d) is finite and
+        within :meth:`physical_disturbance_range`; traced values are not checked."""
         if not is_concrete(values):
             return
         v = np.asarray(values, dtype=float).reshape(-1, self.n_disturbances)
-        bad = ~np.isfinite(v)
+        lo, hi = self.physical_disturbance_range()
+        bad = ~(np.isfinite(v) & (v >= lo) & (v <= hi))
         if np.any(bad):
-            k, j = np.argwhere(bad)[0]
+            k, j = np.argwhere(bad.T)[0][::-1]  # the first bad disturbance, then its first row
+            a, b = float(lo[j]), float(hi[j])
+            rng = "" if a == -np.inf and b == np.inf else f" and in its physical range [{a}, {b}]"
             raise ValueError(
                 f"{what}: {self.disturbance_names[j]} = {float(v[k, j])!r} (row {k}) must be "
-                "finite."
+                f"finite{rng} (d = [{', '.join(self.disturbance_names)}])."
             )
 
     def noise_std_bound(self) -> tuple[np.ndarray, np.ndarray]:

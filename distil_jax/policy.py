@@ -305,6 +305,7 @@ class StatefulMLPPolicy(AbstractStatefulPolicy):
         return _bounded(self.u_low, self.u_high, self.W1 @ h + col(self.b1))
 
     def state_rhs(self, y, c):
+        _check_measurements(y, self.n_candidates, batch=jnp.ndim(y) == 2)
         h, col = self._hidden(jnp.asarray(y), jnp.asarray(c))
         return self.Wc @ h + col(self.bc)
 

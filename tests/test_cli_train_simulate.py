@@ -415,8 +415,8 @@ def test_simulate_reports_a_failed_integration_in_its_own_terms(
     from distil_jax import closed_loop
 
     def fails(*args, **kwargs):  # the failure simulate raises when the solver runs out of steps
-        closed_loop._raise_failures(
-            np.array([False]), np.array([diffrax.RESULTS.max_steps_reached._value]), "simulate"
+        closed_loop._checks.raise_failures(
+            np.array([False]), diffrax.RESULTS.max_steps_reached, "simulate"
         )
 
     monkeypatch.setattr(closed_loop, "simulate", fails)
