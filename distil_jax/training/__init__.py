@@ -3,7 +3,7 @@
 Each iteration samples n_s closed-loop trajectories and takes one RMSProp step on the sampled
 objective plus, for κ_reg, the elastic net. The package, by concern:
 
-- :mod:`~distil_jax.training.config`: :class:`TrainingConfig`, its :class:`Phase`\\ s, the presets;
+- :mod:`~distil_jax.training.config`: :class:`TrainingConfig`, its :class:`Phase` list, presets;
 - :mod:`~distil_jax.training.data`: the sets sampled from and the minibatch draw;
 - :mod:`~distil_jax.training.step`: the loss, the guarded optax update, :func:`make_step`;
 - :mod:`~distil_jax.training.selection`: κ_reg's measurement selection and restricted policy;
