@@ -6,8 +6,14 @@ A policy saved as ``PATH`` is two files: ``PATH.eqx`` (``eqx.tree_serialise_leav
 holds the format version, the policy class, the selected measurement names, the width (and
 ``n_memory`` for a stateful policy), the output box (``output_bounds``; ``u_max`` is its upper
 end), the number and names of the candidate measurements, the plant, the training configuration,
-the seed, a loss-history summary (and the full history), the package version and the SHA-256 of
-the leaves file.
+the seed, a loss-history summary (and the full history), the package version, the SHA-256 of
+the leaves file and ``metadata_sha256``, the SHA-256 of the metadata itself (every other field, as
+canonical JSON: sorted keys, no spaces).
+
+A save is one unit: the leaves file is written first and the metadata last, as the commit marker
+that names the leaves' hash (an overwrite with ``force=True`` removes the old metadata first). A
+crash can therefore leave only a whole policy, or the leaves without metadata — an *unfinished*
+save (:func:`policy_status`), which is never loaded and which the next save replaces.
 
 The plant: for a :class:`~distil_jax.Column` its structure (``column``: ``n_stages``,
 ``feed_stage``), from which :func:`load_policy` rebuilds a column with the paper's parameters;
@@ -17,10 +23,11 @@ output box, the candidate names and ``n_memory`` were stored (the paper's polici
 before: their box is the paper's (½u_max, u_max).
 
 Loading rebuilds the architecture from the metadata and checks, before anything is returned: the
-format version, the leaves file's size and hash (truncated or corrupt files), the plant's
+format version, the metadata's checksum (files written before it was stored, such as the paper's
+policies, have none and load as before), the leaves file's size and hash, the plant's
 measurements and the policy's output box against the metadata (mismatched architecture), and the
 deserialisation itself. Any failure is a :class:`~distil_jax.errors.UserInputError` with one
-clear line — never a half-built policy. Existing files are never overwritten without
+clear line — never a half-built policy. A saved policy is never overwritten without
 ``force=True``. Both files are written to temporary files and renamed into place.
 """
 
@@ -48,6 +55,7 @@ from .policy import AbstractPolicy, MLPPolicy, StatefulMLPPolicy
 __all__ = [
     "FORMAT_VERSION",
     "policy_paths",
+    "policy_status",
     "save_policy",
     "save_training_result",
     "load_policy",
@@ -65,6 +73,33 @@ def policy_paths(path: str | os.PathLike) -> tuple[str, str]:
     p = os.fspath(path)
     stem = p[:-4] if p.endswith(".eqx") else (p[:-5] if p.endswith(".json") else p)
     return stem + ".eqx", stem + ".json"
+
+
+def _checked_target(path: str | os.PathLike) -> tuple[str, str]:
+    """:func:`policy_paths` of a path that names a policy (not a directory); UserInputError."""
+    p = os.fspath(path)
+    leaves_path, meta_path = policy_paths(p)
+    stem = os.path.basename(leaves_path[: -len(".eqx")])
+    if stem in ("", ".", "..") or p.endswith(("/", os.sep)):
+        raise UserInputError(
+            f"a policy path must name a file (PATH, saved as PATH.eqx and PATH.json); got "
+            f"{p!r}, which names a directory: give e.g. {os.path.join(p, 'policy')!r}."
+        )
+    for q in (p, leaves_path, meta_path):
+        if os.path.isdir(q):
+            raise UserInputError(
+                f"a policy path must name a file; {q} is a directory: give e.g. "
+                f"{os.path.join(q, 'policy')!r}."
+            )
+    return leaves_path, meta_path
+
+
+def _metadata_digest(meta: dict) -> str:
+    """SHA-256 of the metadata without ``metadata_sha256``, as canonical JSON (sorted keys, no
+    spaces): the same for the dictionary saved and the one read back."""
+    body = {k: v for k, v in meta.items() if k != "metadata_sha256"}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _jsonable(x: Any) -> Any:
@@ -205,16 +240,19 @@ def save_policy(
     ``training_config``, ``seed``, ``loss_history``, ``loss_summary``, ``extra``: stored in the
     metadata as given. ``force``: overwrite existing files.
 
-    **Raises** TypeError for another policy class; ValueError if the plant's candidate
-    measurements or the policy's output box do not fit the policy; FileExistsError if either file
-    exists and not ``force``.
+    The leaves are written first and the metadata last (module doc); an unfinished save at
+    ``path`` (the leaves without metadata) is replaced without ``force``.
+
+    **Raises** TypeError for another policy class; UserInputError if ``path`` names a directory
+    (e.g. ends in a separator); ValueError if the plant's candidate measurements or the policy's
+    output box do not fit the policy; FileExistsError if a saved policy (its metadata file) is
+    there and not ``force``.
     """
     _policy_class(policy)
-    leaves_path, meta_path = policy_paths(path)
-    existing = [p for p in (leaves_path, meta_path) if os.path.exists(p)]
-    if existing and not force:
+    leaves_path, meta_path = _checked_target(path)
+    if os.path.exists(meta_path) and not force:
         raise FileExistsError(
-            f"refusing to overwrite the existing policy {existing[0]}; pass force=True."
+            f"refusing to overwrite the existing policy {meta_path}; pass force=True."
         )
     plant = _policy_plant(policy, plant, column)
     buf = io.BytesIO()
@@ -230,19 +268,27 @@ def save_policy(
         loss_summary=loss_summary,
         extra=extra,
     )
+    meta = _jsonable(meta)
+    meta["metadata_sha256"] = _metadata_digest(meta)
+    if os.path.exists(meta_path):
+        os.unlink(meta_path)  # force=True: the old policy is now an unfinished save, never mixed
     atomic_write(leaves_path, payload)
-    atomic_write(meta_path, json.dumps(_jsonable(meta), indent=1).encode())
+    atomic_write(meta_path, json.dumps(meta, indent=1).encode())  # last: the commit marker
     return leaves_path, meta_path
 
 
 def read_metadata(path: str | os.PathLike) -> dict:
-    """The metadata of a saved policy, checked for format and version."""
+    """The metadata of a saved policy, checked for format, version and checksum.
+
+    **Raises** UserInputError for an unfinished save, a missing, unreadable or changed file.
+    """
     leaves_path, meta_path = policy_paths(path)
     if not os.path.exists(meta_path):
         if os.path.exists(leaves_path):
             raise UserInputError(
-                f"policy metadata file {meta_path} is missing (the leaves file {leaves_path} "
-                "alone cannot be loaded)."
+                f"policy {os.fspath(path)} is an unfinished save ({leaves_path} without its "
+                f"metadata {meta_path}): save the policy again, which replaces it, or delete "
+                f"{leaves_path}."
             )
         raise UserInputError(f"no saved policy at {os.fspath(path)} (expected {leaves_path}).")
     try:
@@ -257,7 +303,47 @@ def read_metadata(path: str | os.PathLike) -> dict:
             f"policy {meta_path} has format version {meta.get('format_version')!r}; this "
             f"distil_jax ({__version__}) reads version {FORMAT_VERSION}."
         )
+    # Files written before the checksum was stored (the paper's policies) have none.
+    if "metadata_sha256" in meta and meta["metadata_sha256"] != _metadata_digest(meta):
+        raise UserInputError(
+            f"policy metadata {meta_path} was changed or corrupted after it was saved (its "
+            "checksum differs): restore the file or save the policy again."
+        )
     return meta
+
+
+def _read_leaves(leaves_path: str, meta_path: str, meta: dict) -> bytes:
+    """The leaves file's bytes, checked against the size and hash its metadata names."""
+    if not os.path.exists(leaves_path):
+        raise UserInputError(f"policy leaves file {leaves_path} is missing.")
+    try:
+        with open(leaves_path, "rb") as f:
+            payload = f.read()
+    except OSError as err:
+        raise UserInputError(f"policy leaves file {leaves_path}: {err.strerror}.") from None
+    if len(payload) != meta.get("leaves_bytes") or (
+        hashlib.sha256(payload).hexdigest() != meta.get("leaves_sha256")
+    ):
+        raise UserInputError(
+            f"policy file {leaves_path} is truncated or corrupt (size/hash differ from "
+            f"{meta_path}): restore it or save the policy again."
+        )
+    return payload
+
+
+def policy_status(path: str | os.PathLike) -> str:
+    """What is saved at ``path``: ``"absent"`` (neither file), ``"unfinished"`` (the leaves
+    without metadata: an interrupted save, never loaded, replaced by the next save), ``"saved"``
+    (both files, the metadata's checksum and the leaves' hash verified) or ``"damaged"``
+    (anything else; :func:`load_policy` says what is wrong)."""
+    leaves_path, meta_path = policy_paths(path)
+    if not os.path.exists(meta_path):
+        return "unfinished" if os.path.exists(leaves_path) else "absent"
+    try:
+        _read_leaves(leaves_path, meta_path, read_metadata(path))
+    except UserInputError:
+        return "damaged"
+    return "saved"
 
 
 def _architecture(meta: dict) -> dict:
@@ -316,8 +402,7 @@ def load_policy(
     """
     leaves_path, meta_path = policy_paths(path)
     meta = read_metadata(path)
-    if not os.path.exists(leaves_path):
-        raise UserInputError(f"policy leaves file {leaves_path} is missing.")
+    payload = _read_leaves(leaves_path, meta_path, meta)
     try:
         arch = _architecture(meta)
     except (KeyError, TypeError, ValueError) as err:
@@ -325,15 +410,6 @@ def load_policy(
     plant = _one_plant(plant, column)
     if plant is None:
         plant = _saved_plant(meta, meta_path)
-    with open(leaves_path, "rb") as f:
-        payload = f.read()
-    if len(payload) != meta.get("leaves_bytes") or (
-        hashlib.sha256(payload).hexdigest() != meta.get("leaves_sha256")
-    ):
-        raise UserInputError(
-            f"policy file {leaves_path} is truncated or corrupt (size/hash differ from "
-            f"{meta_path})."
-        )
     n_cand, low, high = arch["n_candidates"], arch["low"], arch["high"]
     candidates = meta.get("candidate_names")
     p_low, p_high = (np.asarray(b, dtype=float) for b in plant.policy_output_bounds())

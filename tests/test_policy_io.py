@@ -11,7 +11,14 @@ import pytest
 from distil_jax import Column
 from distil_jax.errors import UserInputError
 from distil_jax.policy import MLPPolicy
-from distil_jax.policy_io import FORMAT_VERSION, load_policy, policy_paths, save_policy
+from distil_jax.policy_io import (
+    FORMAT_VERSION,
+    _metadata_digest,
+    load_policy,
+    policy_paths,
+    policy_status,
+    save_policy,
+)
 
 
 @pytest.fixture
@@ -32,6 +39,13 @@ def _save(tmp_path, policy, column, **kw):
         loss_summary={"final": 1.0},
         **kw,
     )
+
+
+def _write_sealed(meta_path, meta):
+    """Write ``meta`` with a valid checksum: a file crafted to pass it, to reach the checks
+    behind it."""
+    meta = dict(meta, metadata_sha256=_metadata_digest(meta))
+    open(meta_path, "w").write(json.dumps(meta))
 
 
 def _equal(a, b):
@@ -100,8 +114,9 @@ def test_corrupt_or_missing_metadata(tmp_path, column, policy):
     import os
 
     os.unlink(meta_path)
-    with pytest.raises(UserInputError, match="metadata file .* is missing"):
+    with pytest.raises(UserInputError, match="unfinished save .* save the policy again"):
         load_policy(tmp_path / "sel")
+    assert policy_status(tmp_path / "sel") == "unfinished"
     os.unlink(leaves)
     with pytest.raises(UserInputError, match="no saved policy"):
         load_policy(tmp_path / "sel")
@@ -118,6 +133,9 @@ def test_mismatched_architecture(tmp_path, column, policy):
     ):
         bad = dict(meta, **{field: value})
         open(meta_path, "w").write(json.dumps(bad))
+        with pytest.raises(UserInputError, match="changed or corrupted after it was saved"):
+            load_policy(tmp_path / "sel")
+        _write_sealed(meta_path, bad)
         with pytest.raises(UserInputError, match=match):
             load_policy(tmp_path / "sel")
     open(meta_path, "w").write(json.dumps(meta))
@@ -125,9 +143,91 @@ def test_mismatched_architecture(tmp_path, column, policy):
     with pytest.raises(UserInputError, match="mismatched architecture"):
         load_policy(tmp_path / "sel", col_a)
     del meta["width"]
-    open(meta_path, "w").write(json.dumps(meta))
+    _write_sealed(meta_path, meta)
     with pytest.raises(UserInputError, match="incomplete"):
         load_policy(tmp_path / "sel")
+
+
+def test_the_metadata_carries_its_own_checksum_and_a_changed_name_is_refused(
+    tmp_path, column, policy
+):
+    _, meta_path = _save(tmp_path, policy, column)
+    meta = json.loads(open(meta_path).read())
+    assert meta["metadata_sha256"] == _metadata_digest(meta)
+    assert policy_status(tmp_path / "sel") == "saved"
+    text = open(meta_path).read()
+    open(meta_path, "w").write(text.replace('"T10"', '"T11"'))  # a hand edit of one name
+    with pytest.raises(UserInputError, match=r"^policy metadata .*sel.json was changed or corr"):
+        load_policy(tmp_path / "sel")
+    assert policy_status(tmp_path / "sel") == "damaged"
+    meta["seed"] = 6  # any field counts, not only the architecture
+    open(meta_path, "w").write(json.dumps(meta))
+    with pytest.raises(UserInputError, match="checksum differs"):
+        load_policy(tmp_path / "sel")
+    open(meta_path, "w").write(text)  # the original, reformatted or not, loads
+    assert _equal(load_policy(tmp_path / "sel")[0], policy)
+    open(meta_path, "w").write(json.dumps(json.loads(text), indent=4, sort_keys=True))
+    assert _equal(load_policy(tmp_path / "sel")[0], policy)
+
+
+def test_every_single_bit_flip_of_the_leaves_is_refused(tmp_path, column, policy):
+    leaves, _ = _save(tmp_path, policy, column)
+    data = open(leaves, "rb").read()
+    for i in np.random.default_rng(0).choice(8 * len(data), 40, replace=False):
+        flipped = bytearray(data)
+        flipped[i // 8] ^= 1 << (i % 8)
+        open(leaves, "wb").write(bytes(flipped))
+        with pytest.raises(UserInputError, match="truncated or corrupt"):
+            load_policy(tmp_path / "sel")
+        assert policy_status(tmp_path / "sel") == "damaged"
+
+
+def test_an_unfinished_save_is_never_loaded_and_is_replaced_by_the_next(
+    tmp_path, column, policy
+):
+    assert policy_status(tmp_path / "sel") == "absent"
+    leaves, meta_path = _save(tmp_path, policy, column)
+    import os
+
+    os.unlink(meta_path)  # the state a crash between the two files leaves
+    assert policy_status(tmp_path / "sel") == "unfinished"
+    with pytest.raises(UserInputError, match="unfinished save"):
+        load_policy(tmp_path / "sel")
+    other = eqx.tree_at(lambda q: q.b1, policy, jnp.array([1.0, 2.0]))
+    _save(tmp_path, other, column)  # no force needed: nothing finished is replaced
+    assert policy_status(tmp_path / "sel") == "saved"
+    assert _equal(load_policy(tmp_path / "sel")[0], other)
+
+
+def test_an_overwrite_removes_the_old_metadata_before_the_new_leaves(
+    tmp_path, column, policy, monkeypatch
+):
+    from distil_jax import policy_io
+
+    _save(tmp_path, policy, column)
+    calls = []
+
+    def crash(path, data, **kw):  # the process dies while writing the new leaves
+        calls.append(path)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(policy_io, "atomic_write", crash)
+    other = eqx.tree_at(lambda q: q.b1, policy, jnp.array([1.0, 2.0]))
+    with pytest.raises(KeyboardInterrupt):
+        _save(tmp_path, other, column, force=True)
+    assert [str(c).endswith(".eqx") for c in calls] == [True]
+    # Never the new metadata beside the old leaves or the reverse: an unfinished save.
+    assert policy_status(tmp_path / "sel") == "unfinished"
+
+
+@pytest.mark.parametrize("target", ["adir/", "adir", "adir/.", "adir.eqx"])
+def test_a_policy_path_naming_a_directory_is_refused(tmp_path, column, policy, target):
+    (tmp_path / "adir").mkdir()
+    (tmp_path / "adir.eqx").mkdir()
+    with pytest.raises(UserInputError, match="must name a file"):
+        save_policy(str(tmp_path / target), policy, column=column)
+    assert list((tmp_path / "adir").iterdir()) == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["adir", "adir.eqx"]
 
 
 def test_only_mlp_policies_are_saved(tmp_path):
