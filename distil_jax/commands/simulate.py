@@ -8,7 +8,8 @@ in the studies); a policy with internal states (``StatefulMLPPolicy``) has them 
 the column from its initial state. The CSV samples that run every 30 s. The output CSV has the
 header ``t,x1..xn,M1..Mn,LT,VB,F,zF,qF`` (inputs as applied to the plant, i.e. after
 ``--gain-error``) and is written atomically, never over an existing file without ``--force`` (nor
-ever over the input sequence or a saved policy); rows every 30 s, and a last row at ``--t-end``
+ever over the input sequence or a saved policy), by one run at a time (the run holds the lock file
+``OUT.csv.lock`` beside it; a second run to the same ``--out`` is refused); rows every 30 s, and a last row at ``--t-end``
 if that is off the 30 s grid (the run's end, where the objectives are read). ``--t-end`` may not
 pass the sequence's last row. The last stdout line is a JSON object with
 ``cumulative_objective`` (∫ l dt from 15 min; docs/model.md, Objective) and ``total_objective``;
@@ -222,18 +223,33 @@ def _warn(message: str) -> None:
     print(f"distil-jax simulate: warning: {message}", file=sys.stderr)
 
 
-def run(args) -> int:
-    """``distil-jax simulate`` (module doc): every check before the run, then the run, the CSV
-    and the JSON line on stdout; returns the exit code."""
+def _check_out(args) -> None:
     from .._io import check_output_file
-    from ..closed_loop import COST_START
-    from ..column import Column
-    from ..disturbances import read_disturbances
 
     check_output_file(
         args.out, what="--out", force=args.force, protect=(args.disturbances,), force_word="--force"
     )
+
+
+def run(args) -> int:
+    """``distil-jax simulate`` (module doc): every check before the run, then the run, the CSV
+    and the JSON line on stdout, holding ``OUT.csv.lock`` throughout (one writer per output: a
+    second run to the same ``--out`` is refused); returns the exit code."""
+    from .._io import output_lock
+
+    _check_out(args)  # the location is writable (a probe file), before the lock file is made
     check_seed(args.seed, "--seed")
+    with output_lock(args.out, what="--out"):
+        _check_out(args)  # again as the one writer: a run that just ended may have written it
+        return _simulate(args)
+
+
+def _simulate(args) -> int:
+    """The checks of the inputs, the run, the CSV and the report (:func:`run`)."""
+    from ..closed_loop import COST_START
+    from ..column import Column
+    from ..disturbances import read_disturbances
+
     column = Column()
     seq = read_disturbances(args.disturbances)
     t_end = _checked_end(args, seq)
