@@ -182,9 +182,7 @@ def test_every_single_bit_flip_of_the_leaves_is_refused(tmp_path, column, policy
         assert policy_status(tmp_path / "sel") == "damaged"
 
 
-def test_an_unfinished_save_is_never_loaded_and_is_replaced_by_the_next(
-    tmp_path, column, policy
-):
+def test_an_unfinished_save_is_never_loaded_and_is_replaced_by_the_next(tmp_path, column, policy):
     assert policy_status(tmp_path / "sel") == "absent"
     leaves, meta_path = _save(tmp_path, policy, column)
     import os

@@ -9,12 +9,12 @@ the column from its initial state. The CSV samples that run every 30 s. The outp
 header ``t,x1..xn,M1..Mn,LT,VB,F,zF,qF`` (inputs as applied to the plant, i.e. after
 ``--gain-error``) and is written atomically, never over an existing file without ``--force`` (nor
 ever over the input sequence or a saved policy), by one run at a time (the run holds the lock file
-``OUT.csv.lock`` beside it; a second run to the same ``--out`` is refused); rows every 30 s, and a last row at ``--t-end``
-if that is off the 30 s grid (the run's end, where the objectives are read). ``--t-end`` may not
-pass the sequence's last row. The last stdout line is a JSON object with
-``cumulative_objective`` (∫ l dt from 15 min; docs/model.md, Objective) and ``total_objective``;
-for a policy with internal states also ``controller_states``, its states c at the end of the run
-(the CSV keeps its columns).
+``OUT.csv.lock`` beside it; a second run to the same ``--out`` is refused); rows every 30 s, and
+a last row at ``--t-end`` if that is off the 30 s grid (the run's end, where the objectives are
+read). ``--t-end`` may not pass the sequence's last row. The last stdout line is a JSON object
+with ``cumulative_objective`` (∫ l dt from 15 min; docs/model.md, Objective) and
+``total_objective``; for a policy with internal states also ``controller_states``, its states c
+at the end of the run (the CSV keeps its columns).
 
 ``--noise``: ``none``; ``sample`` (one truncated-normal realisation from ``--seed``, held);
 ``extreme`` (every entry at ± its bound, signs from ``--seed``). The NMPC receives the exact
