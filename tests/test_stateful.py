@@ -23,7 +23,7 @@ from distil_jax.disturbances import DisturbanceSequence
 from distil_jax.errors import UserInputError
 from distil_jax.online import JitPolicy, NumpyPolicy, to_casadi
 from distil_jax.policy import MLPPolicy, StatefulMLPPolicy, policy_with_params, trainable_params
-from distil_jax.policy_io import load_policy, save_policy
+from distil_jax.policy_io import _metadata_digest, load_policy, save_policy
 
 SEL = ["T5", "T10", "T16", "T21"]
 TIGHT = SolverOptions(solver=diffrax.Tsit5(), rtol=1e-10, atol=1e-12)
@@ -188,15 +188,19 @@ def test_save_and_load_a_stateful_policy(tmp_path, column):
     c = jnp.array([0.5, -1.0, 2.0])
     np.testing.assert_array_equal(loaded.output(y, c), policy.output(y, c))
     np.testing.assert_array_equal(loaded.state_rhs(y, c), policy.state_rhs(y, c))
-    # plant= is the same as column=; a wrong n_memory in the metadata is refused.
+    # plant= is the same as column=; a wrong n_memory in the metadata is refused: by its
+    # checksum, and by the architecture check in a file crafted to pass the checksum.
     assert _leaves_equal(load_policy(tmp_path / "mem", plant=column)[0], policy)
     meta_path = tmp_path / "mem.json"
     bad = dict(meta, n_memory=2)
     meta_path.write_text(json.dumps(bad))
+    with pytest.raises(UserInputError, match="checksum differs"):
+        load_policy(tmp_path / "mem")
+    meta_path.write_text(json.dumps(dict(bad, metadata_sha256=_metadata_digest(bad))))
     with pytest.raises(UserInputError, match="does not match its metadata"):
         load_policy(tmp_path / "mem")
     del bad["n_memory"]
-    meta_path.write_text(json.dumps(bad))
+    meta_path.write_text(json.dumps(dict(bad, metadata_sha256=_metadata_digest(bad))))
     with pytest.raises(UserInputError, match="incomplete: 'n_memory'"):
         load_policy(tmp_path / "mem")
 
