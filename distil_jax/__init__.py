@@ -33,6 +33,7 @@ from .disturbances import (
     write_disturbances,
 )
 from .errors import SolverFailure, UserInputError
+from .estimation import EKFState, EstimatorController, ExtendedKalmanFilter, InputDisturbancePlant
 from .measurements import MeasurementSelection, NoiseModel, select_measurements
 from .online import JitPolicy, NumpyPolicy, to_casadi, use_synchronous_dispatch
 from .plant import AbstractPlant
@@ -61,6 +62,10 @@ __all__ = [
     "Column",
     "ConstantController",
     "DisturbanceSequence",
+    "EKFState",
+    "EstimatorController",
+    "ExtendedKalmanFilter",
+    "InputDisturbancePlant",
     "JitPolicy",
     "MLPPolicy",
     "MeasurementSelection",
