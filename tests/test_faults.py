@@ -99,6 +99,18 @@ def test_simulate_to_an_unwritable_place_fails_before_the_run(seq_csv, capsys, n
     _one_line_error(rc, capsys.readouterr().err, "--out: cannot write in")
 
 
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["train", "--preset", "sel", "--out", "/proc/p"],
+        ["region", "--out", "/sys/kernel/region"],
+        ["reproduce", "--out", "/proc/study"],
+    ],
+)
+def test_every_command_checks_its_output_location_first(capsys, argv):
+    _one_line_error(main(argv), capsys.readouterr().err, "cannot write in")
+
+
 def test_a_full_disk_is_refused_before_the_work(tmp_path, monkeypatch):
     real_write = os.write
 
