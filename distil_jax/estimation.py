@@ -168,8 +168,10 @@ class ExtendedKalmanFilter(eqx.Module):
     - ``z0``: the initial estimate (default the nominal steady state, [z_s, 0] with w);
     - ``max_substep``: the longest RK4 step (default 1/ρ(A(z0)): RK4 is stable for h|λ| < 2.78
       and the covariance equation's eigenvalues are the sums λ_i + λ_j);
-    - ``nis_limit``: an update whose NIS exceeds it is a divergence (default 100·k; a consistent
-      filter has E[NIS] = k, noise held at its bounds about 11·k).
+    - ``nis_limit``: if given, an update whose NIS exceeds it raises as a divergence (default
+      None: NIS is returned in the state, not checked; a consistent filter has E[NIS] = k,
+      and a plant–model mismatch the filter cannot represent keeps it far above, e.g. ≈ 2 500
+      for the column under a gain error [1.1, 0.9] with k = 4, docs/estimation.md).
 
     **Raises** ValueError for an unknown measurement name, an unknown ``disturbance_model``, a
     covariance that is not symmetric positive definite or has the wrong shape.
@@ -245,7 +247,7 @@ class ExtendedKalmanFilter(eqx.Module):
         if not float(max_substep) > 0:
             raise ValueError(f"max_substep must be > 0; got {max_substep!r}.")
         self.max_substep = float(max_substep)
-        self.nis_limit = float(100.0 * k if nis_limit is None else nis_limit)
+        self.nis_limit = math.inf if nis_limit is None else float(nis_limit)
         if not self.nis_limit > 0:
             raise ValueError(f"nis_limit must be > 0; got {nis_limit!r}.")
 
@@ -476,15 +478,20 @@ class EstimatorController:
         return np.asarray(self.records["z_hat"]) - np.asarray(self.records["z_true"])
 
     def summary(self) -> dict:
-        """RMS estimation error per tracked state, the median estimator step (s) and the NMPC's
-        :meth:`~distil_jax.NMPC.summary`."""
+        """RMS estimation error per tracked state, the median estimator step (s), the median NIS
+        and the number of updates with NIS > 100·k (an inconsistent filter: the estimate has
+        left what the model and noise explain), and the NMPC's :meth:`~distil_jax.NMPC.summary`."""
         err = self.estimation_error()
         secs = np.asarray(self.records["estimator_seconds"])
+        nis = np.asarray(self.records["nis"])
+        k = len(self.estimator.selection)
         return {
             "estimator_rms_error": {
                 s: float(np.sqrt(np.mean(err[:, i] ** 2))) if err.size else math.nan
                 for i, s in enumerate(self.tracked)
             },
             "estimator_seconds_median": float(np.median(secs)) if secs.size else math.nan,
+            "nis_median": float(np.median(nis)) if nis.size else math.nan,
+            "n_inconsistent": int(np.sum(nis > 100 * k)),
             "nmpc": self.nmpc.summary(),
         }

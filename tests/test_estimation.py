@@ -120,6 +120,9 @@ def test_offset_free_form_removes_the_offset_of_a_gain_error():
     assert np.all(np.abs(of.estimation_error()[-10:, 0]) < 1e-4)
     s = of.summary()
     assert set(s["estimator_rms_error"]) == {"CA", "T"} and s["nmpc"]["n_failures"] == 0
+    # The plain filter cannot explain the mismatch: its innovations stay inconsistent (NIS
+    # ≫ k = 4, about 37), while the offset-free one's are consistent (no noise: NIS ≈ 0).
+    assert plain.summary()["nis_median"] > 5 * 4 and s["nis_median"] < 4
 
 
 def test_controller_never_reads_the_true_state():
@@ -181,8 +184,8 @@ def test_non_finite_measurement_raises(column_ekf, column):
 
 def test_diverging_estimate_raises(column):
     # An overconfident filter (tiny P0) started far from the truth: the first innovation is
-    # hundreds of standard deviations, which is reported, not propagated.
-    ekf = ExtendedKalmanFilter(column, TEMPERATURES, P0=np.full(50, 1e-12))
+    # hundreds of standard deviations; with nis_limit set that is raised, not propagated.
+    ekf = ExtendedKalmanFilter(column, TEMPERATURES, P0=np.full(50, 1e-12), nis_limit=400.0)
     y = column.measurements(column.initial_state(), column.d_nominal)
     with pytest.raises(eqx.EquinoxRuntimeError, match="the estimate diverged"):
         ekf.update(ekf.init(), y, column.d_nominal)
