@@ -7,8 +7,9 @@ as optax's ``init``/``update``). Between samples the model and the covariance,
 
     dẑ/dt = f(ẑ, u, d),        dP/dt = A P + P Aᵀ + Q,        A = ∂f/∂z (ẑ, u, d),
 
-are integrated together with the classical fixed-step Runge–Kutta method (RK4); at a sample the
-selected measurements y update them (H = ∂h/∂z, Joseph form). Both Jacobians are ``jax.jacfwd``
+are integrated together with the classical fixed-step Runge–Kutta method (RK4; the covariance as
+P(t) = Φ P Φᵀ + W, which stays positive semi-definite); at a sample the selected measurements y
+update them (H = ∂h/∂z, Joseph form). Both Jacobians are ``jax.jacfwd``
 of the plant's one model definition.
 
 The offset-free form (after Muske & Badgwell 2002; Pannocchia & Rawlings 2003) estimates, besides

@@ -143,7 +143,8 @@ def test_input_disturbance_plant():
     za = jnp.concatenate([z, jnp.array([2.0])])
     np.testing.assert_allclose(aug.rhs(za, u, d), jnp.r_[cstr.rhs(z, u + 2.0, d), 0.0])
     np.testing.assert_allclose(aug.stage_cost(za, u), cstr.stage_cost(z, u + 2.0))
-    assert aug.state_names == ("CA", "T", "w_Tc") or aug.state_names[-1].startswith("w_")
+    assert aug.state_names == ("CA", "T", "w_Tc")
+    np.testing.assert_array_equal(aug.steady_state(), jnp.r_[z, 0.0])
 
 
 @pytest.mark.parametrize(
