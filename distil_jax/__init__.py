@@ -38,8 +38,8 @@ from .measurements import MeasurementSelection, NoiseModel, select_measurements
 from .online import JitPolicy, NumpyPolicy, to_casadi, use_synchronous_dispatch
 from .plant import AbstractPlant
 from .policy import AbstractPolicy, AbstractStatefulPolicy, MLPPolicy, StatefulMLPPolicy
-from .progress import AbstractProgressMeter, NoProgressMeter, TqdmProgressMeter
 from .policy_io import load_policy, save_policy
+from .progress import AbstractProgressMeter, NoProgressMeter, TqdmProgressMeter
 from .region import (
     OperatingRegion,
     RegionSettings,

@@ -258,7 +258,7 @@ class ExtendedKalmanFilter(eqx.Module):
 
     def init(self) -> EKFState:
         """The initial state: estimate ``z0``, covariance ``P0``."""
-        return EKFState(self.z0, self.P0, jnp.asarray(jnp.nan))
+        return EKFState(self.z0, self.P0, jnp.asarray(jnp.nan, dtype=jnp.float64))
 
     def predict(self, state: EKFState, u, d, dt: float) -> EKFState:
         """The estimate and covariance integrated over ``dt`` with u and d held (RK4)."""

@@ -251,12 +251,13 @@ def training_config(name: str, preset: ReproducePreset):
 
 def _train_policy(run: _Run, name: str, region):
     """Policy ``name`` and its metadata: loaded if saved, else trained (resuming a checkpoint)."""
-    from .policy_io import load_policy, policy_paths, save_training_result
+    from .policy_io import load_policy, policy_status, save_training_result
     from .training import train
 
     path = os.path.join(run.out, "policies", name)
-    leaves, meta = policy_paths(path)
-    if os.path.exists(leaves) and os.path.exists(meta):
+    # "saved": verified whole; "damaged": load_policy says what is wrong; "unfinished" (leaves
+    # without metadata, an interrupted save) and "absent": train, resuming any checkpoint.
+    if policy_status(path) in ("saved", "damaged"):
         return load_policy(path, run.column)
     config = training_config(name, run.preset)
     ckpt = path + ".ckpt"

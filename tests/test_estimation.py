@@ -82,16 +82,24 @@ def test_ekf_converges_from_the_wrong_initial_state(column, column_ekf, key):
     assert np.all(np.linalg.eigvalsh(np.asarray(state.P)) > 0)
 
 
-def test_step_compiles_once(column_ekf, column):
+def test_step_compiles_once(column_ekf, column, caplog):
+    import logging
+
     state = column_ekf.init()
     y = column.measurements(column_ekf.z0, column.d_nominal)
-    from distil_jax import estimation
 
-    state = column_ekf.step(state, y, column.u_nominal, column.d_nominal, 0.5)
-    before = estimation._step._cached._cache_size()
-    for _ in range(3):
-        state = column_ekf.step(state, y, column.u_nominal, column.d_nominal, 0.5)
-    assert estimation._step._cached._cache_size() == before
+    def compiles(n_steps):
+        nonlocal state
+        caplog.clear()
+        with jax.log_compiles(True), caplog.at_level(logging.DEBUG, logger="jax"):
+            for _ in range(n_steps):
+                state = column_ekf.step(state, y, column.u_nominal, column.d_nominal, 0.5)
+        msgs = [r.getMessage() for r in caplog.records]
+        return [m for m in msgs if m.startswith("Compiling jit(_step)")]
+
+    first = compiles(1)  # from the initial state
+    assert compiles(3) == [], "the EKF step was compiled again"
+    assert len(first) <= 1  # (0 when an earlier test compiled it already)
 
 
 def _cstr_run(disturbance_model, gain):

@@ -167,7 +167,9 @@ def _checkpoint_path(args) -> str:
     if os.path.basename(stem) in ("", ".", ".."):
         raise UserInputError(f"--out must name a policy file (PATH); got {args.out!r}.")
     check_output_dir(os.path.dirname(os.path.abspath(leaves)), what="the directory of --out,")
-    if not args.force and (os.path.exists(leaves) or os.path.exists(meta)):
+    # A saved policy is its metadata file (written last); leaves alone are an unfinished save,
+    # which the run replaces.
+    if not args.force and os.path.exists(meta):
         raise FileExistsError(f"refusing to overwrite the existing policy {leaves}; pass --force.")
     ckpt = stem + ".ckpt"
     if args.resume and not os.path.exists(ckpt):
@@ -219,16 +221,23 @@ def _initial_states(args, column, announce: bool) -> tuple:
 
 def run(args) -> int:
     from .. import parallel
+    from .._io import output_lock
 
     # A worker of a `--processes N` run joins the others before any JAX work.
     worker = parallel.initialize()
+    config, ckpt = _checked(args)
+    if worker:  # its launcher holds the output's lock
+        return _run(args, config, ckpt, worker)
+    stem = ckpt[: -len(".ckpt")]
+    os.makedirs(os.path.dirname(os.path.abspath(stem)), exist_ok=True)  # checked: creatable
+    with output_lock(stem, what="--out"):  # one run per output: OUT.lock
+        _checkpoint_path(args)  # again, now that no other run can write OUT
+        return _run(args, config, ckpt, worker)
 
-    import jax
 
-    from ..column import Column
+def _checked(args):
+    """The run's configuration and checkpoint path, every argument checked before any work."""
     from ..errors import UserInputError
-    from ..policy_io import save_training_result
-    from ..training import train
 
     config = _config(args)
     if args.checkpoint_every < 1:
@@ -237,7 +246,18 @@ def run(args) -> int:
             f"{args.checkpoint_every}."
         )
     check_seed(args.seed, "--seed")
-    ckpt = _checkpoint_path(args)
+    return config, _checkpoint_path(args)
+
+
+def _run(args, config, ckpt: str, worker: bool) -> int:
+    import jax
+
+    from .. import parallel
+    from ..column import Column
+    from ..errors import UserInputError
+    from ..policy_io import save_training_result
+    from ..training import train
+
     if args.processes < 1:
         raise UserInputError(f"--processes must be a positive integer; got {args.processes}.")
     if args.processes > 1 and not worker:
