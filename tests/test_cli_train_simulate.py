@@ -426,3 +426,70 @@ def test_simulate_reports_a_failed_integration_in_its_own_terms(
     _one_line_error(rc, err, "could not be integrated to t = 3 min (The maximum number")
     assert "--gain-error 2,2" in err and "throw=False" not in err
     assert not (tmp_path / "o.csv").exists()
+
+
+@pytest.mark.parametrize(
+    ("controller", "extra", "names"),
+    [
+        ("mpc-ekf", ["--noise", "sample", "--seed", "3"], ["T5", "T10", "T16", "T21"]),
+        ("mpc-ekf-of", ["--gain-error", "1.1,0.9", "--ekf-measurements", "T5,T21"], ["T5", "T21"]),
+    ],
+)
+def test_simulate_nmpc_with_an_estimator(tmp_path, seq_csv, capsys, controller, extra, names):
+    out = tmp_path / "o.csv"
+    argv = ["simulate", "--controller", controller, "--disturbances", str(seq_csv)]
+    rc, stdout, _ = _run(capsys, argv + ["--t-end", "2.0", "--out", str(out)] + extra)
+    assert rc == 0
+    with open(out) as fh:
+        assert fh.readline().strip().split(",") == HEADER
+    assert np.loadtxt(out, delimiter=",", skiprows=1).shape == (5, 56)
+    res = json.loads(stdout.strip().splitlines()[-1])
+    assert res["controller"] == controller and res["ekf_measurements"] == names
+    # The EKF starts from the steady state, the column from the equimolar state (0.49 apart).
+    assert set(res["estimator_rms"]) == {"x1", "x25"}
+    assert all(0 < v < 0.49 for v in res["estimator_rms"].values())
+    assert res["estimator_step_median_s"] > 0
+    assert res["nmpc_solve_median_s"] == res["nmpc"]["wall_time_median"] > 0
+    assert res["nmpc"]["n_solves"] == 5 and res["nmpc"]["n_failures"] == 0
+    assert (res["w_hat"] is None) == (controller == "mpc-ekf")
+    if res["w_hat"] is not None:
+        assert len(res["w_hat"]) == 2 and all(np.isfinite(res["w_hat"]))
+
+
+@pytest.mark.parametrize(
+    ("controller", "names", "match"),
+    [
+        ("mpc-ekf", "T5,T99", "--ekf-measurements T5,T99: unknown measurement name(s) ['T99']"),
+        ("mpc-ekf-of", "T5,T5", "duplicate measurement name(s) ['T5']"),
+        ("mpc", "T5", "--ekf-measurements applies to --controller mpc-ekf or mpc-ekf-of"),
+    ],
+)
+def test_simulate_bad_ekf_measurements_fail_before_any_work(
+    tmp_path, seq_csv, capsys, controller, names, match
+):
+    argv = ["simulate", "--controller", controller, "--disturbances", str(seq_csv)]
+    argv += ["--ekf-measurements", names, "--out", str(tmp_path / "o.csv")]
+    rc, _, err = _run(capsys, argv)  # neither the EKF nor the NMPC is built
+    _one_line_error(rc, err, match)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["seq.csv"]
+
+
+def test_simulate_reports_a_diverged_estimate_in_one_line(tmp_path, seq_csv, capsys, monkeypatch):
+    from distil_jax.estimation import ExtendedKalmanFilter
+
+    step = ExtendedKalmanFilter.step
+
+    def broken_sensor(self, state, y, u, d, dt):  # a NaN reading from the second sample on
+        return step(self, state, np.full_like(np.asarray(y), np.nan), u, d, dt)
+
+    monkeypatch.setattr(ExtendedKalmanFilter, "step", broken_sensor)
+    out = tmp_path / "o.csv"
+    argv = ["simulate", "--controller", "mpc-ekf", "--disturbances", str(seq_csv)]
+    rc, _, err = _run(capsys, argv + ["--t-end", "1.0", "--out", str(out)])
+    _one_line_error(
+        rc,
+        err,
+        "--controller mpc-ekf: the estimator stopped the run after t = 0 min "
+        "(ExtendedKalmanFilter: y is not finite.)",
+    )
+    assert not out.exists()

@@ -2,7 +2,10 @@
 
 The run starts from the equimolar state (docs/model.md, Disturbance sequences). ``--controller``
 is ``mpc`` (the NMPC, :class:`distil_jax.nmpc.NMPC`, sampled every 30 s with its output held),
-``constant:LT,VB``, or the path of a saved policy. Saved policies are feedback laws trained with
+``mpc-ekf`` / ``mpc-ekf-of`` (the NMPC on the estimate of an extended Kalman filter fed the noisy
+measurements ``--ekf-measurements``, plain or with integrating input disturbances, the offset-free
+form; :class:`distil_jax.EstimatorController`, docs/estimation.md), ``constant:LT,VB``, or the
+path of a saved policy. Saved policies are feedback laws trained with
 the policy inside the vector field, so they are simulated the same way (continuous closed loop, as
 in the studies); a policy with internal states (``StatefulMLPPolicy``) has them integrated with
 the column from its initial state. The CSV samples that run every 30 s. The output CSV has the
@@ -14,17 +17,21 @@ a last row at ``--t-end`` if that is off the 30 s grid (the run's end, where the
 read). ``--t-end`` may not pass the sequence's last row. The last stdout line is a JSON object
 with ``cumulative_objective`` (∫ l dt from 15 min; docs/model.md, Objective) and
 ``total_objective``; for a policy with internal states also ``controller_states``, its states c
-at the end of the run (the CSV keeps its columns).
+at the end of the run (the CSV keeps its columns); for ``mpc-ekf``/``mpc-ekf-of`` also
+``estimator_rms`` (RMS of x̂ − x for x_1 and x_n over the samples), ``estimator_step_median_s``,
+``nmpc_solve_median_s``, ``nis_median``, ``n_inconsistent``, ``ekf_measurements`` and ``w_hat``
+(the offset-free form's input disturbance estimate at the end; null for ``mpc-ekf``).
 
 ``--noise``: ``none``; ``sample`` (one truncated-normal realisation from ``--seed``, held);
 ``extreme`` (every entry at ± its bound, signs from ``--seed``). The NMPC receives the exact
-state, so noise only affects the measurement-based controllers.
+state, so noise only affects the measurement-based controllers (the policies and the EKF).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import sys
 from typing import Any, NamedTuple
 
@@ -35,6 +42,11 @@ __all__ = ["register", "run", "parse_controller"]
 
 DT = 0.5  # minutes between rows (and NMPC samples)
 
+# The EKF's default measurements: the four temperatures with which the offset-free model is
+# detectable (docs/estimation.md, "Detectability") at a quarter of the step time of all 30.
+EKF_MEASUREMENTS = ("T5", "T10", "T16", "T21")
+EKF_CONTROLLERS = {"mpc-ekf": None, "mpc-ekf-of": "input"}  # --controller -> disturbance_model
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -42,32 +54,76 @@ def register(sub) -> None:
         help="simulate the column under a controller through a disturbance sequence",
         description="Closed-loop run from the equimolar start; writes a CSV every 30 s.",
     )
-    p.add_argument("--controller", required=True, help="mpc | constant:LT,VB | PATH (policy)")
+    p.add_argument(
+        "--controller",
+        required=True,
+        help="mpc | mpc-ekf | mpc-ekf-of | constant:LT,VB | PATH (policy)",
+    )
     p.add_argument("--disturbances", required=True, metavar="CSV", help="t,F,zF,qF sequence")
     p.add_argument("--t-end", type=float, default=None, metavar="MIN", help="default: CSV end")
     p.add_argument("--noise", choices=("none", "sample", "extreme"), default="none")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--gain-error", default=None, metavar="GL,GV", help="e.g. 1.1,0.9")
+    p.add_argument(
+        "--ekf-measurements",
+        default=None,
+        metavar="NAMES",
+        help="mpc-ekf(-of): comma-separated measurements the EKF reads (default "
+        + ",".join(EKF_MEASUREMENTS)
+        + ")",
+    )
     p.add_argument("--out", required=True, metavar="OUT.csv")
     p.add_argument("--force", action="store_true", help="overwrite an existing OUT.csv")
     p.add_argument("--progress", action="store_true", help="progress bar (NMPC runs)")
     p.set_defaults(func=run)
 
 
-def parse_controller(spec: str, column):
-    """``(kind, controller)`` for a ``--controller`` value; kind is mpc, constant or policy."""
+def ekf_measurements(spec: str | None, column) -> tuple[str, ...]:
+    """The ``--ekf-measurements`` names (default :data:`EKF_MEASUREMENTS`), checked against the
+    column's candidate measurements; UserInputError naming the option otherwise."""
+    from ..errors import UserInputError
+    from ..measurements import select_measurements
+
+    names = EKF_MEASUREMENTS if spec is None else tuple(n.strip() for n in spec.split(","))
+    try:
+        return select_measurements(column, names).names
+    except ValueError as err:
+        raise UserInputError(f"--ekf-measurements {spec}: {err}") from None
+
+
+def _nmpc_class(spec: str):
+    from ..errors import UserInputError
+
+    try:
+        from ..nmpc import NMPC
+    except ImportError:
+        raise UserInputError(
+            f"--controller {spec}: the NMPC (distil_jax.nmpc.NMPC) is not available in this "
+            "installation."
+        ) from None
+    return NMPC
+
+
+def parse_controller(spec: str, column, measurements: str | None = None):
+    """``(kind, controller)`` for a ``--controller`` value; kind is mpc, mpc-ekf, mpc-ekf-of,
+    constant or policy. ``measurements``: the ``--ekf-measurements`` value (EKF controllers only).
+    """
     from ..controllers import ConstantController
     from ..errors import UserInputError
 
+    if measurements is not None and spec not in EKF_CONTROLLERS:
+        raise UserInputError(
+            f"--ekf-measurements applies to --controller mpc-ekf or mpc-ekf-of, not {spec!r}."
+        )
     if spec == "mpc":
-        try:
-            from ..nmpc import NMPC
-        except ImportError:
-            raise UserInputError(
-                "--controller mpc: the NMPC (distil_jax.nmpc.NMPC) is not available in this "
-                "installation."
-            ) from None
-        return "mpc", NMPC(column)
+        return "mpc", _nmpc_class(spec)(column)
+    if spec in EKF_CONTROLLERS:
+        names = ekf_measurements(measurements, column)  # checked before anything is built
+        _nmpc_class(spec)
+        from ..estimation import EstimatorController, ExtendedKalmanFilter
+
+        ekf = ExtendedKalmanFilter(column, names, disturbance_model=EKF_CONTROLLERS[spec])
+        return spec, EstimatorController(ekf)
     if spec.startswith("constant:"):
         u = floats(spec[len("constant:") :], 2, "--controller constant:LT,VB")
         lo, hi = column.u_min.tolist(), column.u_max.tolist()
@@ -83,7 +139,7 @@ def parse_controller(spec: str, column):
     if not (os.path.exists(leaves) or os.path.exists(meta)):
         raise UserInputError(
             f"--controller {spec!r} is neither 'mpc', 'constant:LT,VB' nor a saved policy "
-            f"(no {leaves})."
+            f"(no {leaves}); the NMPC with an estimator is 'mpc-ekf' or 'mpc-ekf-of'."
         )
     policy, _ = load_policy(spec, column)
     return "policy", policy
@@ -176,23 +232,36 @@ def _run_policy(args, column, policy, seq, t_end, noise, gain) -> _Run:
 
 
 def _run_sampled(args, column, controller, seq, t_end, noise, gain) -> _Run:
-    """The NMPC or a constant input, sampled every ``DT`` with its output held."""
+    """The NMPC (with or without an estimator) or a constant input, sampled every ``DT`` with
+    its output held."""
+    import equinox as eqx
     import numpy as np
 
     from ..closed_loop import COST_START, simulate_sampled
+    from ..errors import SolverFailure
 
-    res = simulate_sampled(
-        column,
-        controller,
-        seq,
-        column.equimolar_state(),
-        t_end,
-        dt=DT,
-        noise=noise,
-        gain_error=gain,
-        cost_start=COST_START,
-        progress=args.progress,
-    )
+    try:
+        res = simulate_sampled(
+            column,
+            controller,
+            seq,
+            column.equimolar_state(),
+            t_end,
+            dt=DT,
+            noise=noise,
+            gain_error=gain,
+            cost_start=COST_START,
+            progress=args.progress,
+        )
+    except eqx.EquinoxRuntimeError as err:  # the EKF's checks (docs/estimation.md, "Failures")
+        times = getattr(controller, "records", {}).get("t", [])
+        after = f" after t = {times[-1]:g} min" if times else ""
+        found = re.findall(r"EquinoxRuntimeError: (ExtendedKalmanFilter: .*)", str(err))
+        reason = found[-1].strip() if found else ""
+        raise SolverFailure(
+            f"--controller {args.controller}: the estimator stopped the run{after}"
+            + (f" ({reason})" if reason else ".")
+        ) from None
     empty = np.zeros((0,))
     return _Run(res.t, res.z, res.u, res.d, res.cumulative_objective, res.total_objective, empty)
 
@@ -254,7 +323,7 @@ def _simulate(args) -> int:
     seq = read_disturbances(args.disturbances)
     t_end = _checked_end(args, seq)
     gain = _checked_gain(args.gain_error)
-    kind, controller = parse_controller(args.controller, column)
+    kind, controller = parse_controller(args.controller, column, args.ekf_measurements)
     noise = _noise(column, args.noise, args.seed)
     simulate_one = _run_policy if kind == "policy" else _run_sampled
     result = simulate_one(args, column, controller, seq, t_end, noise, gain)
@@ -277,12 +346,35 @@ def _simulate(args) -> int:
             f"the run ends at t = {t_end:g} min, before the objective starts "
             f"(t = {COST_START:g} min): cumulative_objective is 0."
         )
+    nmpc = None
     if kind == "mpc":
-        report["nmpc"] = controller.summary()
-        if controller.n_failures:
+        nmpc = controller
+    elif kind in EKF_CONTROLLERS:
+        nmpc = controller.nmpc
+        report.update(_estimator_report(controller))
+    if nmpc is not None:
+        report["nmpc"] = nmpc.summary()
+        if nmpc.n_failures:
             _warn(
-                f"{controller.n_failures} NMPC solves failed (the previous input was held); "
+                f"{nmpc.n_failures} NMPC solves failed (the previous input was held); "
                 "see the 'nmpc' entry."
             )
     print(json.dumps(report, default=float))
     return 0
+
+
+def _estimator_report(controller) -> dict:
+    """The JSON entries of an EKF + NMPC run (module doc), from ``controller.summary()``."""
+    import numpy as np
+
+    summary = controller.summary()
+    w_hat = controller.records["w_hat"]
+    return {
+        "ekf_measurements": list(controller.estimator.measurement_names),
+        "estimator_rms": summary["estimator_rms_error"],
+        "estimator_step_median_s": summary["estimator_seconds_median"],
+        "nmpc_solve_median_s": summary["nmpc"]["wall_time_median"],
+        "nis_median": summary["nis_median"],
+        "n_inconsistent": summary["n_inconsistent"],
+        "w_hat": np.asarray(w_hat[-1]).tolist() if w_hat and len(w_hat[-1]) else None,
+    }
