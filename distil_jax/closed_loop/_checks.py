@@ -45,20 +45,20 @@ def as_sequence(plant: AbstractPlant, disturbances) -> DisturbanceSequence:
 def check_common(plant: AbstractPlant, z0, noise, gain) -> None:
     """Shapes of one member's start state, noise and gain error."""
     n, m, nu = plant.n_states, plant.n_measurements, plant.n_inputs
-    if jnp.shape(z0) != (n,):
+    if np.shape(z0) != (n,):
         raise ValueError(
             f"z0 must have shape ({n},) = [{', '.join(plant.state_names[:3])}, ...]; got "
-            f"{jnp.shape(z0)}."
+            f"{np.shape(z0)}."
         )
-    if noise is not None and jnp.shape(noise) != (m,):
+    if noise is not None and np.shape(noise) != (m,):
         raise ValueError(
             f"noise must have shape ({m},) (one entry per candidate measurement); got "
-            f"{jnp.shape(noise)}."
+            f"{np.shape(noise)}."
         )
-    if gain is not None and jnp.shape(gain) != (nu,):
+    if gain is not None and np.shape(gain) != (nu,):
         raise ValueError(
             f"gain_error must have shape ({nu},), one factor per input "
-            f"[{', '.join(plant.input_names)}]; got {jnp.shape(gain)}."
+            f"[{', '.join(plant.input_names)}]; got {np.shape(gain)}."
         )
 
 
