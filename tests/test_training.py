@@ -391,6 +391,7 @@ def test_a_checkpoint_written_before_retrain_schedule_existed_resumes(column, st
     # Rewrite its header as version 0.1.0 wrote it: no retrain_schedule field.
     header, payload = checkpoint.read(str(ckpt))
     del header["config"]["retrain_schedule"]
+    header["format"] = 2  # and without the checksum (read removes it)
     head = json.dumps(header).encode()
     ckpt.write_bytes(tr.CHECKPOINT_MAGIC + len(head).to_bytes(8, "little") + head + payload)
     resumed = tr.train(

@@ -4,12 +4,15 @@ The file is ``CHECKPOINT_MAGIC``, the header's length (8 bytes, little-endian), 
 (config, seed, phase, iterations done, kept measurements, history) and the leaves
 (``eqx.tree_serialise_leaves``) of ``(state, penalised parameters or None)``. Header format 2
 holds the optax state of :func:`~distil_jax.training.make_optimizer`; format 1 files (whose
-optimiser state had no step guard or schedule in it) are converted on reading.
+optimiser state had no step guard or schedule in it) are converted on reading. Format 3 is
+format 2 with the header's ``"sha256"``: the SHA-256 of the rest of the header (canonical JSON,
+sorted keys) and the leaves, checked on reading; files of formats 1 and 2 have none.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import io
 import itertools
 import json
@@ -31,18 +34,47 @@ from .step import TrainState, make_optimizer
 __all__ = ["CHECKPOINT_MAGIC", "Saved", "checkpoint_progress", "load", "save"]
 
 CHECKPOINT_MAGIC = b"DISTIL-JAX-CHECKPOINT v1\n"
-FORMAT = 2
+FORMAT = 3
+_CHECKSUM = "sha256"  # the header's field: the digest of the rest of the header and the payload
+_FIRST_CHECKSUMMED_FORMAT = 3
+
+
+def _digest(header: dict, payload: bytes) -> str:
+    """SHA-256 (hex) of ``header`` without its checksum, as canonical JSON, and ``payload``."""
+    rest = {k: v for k, v in header.items() if k != _CHECKSUM}
+    canonical = json.dumps(rest, sort_keys=True, separators=(",", ":")).encode()
+    return hashlib.sha256(canonical + payload).hexdigest()
 
 
 def _write(path: str, header: dict, tree) -> None:
     buf = io.BytesIO()
     eqx.tree_serialise_leaves(buf, tree)
-    head = json.dumps(header).encode()
-    atomic_write(path, CHECKPOINT_MAGIC + len(head).to_bytes(8, "little") + head + buf.getvalue())
+    payload = buf.getvalue()
+    head = json.dumps({**header, _CHECKSUM: _digest(header, payload)}).encode()
+    atomic_write(path, CHECKPOINT_MAGIC + len(head).to_bytes(8, "little") + head + payload)
+
+
+def _check_integrity(path: str, header: dict, payload: bytes) -> None:
+    """Refuse a checkpoint whose checksum is missing (from format 3 on) or does not match."""
+    saved = header.get(_CHECKSUM)
+    fmt = header.get("format", 1)
+    needs_checksum = not isinstance(fmt, int) or fmt >= _FIRST_CHECKSUMMED_FORMAT
+    if saved is None and not needs_checksum:
+        return  # written before checkpoints carried a checksum
+    if saved != _digest(header, payload):
+        raise UserInputError(
+            f"checkpoint {path} was changed or corrupted after it was written (its SHA-256 "
+            "does not match): delete it and train afresh, or restore it from a copy."
+        )
 
 
 def read(path: str) -> tuple[dict, bytes]:
-    """``(header, payload)`` of the checkpoint at ``path``; UserInputError if it is not one."""
+    """``(header, payload)`` of the checkpoint at ``path``, its checksum verified and removed
+    from ``header``.
+
+    **Raises** UserInputError if it is not a checkpoint, is corrupt, or was changed since it was
+    written (its SHA-256 missing or not matching; files of formats 1 and 2 have none).
+    """
     with open(path, "rb") as f:
         raw = f.read()
     if not raw.startswith(CHECKPOINT_MAGIC):
@@ -53,7 +85,12 @@ def read(path: str) -> tuple[dict, bytes]:
         header = json.loads(raw[off + 8 : off + 8 + n])
     except (ValueError, UnicodeDecodeError) as err:
         raise UserInputError(f"checkpoint {path} is corrupt (bad header): {err}") from None
-    return header, raw[off + 8 + n :]
+    if not isinstance(header, dict):
+        raise UserInputError(f"checkpoint {path} is corrupt (bad header): not a JSON object")
+    payload = raw[off + 8 + n :]
+    _check_integrity(path, header, payload)
+    header.pop(_CHECKSUM, None)
+    return header, payload
 
 
 def checkpoint_progress(path: str | os.PathLike) -> tuple[int, int]:
