@@ -76,3 +76,23 @@ def test_atomic_write_leaves_no_partial_file_and_usual_mode(tmp_path):
     assert sorted(p.name for p in target.parent.iterdir()) == ["out.txt"]  # no temp file left
     with pytest.raises(FileNotFoundError, match="does not exist"):
         atomic_write(tmp_path / "missing" / "x.txt", "x", make_dirs=False)
+
+
+def test_modules_and_functions_stay_small():
+    # The layout's contract (docs/architecture.md): no module over ~500 lines, no function over
+    # ~80, so that each concept can be read on its own.
+    import ast
+    import pathlib
+
+    root = pathlib.Path(dj.__file__).parent
+    too_long = []
+    for path in sorted(root.rglob("*.py")):
+        source = path.read_text()
+        if source.count("\n") > 520:
+            too_long.append(f"{path.relative_to(root)}: {source.count(chr(10))} lines")
+        for node in ast.walk(ast.parse(source)):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                n = node.end_lineno - node.lineno + 1
+                if n > 85:
+                    too_long.append(f"{path.relative_to(root)}:{node.lineno} {node.name}: {n}")
+    assert not too_long, too_long
