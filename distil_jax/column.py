@@ -341,9 +341,6 @@ class Column(AbstractPlant):
         """Closed-loop runs start from the equimolar state."""
         return self.equimolar_state()
 
-    def _settle_guess(self) -> Float[Array, " 2n"]:
-        return self.equimolar_state()
-
     def steady_state(self, u=None, d=None, **kwargs) -> Float[Array, " 2n"]:
         """:meth:`AbstractPlant.steady_state`, also refusing flows u = [L_T, V_B] that are not
         > 0."""

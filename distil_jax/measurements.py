@@ -21,13 +21,7 @@ from jaxtyping import Array, Float, PRNGKeyArray
 from ._numerics import as_f64
 from .plant import AbstractPlant
 
-__all__ = ["MeasurementSelection", "NoiseModel", "select_measurements", "measurement_kinds"]
-
-
-def measurement_kinds(column) -> tuple[str, ...]:
-    """Kind of each of the column's candidate measurements: ``"temperature"``, ``"flow"``,
-    ``"fraction"``, ``"holdup"`` (:attr:`Column.measurement_kinds`)."""
-    return column.measurement_kinds
+__all__ = ["MeasurementSelection", "NoiseModel", "select_measurements"]
 
 
 class MeasurementSelection(eqx.Module):

@@ -242,20 +242,16 @@ class AbstractPlant(eqx.Module):
         if is_concrete(u) and not np.all(np.isfinite(np.asarray(u))):
             raise ValueError(f"steady_state: u must be finite; got {np.asarray(u)}.")
         if z_guess is None:
-            z_guess = self._settle_guess()
+            # The default initial_state is this steady state itself: it cannot be the start.
+            if type(self).initial_state is AbstractPlant.initial_state:
+                raise ValueError(
+                    f"{type(self).__name__}.steady_state needs z_guess, or the plant must "
+                    "define initial_state()."
+                )
+            z_guess = self.initial_state()
         z0 = jnp.asarray(z_guess, jnp.float64)
         self._check_shapes(z0)
         return _steady_state(self, z0, u, d, rtol, atol, float(t_settle))
-
-    def _settle_guess(self) -> Float[Array, " nz"]:
-        # The default start of the settling integration. Plants whose initial_state is the
-        # steady state itself must override it (the column does: the equimolar state).
-        if type(self).initial_state is AbstractPlant.initial_state:
-            raise ValueError(
-                f"{type(self).__name__}.steady_state needs z_guess, or the plant must define "
-                "initial_state() or _settle_guess()."
-            )
-        return self.initial_state()
 
 
 @eqx.filter_jit

@@ -18,6 +18,7 @@ from .._numerics import is_concrete
 from ..disturbances import DisturbanceSequence
 from ..errors import SolverFailure
 from ..plant import AbstractPlant
+from ..policy import AbstractPolicy
 
 
 def as_sequence(plant: AbstractPlant, disturbances) -> DisturbanceSequence:
@@ -81,10 +82,8 @@ def defaults(plant: AbstractPlant, noise, gain):
     return noise, gain
 
 
-def check_policy(plant: AbstractPlant, policy) -> None:
-    """A policy that fits the plant (an AbstractPolicy reading n_measurements values)."""
-    from ..policy import AbstractPolicy
-
+def check_policy(policy) -> None:
+    """TypeError unless ``policy`` is an :class:`~distil_jax.AbstractPolicy`."""
     if not isinstance(policy, AbstractPolicy):
         raise TypeError(f"policy must be an AbstractPolicy; got {type(policy).__name__}.")
 

@@ -287,7 +287,7 @@ def simulate_batch(
     opts = SolverOptions() if options is None else options
     z0s = jnp.asarray(z0s, dtype=jnp.float64)
     noises, gains = _batch_inputs(plant, z0s, noise, gain_error)
-    _checks.check_policy(plant, policy)
+    _checks.check_policy(policy)
     _checks.check_values(plant, z0s, noises, gains)
     t0 = _checks.check_time(t0, "t0")
     cost_start = _checks.check_cost_start(cost_start)
