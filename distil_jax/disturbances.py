@@ -401,9 +401,10 @@ def plot_disturbances(seq: DisturbanceSequence, path=None, *, plant=None, title=
         lo, hi = _ranges(plant, None, None)
     fig = Figure(figsize=(8, 2 * n_d), layout="constrained")
     axes = np.atleast_1d(fig.subplots(n_d, 1, sharex=True))
-    names = DISTURBANCE_NAMES if plant is None and n_d == 3 else (
-        plant.disturbance_names if plant is not None else tuple(f"d{j + 1}" for j in range(n_d))
-    )
+    if plant is not None:
+        names = plant.disturbance_names
+    else:
+        names = DISTURBANCE_NAMES if n_d == 3 else tuple(f"d{j + 1}" for j in range(n_d))
     pretty = {"F": "$F$ [kmol/min]", "zF": "$z_F$ [-]", "qF": "$q_F$ [-]"}
     labels = [pretty.get(nm, nm) for nm in names]
     for j, ax in enumerate(axes):
