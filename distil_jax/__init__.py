@@ -25,6 +25,7 @@ from .cstr import CSTR
 from .disturbances import (
     TEST_SEED,
     TRAINING_SEED,
+    VALIDATION_SEED,
     DisturbanceSequence,
     SequenceSettings,
     generate_sequence,
@@ -88,6 +89,7 @@ __all__ = [
     "TrainingResult",
     "TqdmProgressMeter",
     "UserInputError",
+    "VALIDATION_SEED",
     "batch_objective",
     "build_region",
     "generate_sequence",

@@ -44,6 +44,7 @@ __all__ = [
     "SequenceSettings",
     "TRAINING_SEED",
     "TEST_SEED",
+    "VALIDATION_SEED",
     "CSV_HEADER",
     "amplitude_levels",
     "generate_sequence",
@@ -59,6 +60,9 @@ TRAINING_SEED = 1
 """Seed of the training sequence (the operating region, docs/training.md "Training")."""
 TEST_SEED = 2
 """Seed of the test sequence (the controller comparison, docs/studies.md)."""
+VALIDATION_SEED = 3
+"""Seed of the validation sequence: every choice between training runs (a preset, a checkpoint,
+a seed) is made on it, never on the test sequence (docs/training.md)."""
 
 
 class DisturbanceSequence(eqx.Module):
