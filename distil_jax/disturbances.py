@@ -46,6 +46,9 @@ __all__ = [
     "TEST_SEED",
     "VALIDATION_SEED",
     "CSV_HEADER",
+    "MAX_ROWS",
+    "MAX_T_END",
+    "MAX_CSV_BYTES",
     "amplitude_levels",
     "generate_sequence",
     "write_disturbances",
@@ -301,23 +304,40 @@ def write_disturbances(
     return path
 
 
+#: Most rows a disturbance CSV may have (a generated sequence has 102).
+MAX_ROWS = 1_000_000
+#: Latest time, in minutes, a disturbance CSV may reach (about 69 days; the paper's runs last
+#: about 500 min). A run's arrays and output rows grow with it.
+MAX_T_END = 100_000.0
+#: Largest disturbance CSV, in bytes, that is read.
+MAX_CSV_BYTES = 128 * 2**20
+
+
 def read_disturbances(
     path, *, d_min=None, d_max=None, names=DISTURBANCE_NAMES
 ) -> DisturbanceSequence:
     """Read a disturbance CSV (docs/cli.md), validating it; errors name the file and the line.
 
-    Checked: the header is exactly ``t,<names>`` (``t,F,zF,qF`` by default); every row has one
-    finite number per column; the first row is at t = 0; times strictly increase; the column's
-    disturbances lie in their physical ranges F ≥ 0, 0 ≤ zF ≤ 1, 0 ≤ qF ≤ 1 (and, if given,
-    ``d_min ≤ d ≤ d_max``); at least two rows; the last row (the end of the run) repeats the
-    values of the row before it. Blank lines at the end are ignored. Raises
-    :class:`~distil_jax.errors.UserInputError` (a ValueError) or FileNotFoundError.
+    Checked: the file is at most :data:`MAX_CSV_BYTES` bytes (before it is read); the header is
+    exactly ``t,<names>`` (``t,F,zF,qF`` by default); every row has one finite number per
+    column; the first row is at t = 0; times strictly increase up to at most :data:`MAX_T_END`
+    minutes; at most :data:`MAX_ROWS` rows; the column's disturbances lie in their physical
+    ranges F ≥ 0, 0 ≤ zF ≤ 1, 0 ≤ qF ≤ 1 (and, if given, ``d_min ≤ d ≤ d_max``); at least two
+    rows; the last row (the end of the run) repeats the values of the row before it. Blank lines
+    at the end are ignored. Raises :class:`~distil_jax.errors.UserInputError` (a ValueError) or
+    FileNotFoundError.
     """
     path = Path(path)
     if path.is_dir():
         raise UserInputError(f"disturbance file {path} is a directory; give a CSV file.")
     if not path.is_file():
         raise FileNotFoundError(f"disturbance file {path} does not exist.")
+    size = path.stat().st_size
+    if size > MAX_CSV_BYTES:
+        raise UserInputError(
+            f"disturbance file {path} has {size:,} bytes, more than the {MAX_CSV_BYTES:,} a "
+            f"sequence may have (at most {MAX_ROWS:,} rows up to t = {MAX_T_END:g} min)."
+        )
     try:
         text = path.read_text(encoding="utf-8-sig")  # a leading BOM (spreadsheet export) is fine
     except UnicodeDecodeError as err:
@@ -329,6 +349,27 @@ def read_disturbances(
     return DisturbanceSequence(times, values)
 
 
+def _csv_rows(text: str, fail):
+    """``(line, row)`` for every row of ``text`` but blank ones at the end (csv's errors, e.g. an
+    over-long field, become ``fail``)."""
+    reader = csv.reader(io.StringIO(text))
+    blank = None  # the first of the blank lines seen since the last row
+    while True:
+        try:
+            row = next(reader)
+        except StopIteration:
+            return
+        except csv.Error as err:
+            fail(reader.line_num, f"not a valid CSV row ({err}).")
+        if all(not c.strip() for c in row):
+            blank = blank or (reader.line_num, row)
+            continue
+        if blank is not None:
+            yield blank
+            blank = None
+        yield reader.line_num, row
+
+
 def _parse_csv(text: str, name: str, *, d_min=None, d_max=None, names=DISTURBANCE_NAMES):
     header_names = _header(names)
     lo = None if d_min is None else np.asarray(d_min, float)
@@ -337,49 +378,52 @@ def _parse_csv(text: str, name: str, *, d_min=None, d_max=None, names=DISTURBANC
     def fail(line: int, msg: str):
         raise UserInputError(f"{name}: line {line}: {msg}")
 
-    rows = list(csv.reader(io.StringIO(text)))
-    while rows and all(not c.strip() for c in rows[-1]):
-        rows.pop()
-    if not rows:
+    rows = _csv_rows(text, fail)
+    first = next(rows, None)
+    if first is None:
         fail(1, f"empty file; expected the header {','.join(header_names)}.")
-    header = [c.strip() for c in rows[0]]
+    header = [c.strip() for c in first[1]]
     if header != list(header_names):
-        fail(1, f"header must be {','.join(header_names)}; got {','.join(rows[0])!r}.")
-    times, values = [], []
-    for i, row in enumerate(rows[1:], start=2):
+        fail(first[0], f"header must be {','.join(header_names)}; got {','.join(first[1])!r}.")
+    times, values, line = [], [], first[0]
+    for line, row in rows:
+        if len(times) == MAX_ROWS:
+            fail(line, f"more than the {MAX_ROWS:,} rows a sequence may have.")
         if len(row) != len(header_names):
             fail(
-                i,
+                line,
                 f"expected {len(header_names)} comma-separated values "
                 f"({','.join(header_names)}); got {len(row)}.",
             )
         try:
             nums = [float(c) for c in row]
         except ValueError:
-            fail(i, f"values must be numbers; got {','.join(row)!r}.")
+            fail(line, f"values must be numbers; got {','.join(row)!r}.")
         if not all(math.isfinite(v) for v in nums):
-            fail(i, f"values must be finite; got {','.join(row)!r}.")
+            fail(line, f"values must be finite; got {','.join(row)!r}.")
         t, d = nums[0], nums[1:]
         if not times and t != 0.0:
-            fail(i, f"the first row must be at t = 0 (the start of the run); got t = {t!r}.")
+            fail(line, f"the first row must be at t = 0 (the start of the run); got t = {t!r}.")
         if times and not t > times[-1]:
-            fail(i, f"times must strictly increase; t = {t!r} follows t = {times[-1]!r}.")
+            fail(line, f"times must strictly increase; t = {t!r} follows t = {times[-1]!r}.")
+        if t > MAX_T_END:
+            fail(line, f"t = {t!r} min is past the {MAX_T_END:g} min a sequence may last.")
         for j, key in enumerate(header_names[1:]):
             a, b = PHYSICAL_DISTURBANCE_RANGES.get(key, (-math.inf, math.inf))
             if not a <= d[j] <= b:
-                fail(i, f"{key} = {d[j]!r} is outside its physical range [{a}, {b}].")
+                fail(line, f"{key} = {d[j]!r} is outside its physical range [{a}, {b}].")
             if lo is not None and hi is not None and not lo[j] <= d[j] <= hi[j]:
-                fail(i, f"{key} = {d[j]!r} is outside the range [{lo[j]}, {hi[j]}].")
+                fail(line, f"{key} = {d[j]!r} is outside the range [{lo[j]}, {hi[j]}].")
         times.append(t)
         values.append(d)
     if len(times) < 2:
         fail(
-            len(rows) + 1 if len(times) == 0 else len(rows),
+            line + 1 if len(times) == 0 else line,
             "need at least two rows: the start (t = 0) and the end of the run.",
         )
     if values[-1] != values[-2]:
         fail(
-            len(rows),
+            line,
             "the last row marks the end of the run and must repeat the values of the row "
             f"before it ({','.join(_fmt(v) for v in values[-2])}); got "
             f"{','.join(_fmt(v) for v in values[-1])}.",

@@ -326,3 +326,47 @@ def test_save_policy_into_a_directory_path_is_refused(tmp_path, column, policy):
     with pytest.raises(UserInputError, match="must name a file"):
         save_policy(str(tmp_path) + os.sep, policy, column=column)
     assert list(tmp_path.iterdir()) == []
+
+
+# ----------------------------------------------------------------------------------------------
+# Item 7: a file cannot ask for more than the bounds (checked before anything is allocated).
+
+
+@pytest.mark.parametrize("t_last", ["1e9", "1e300"])
+def test_a_sequence_past_the_time_bound_is_one_line(tmp_path, capsys, no_simulation, t_last):
+    from distil_jax.disturbances import MAX_T_END
+
+    seq = tmp_path / "long.csv"
+    seq.write_text(f"t,F,zF,qF\n0,1,0.5,1\n{t_last},1,0.5,1\n")
+    rc = main(_simulate_argv(seq, tmp_path / "o.csv"))
+    _one_line_error(rc, capsys.readouterr().err, f"line 3: t = {float(t_last)!r} min is past")
+    assert MAX_T_END == 100_000.0  # docs/cli.md
+    assert not (tmp_path / "o.csv").exists()
+
+
+def test_a_sequence_past_the_row_or_byte_bound_is_refused_unread(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    from distil_jax import disturbances
+    from distil_jax.disturbances import read_disturbances
+
+    rows = tmp_path / "rows.csv"
+    rows.write_text("t,F,zF,qF\n" + "".join(f"{k},1,0.5,1\n" for k in range(5)))
+    monkeypatch.setattr(disturbances, "MAX_ROWS", 4)
+    with pytest.raises(UserInputError, match=r"rows.csv: line 6: more than the 4 rows"):
+        read_disturbances(rows)
+    big = tmp_path / "big.csv"
+    with open(big, "wb") as f:
+        f.truncate(disturbances.MAX_CSV_BYTES + 1)  # sparse: no disk used
+    monkeypatch.setattr(Path, "read_text", lambda *a, **k: pytest.fail("read before the check"))
+    with pytest.raises(UserInputError, match=r"has 134,217,729 bytes, more than the 134,217,728"):
+        read_disturbances(big)
+
+
+def test_a_csv_field_over_the_parser_limit_is_one_line(tmp_path):
+    from distil_jax.disturbances import read_disturbances
+
+    seq = tmp_path / "field.csv"
+    seq.write_text('t,F,zF,qF\n0,1,0.5,"' + "1" * 200_000 + '"\n')
+    with pytest.raises(UserInputError, match=r"field.csv: line 2: not a valid CSV row \(field la"):
+        read_disturbances(seq)
