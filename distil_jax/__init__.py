@@ -36,6 +36,7 @@ from .disturbances import (
 from .errors import SolverFailure, UserInputError
 from .estimation import EKFState, EstimatorController, ExtendedKalmanFilter, InputDisturbancePlant
 from .measurements import MeasurementSelection, NoiseModel, select_measurements
+from .mismatch import Mismatch, MismatchDistribution
 from .online import JitPolicy, NumpyPolicy, to_casadi, use_synchronous_dispatch
 from .plant import AbstractPlant
 from .policy import AbstractPolicy, AbstractStatefulPolicy, MLPPolicy, StatefulMLPPolicy
@@ -70,6 +71,8 @@ __all__ = [
     "JitPolicy",
     "MLPPolicy",
     "MeasurementSelection",
+    "Mismatch",
+    "MismatchDistribution",
     "NMPC",
     "NoProgressMeter",
     "NoiseModel",

@@ -43,6 +43,21 @@ def _check_scalar(name: str, value, *, low=None, low_open=False, high=None) -> N
         raise ValueError(f"Column parameter {name!r} must be finite{rng}; got {value!r}.")
 
 
+#: The valid range of each parameter of the balances (:func:`_check_scalar`'s keywords).
+_PARAMETER_RANGES = {
+    "alpha": dict(low=1.0, low_open=True),
+    "tau_L": dict(low=0.0, low_open=True),
+    "lam": {},
+    "M0": dict(low=0.0, low_open=True),
+    "L0": dict(low=0.0),
+    "V0": dict(low=0.0),
+    "D_s": dict(low=0.0),
+    "B_s": dict(low=0.0),
+    "K_D": dict(low=0.0),
+    "K_B": dict(low=0.0),
+}
+
+
 class Column(AbstractPlant):
     """Binary distillation column in LV configuration with level control (paper §4.1).
 
@@ -162,6 +177,9 @@ class Column(AbstractPlant):
         _check_scalar("x_top_ref", self.x_top_ref, low=0.0, high=1.0)
 
     # ------------------------------------------------------------------ sizes and names
+    #: The parameters of the balances, which a plant–model mismatch may change
+    #: (docs/mismatch.md); the boiling points only convert compositions to temperatures.
+    parameter_names: ClassVar[tuple[str, ...]] = tuple(_PARAMETER_RANGES)
     input_names: ClassVar[tuple[str, ...]] = ("LT", "VB")
     disturbance_names: ClassVar[tuple[str, ...]] = ("F", "zF", "qF")
 
@@ -292,6 +310,13 @@ class Column(AbstractPlant):
                 raise ValueError(
                     f"{what}: {rule}; state {k} has {symbol}_{i + 1} = {float(values[k, i])!r}."
                 )
+
+    def check_parameters(self, params: dict) -> None:
+        """Raise ValueError unless each concrete value in ``params`` (name -> array, any leading
+        member axis) lies in the range the constructor accepts for it: α > 1, τ_L > 0, holdups
+        M⁰ > 0, flows and gains ≥ 0, λ finite. Traced values are not checked."""
+        for name, value in params.items():
+            _check_scalar(name, value, **_PARAMETER_RANGES[name])
 
     def physical_disturbance_range(self) -> tuple[np.ndarray, np.ndarray]:
         """F ≥ 0, 0 ≤ z_F ≤ 1, 0 ≤ q_F ≤ 1 (:data:`PHYSICAL_DISTURBANCE_RANGES`)."""

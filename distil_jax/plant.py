@@ -13,6 +13,7 @@ paper's column) and :class:`~distil_jax.CSTR` are the two plants shipped.
 from __future__ import annotations
 
 import abc
+import dataclasses
 from typing import Any
 
 import equinox as eqx
@@ -179,6 +180,25 @@ class AbstractPlant(eqx.Module):
         if not np.all(ok):
             k = int(np.argmin(ok))
             raise ValueError(f"{what}: state {k} is not physical: {arr[k].tolist()}.")
+
+    @property
+    def parameter_names(self) -> tuple[str, ...]:
+        """The array fields a plant–model mismatch may change (:class:`~distil_jax.Mismatch`;
+        here every array field but the nominal inputs, disturbances and their bounds)."""
+        fixed = {"u_nominal", "u_min", "u_max", "d_nominal", "d_min", "d_max"}
+        return tuple(
+            f.name
+            for f in dataclasses.fields(self)
+            if f.name not in fixed and eqx.is_inexact_array(getattr(self, f.name, None))
+        )
+
+    def check_parameters(self, params: dict) -> None:
+        """Raise ValueError unless every concrete value of ``params`` (name -> array, with any
+        leading member axis) is a valid value of that parameter (here: finite); traced values
+        are not checked."""
+        for name, value in params.items():
+            if is_concrete(value) and not np.all(np.isfinite(np.asarray(value, dtype=float))):
+                raise ValueError(f"plant parameter {name!r} must be finite; got {value!r}.")
 
     def physical_disturbance_range(self) -> tuple[np.ndarray, np.ndarray]:
         """The physical range of each disturbance (low, high) as NumPy arrays: any value a

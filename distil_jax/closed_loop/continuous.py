@@ -19,6 +19,7 @@ from jaxtyping import Array, Bool, Float, Int
 from .. import _numerics  # noqa: F401  (float64)
 from .._numerics import is_concrete
 from ..disturbances import DisturbanceSequence
+from ..mismatch import Mismatch, PlantMembers, with_mismatch
 from ..plant import AbstractPlant
 from ..policy import AbstractPolicy
 from . import _checks
@@ -80,6 +81,16 @@ def _start(plant: AbstractPlant, policy: AbstractPolicy, z0s):
         return jnp.concatenate([z0s, jnp.zeros(2), c0])
     B = z0s.shape[1]
     return jnp.concatenate([z0s, jnp.zeros((2, B)), jnp.broadcast_to(c0[:, None], (c0.size, B))])
+
+
+def _member_params(plant):
+    # Per-member parameters of a PlantMembers (vmapped with the members), else None.
+    return plant.params if isinstance(plant, PlantMembers) else None
+
+
+def _one_plant(plant, params):
+    # One member's plant inside a vmap over members (``params``: its parameters, or None).
+    return plant if params is None else plant.with_params(params)
 
 
 def _applied_inputs(plant, policy, zs, cs, ds, noise, gain):
@@ -150,12 +161,14 @@ def _simulate_joint(
         ds = jnp.broadcast_to(dist[:, None, :], (B, T, plant.n_disturbances))
     else:
         ds = jnp.broadcast_to(jax.vmap(dist)(ts), (B, T, plant.n_disturbances))
-    inputs = lambda z, c, d, eta, g: _applied_inputs(plant, policy, z, c, d, eta, g)
+    inputs = lambda z, c, d, eta, g, p: _applied_inputs(
+        _one_plant(plant, p), policy, z, c, d, eta, g
+    )
     ok = (sol.result == diffrax.RESULTS.successful) & jnp.all(jnp.isfinite(ys), axis=(1, 2))
     return ClosedLoopSolution(
         ts=jnp.broadcast_to(ts, (B, T)),
         zs=zs,
-        us=jax.vmap(inputs)(zs, cs, ds, noises, gains),
+        us=jax.vmap(inputs)(zs, cs, ds, noises, gains, _member_params(plant)),
         ds=ds,
         cs=cs,
         objective=ys[..., n],
@@ -170,21 +183,34 @@ def _simulate_joint(
 def _simulate_batch_jit(
     plant, policy, z0s, noises, gains, dist, d_batched, ts, t0, cost_start, opts, max_steps
 ):
-    def one(z0, noise, gain, d):
+    def one(z0, noise, gain, d, params):
         dseq = _checks.as_sequence(plant, d) if d_batched else dist
         return _simulate_one(
-            plant, policy, z0, noise, gain, dseq, ts, t0, cost_start, opts, max_steps
+            _one_plant(plant, params),
+            policy,
+            z0,
+            noise,
+            gain,
+            dseq,
+            ts,
+            t0,
+            cost_start,
+            opts,
+            max_steps,
         )
 
+    params = _member_params(plant)
     if z0s.shape[0] == 1:  # one solve, no batching machinery (either mode)
         d1 = dist[0] if d_batched else None
-        return jax.tree_util.tree_map(lambda a: a[None], one(z0s[0], noises[0], gains[0], d1))
+        p1 = None if params is None else jax.tree_util.tree_map(lambda a: a[0], params)
+        sol = one(z0s[0], noises[0], gains[0], d1, p1)
+        return jax.tree_util.tree_map(lambda a: a[None], sol)
     if opts.batching == "joint":
         return _simulate_joint(
             plant, policy, z0s, noises, gains, dist, d_batched, ts, t0, cost_start, opts, max_steps
         )
     d_in = dist if d_batched else jnp.zeros((z0s.shape[0],))
-    return jax.vmap(one)(z0s, noises, gains, d_in)
+    return jax.vmap(one)(z0s, noises, gains, d_in, params)
 
 
 def simulate(
@@ -196,6 +222,7 @@ def simulate(
     *,
     noise: Float[Array, " m"] | None = None,
     gain_error: Float[Array, " nu"] | None = None,
+    mismatch: Mismatch | None = None,
     t0: float = 0.0,
     cost_start: float | None = COST_START,
     options: SolverOptions | None = None,
@@ -205,13 +232,17 @@ def simulate(
 
     **Arguments:** ``disturbances``: a :class:`DisturbanceSequence` or a constant d (n_d,);
     ``noise``: η (m,) held along the trajectory (zeros if None); ``gain_error``: g (n_u,), the
-    plant receives g ∘ κ; ``cost_start``: where the cumulative objective starts (None = t0);
-    ``options``: :class:`SolverOptions`. The run ends at ``ts[-1]``.
+    plant receives g ∘ κ; ``mismatch``: a :class:`~distil_jax.Mismatch`, the plant simulated
+    is ``mismatch.apply(plant)`` (and its gain error, if any, replaces ``gain_error``) while
+    the policy is unchanged; ``cost_start``: where the cumulative objective starts (None =
+    t0); ``options``: :class:`SolverOptions`. The run ends at ``ts[-1]``.
 
     **Returns** a :class:`ClosedLoopSolution`.
 
-    **Raises** ValueError for bad inputs; SolverFailure if the solve fails and ``throw``.
+    **Raises** ValueError for bad inputs (a mismatch that does not fit the plant, a gain error
+    given twice); SolverFailure if the solve fails and ``throw``.
     """
+    plant, gain_error = with_mismatch(plant, mismatch, gain_error)
     sol = simulate_batch(
         plant,
         policy,
@@ -270,6 +301,7 @@ def simulate_batch(
     *,
     noise: Float[Array, "B m"] | None = None,
     gain_error: Float[Array, " nu"] | Float[Array, "B nu"] | None = None,
+    mismatch: Mismatch | None = None,
     t0: float = 0.0,
     cost_start: float | None = COST_START,
     options: SolverOptions | None = None,
@@ -278,7 +310,9 @@ def simulate_batch(
 ) -> ClosedLoopSolution:
     """B closed-loop trajectories in ONE solve (``options.batching``): member b starts at
     ``z0s[b]`` with noise ``noise[b]`` and constant disturbances ``disturbances[b]`` if (B, n_d)
-    (a (n_d,) or a :class:`DisturbanceSequence` is shared); ``gain_error`` (n_u,) or (B, n_u).
+    (a (n_d,) or a :class:`DisturbanceSequence` is shared); ``gain_error`` (n_u,) or (B, n_u);
+    ``mismatch``: one :class:`~distil_jax.Mismatch` for every member or one per member
+    (``members=B``), as in :func:`simulate`.
 
     **Returns** a :class:`ClosedLoopSolution` with a leading batch axis and per-member ``ok``.
 
@@ -286,6 +320,8 @@ def simulate_batch(
     """
     opts = SolverOptions() if options is None else options
     z0s = jnp.asarray(z0s, dtype=jnp.float64)
+    B = z0s.shape[0] if z0s.ndim == 2 else None
+    plant, gain_error = with_mismatch(plant, mismatch, gain_error, B)
     noises, gains = _batch_inputs(plant, z0s, noise, gain_error)
     _checks.check_policy(policy)
     _checks.check_values(plant, z0s, noises, gains)
@@ -329,15 +365,18 @@ def trajectory_objective(
     horizon: float,
     *,
     gain_error: Float[Array, " nu"] | None = None,
+    mismatch: Mismatch | None = None,
     options: SolverOptions | None = None,
 ) -> tuple[Float[Array, ""], Bool[Array, ""]]:
     """J = ∫_0^horizon l dt of one closed-loop trajectory with constant d; returns ``(J, ok)``.
 
-    The training loss of one sample (paper eq. (nn-policy-sampled)). Pure and jittable: nothing
-    is raised for a failed solve, which gives ``ok = False`` (the caller must not use J).
+    The training loss of one sample (paper eq. (nn-policy-sampled)); ``mismatch`` as in
+    :func:`simulate`. Pure and jittable: nothing is raised for a failed solve, which gives
+    ``ok = False`` (the caller must not use J).
     """
     opts = SolverOptions() if options is None else options
     horizon = _check_horizon(horizon)
+    plant, gain_error = with_mismatch(plant, mismatch, gain_error)
     _checks.check_common(plant, z0, noise, gain_error)
     _checks.check_values(plant, z0, noise, gain_error)
     noise, gain = _checks.defaults(plant, noise, gain_error)
@@ -364,15 +403,18 @@ def batch_objective(
     ds: Float[Array, "B nd"],
     horizon: float,
     *,
-    gain_error: Float[Array, " nu"] | None = None,
+    gain_error: Float[Array, " nu"] | Float[Array, "B nu"] | None = None,
+    mismatch: Mismatch | None = None,
     options: SolverOptions | None = None,
 ) -> tuple[Float[Array, " B"], Bool[Array, " B"]]:
     """J of B closed-loop trajectories (member b: ``z0s[b]``, ``noises[b]``, constant ``ds[b]``)
     over ``horizon`` minutes in one solve; returns ``(J, ok)``, each (B,).
 
-    The training loss's minibatch. ``options.batching`` chooses one joint ODE (default) or a
-    ``jax.vmap`` of :func:`trajectory_objective`; a batch of one is a plain single solve. Pure
-    and jittable.
+    The training loss's minibatch. ``gain_error``: (n_u,) or (B, n_u); ``mismatch``: one
+    :class:`~distil_jax.Mismatch` for all members or one per member (``members=B``; the joint
+    ODE then evaluates each member's plant with its own parameters). ``options.batching``
+    chooses one joint ODE (default) or a ``jax.vmap`` of :func:`trajectory_objective`; a batch
+    of one is a plain single solve. Pure and jittable.
     """
     opts = SolverOptions() if options is None else options
     horizon = _check_horizon(horizon)
@@ -385,21 +427,24 @@ def batch_objective(
             f"noises and ds must have shapes ({B}, {m}) and ({B}, {nd}); got "
             f"{jnp.shape(noises)} and {jnp.shape(ds)}."
         )
-    _checks.check_common(plant, z0s[0], noises[0], gain_error)
+    plant, gain_error = with_mismatch(plant, mismatch, gain_error, B)
+    _, gains = _batch_inputs(plant, jnp.asarray(z0s), noises, gain_error)
+    _checks.check_common(plant, z0s[0], noises[0], None)
     _checks.check_values(plant, z0s, noises, gain_error)
     plant.check_disturbance_values(ds, "ds")
+    params = _member_params(plant)
 
-    def one(z0, eta, d):
+    def one(z0, eta, d, gain, p):
         return trajectory_objective(
-            plant, policy, z0, eta, d, horizon, gain_error=gain_error, options=opts
+            _one_plant(plant, p), policy, z0, eta, d, horizon, gain_error=gain, options=opts
         )
 
     if B == 1:
-        J, ok = one(z0s[0], noises[0], ds[0])
+        p1 = None if params is None else jax.tree_util.tree_map(lambda a: a[0], params)
+        J, ok = one(z0s[0], noises[0], ds[0], gains[0], p1)
         return J[None], ok[None]
     if opts.batching == "vmap":
-        return jax.vmap(one)(z0s, noises, ds)
-    _, gain = _checks.defaults(plant, None, gain_error)
+        return jax.vmap(one)(z0s, noises, ds, gains, params)
     sol = solve(
         joint_policy_term(plant, d_shared=False),
         _start(plant, policy, jnp.asarray(z0s, jnp.float64).T),
@@ -407,7 +452,7 @@ def batch_objective(
             policy,
             jnp.asarray(noises, jnp.float64).T,
             jnp.asarray(ds, jnp.float64).T,
-            jnp.broadcast_to(gain[:, None], (plant.n_inputs, B)),
+            gains.T,
             -jnp.inf,
         ),
         0.0,

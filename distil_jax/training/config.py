@@ -15,6 +15,7 @@ import optax
 
 from ..closed_loop import SolverOptions
 from ..errors import UserInputError
+from ..mismatch import MismatchDistribution
 
 __all__ = [
     "PRESETS",
@@ -88,6 +89,8 @@ class TrainingConfig:
       ``"nominal"``. ``replace``: draw initial states with replacement.
     - ``solver``: how the closed loop is integrated
       (:class:`~distil_jax.closed_loop.SolverOptions`; its tolerances are the run's).
+    - ``mismatch``: a :class:`~distil_jax.MismatchDistribution` (None: the nominal plant):
+      every iteration each member's plant–model mismatch is drawn from it (docs/mismatch.md).
 
     **Raises:** ValueError for a setting out of range.
     """
@@ -108,6 +111,7 @@ class TrainingConfig:
     disturbances: str = "levels"
     replace: bool = True
     solver: SolverOptions = dataclasses.field(default_factory=SolverOptions)
+    mismatch: MismatchDistribution | None = None
 
     def __post_init__(self):
         self._check()
@@ -151,6 +155,11 @@ class TrainingConfig:
             )
         if not isinstance(self.solver, SolverOptions):
             raise ValueError(f"solver must be a SolverOptions; got {type(self.solver).__name__}.")
+        if self.mismatch is not None and not isinstance(self.mismatch, MismatchDistribution):
+            raise ValueError(
+                "mismatch must be a MismatchDistribution or None; got "
+                f"{type(self.mismatch).__name__}."
+            )
 
     # ------------------------------------------------------------------ the procedure
     @property
@@ -201,13 +210,18 @@ class TrainingConfig:
 
     # ------------------------------------------------------------------ files
     def to_json(self) -> dict:
-        """The config as JSON-ready data (``solver``: its fields, solver and adjoint by name)."""
+        """The config as JSON-ready data (``solver``: its fields, solver and adjoint by name;
+        ``mismatch`` only if set, so nominal configs read as before it existed)."""
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["names"] = None if self.names is None else list(self.names)
         d["schedule"] = [list(s) for s in self.schedule]
         if self.retrain_schedule is not None:
             d["retrain_schedule"] = [list(s) for s in self.retrain_schedule]
         d["solver"] = _solver_to_json(self.solver)
+        if self.mismatch is None:
+            del d["mismatch"]
+        else:
+            d["mismatch"] = self.mismatch.to_json()
         return d
 
     @classmethod
@@ -221,6 +235,8 @@ class TrainingConfig:
             if tol in d:
                 solver.setdefault(tol, d.pop(tol))
         d["solver"] = _solver_from_json(solver)
+        if d.get("mismatch") is not None:
+            d["mismatch"] = MismatchDistribution.from_json(d["mismatch"])
         return cls(**d)  # __post_init__ turns the schedules' lists into tuples
 
     def with_overrides(

@@ -10,6 +10,7 @@ from jaxtyping import Array, Float, PRNGKeyArray
 
 from .. import _numerics  # noqa: F401  (float64)
 from ..measurements import NoiseModel
+from ..mismatch import Mismatch, MismatchDistribution
 from ..plant import AbstractPlant
 from .config import TrainingConfig
 
@@ -32,6 +33,7 @@ class TrainingData(eqx.Module):
     - ``noise_model``: used without a ``noise_set``.
     - ``d_levels``: (L, n_d) the disturbance levels, per component.
     - ``replace``: draw initial states with replacement (static).
+    - ``mismatch``: each member's plant–model mismatch is drawn from it (static; None: none).
     """
 
     initial_states: Float[Array, "N nz"]
@@ -39,6 +41,7 @@ class TrainingData(eqx.Module):
     noise_model: NoiseModel | None
     d_levels: Float[Array, "L nd"]
     replace: bool = eqx.field(static=True, default=True)
+    mismatch: MismatchDistribution | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         if self.noise_set is None and self.noise_model is None:
@@ -84,7 +87,8 @@ def make_training_data(
 
     ``noise_set`` (N_η, m) or ``noise_model`` give η (default: the plant's
     :class:`~distil_jax.NoiseModel`); without ``config.noise`` η = 0 whatever is given.
-    Raises ValueError for sets of the wrong shape or with unphysical or non-finite values.
+    Raises ValueError for sets of the wrong shape or with unphysical or non-finite values, or
+    a ``config.mismatch`` that does not fit the plant.
     """
     z = _check_states(plant, initial_states, "initial_states")
     if noise_set is not None:
@@ -98,15 +102,24 @@ def make_training_data(
         levels = disturbance_levels(plant)
     else:
         levels = plant.d_nominal[None, :]
-    return TrainingData(z, noise_set, noise_model, levels, replace=config.replace)
+    if config.mismatch is not None:
+        config.mismatch.check(plant)
+    return TrainingData(
+        z, noise_set, noise_model, levels, replace=config.replace, mismatch=config.mismatch
+    )
 
 
 def sample_batch(
     key: PRNGKeyArray, data: TrainingData, batch: int
-) -> tuple[Float[Array, "B nz"], Float[Array, "B m"], Float[Array, "B nd"]]:
+) -> (
+    tuple[Float[Array, "B nz"], Float[Array, "B m"], Float[Array, "B nd"]]
+    | tuple[Float[Array, "B nz"], Float[Array, "B m"], Float[Array, "B nd"], Mismatch]
+):
     """Draw ``batch`` samples ``(z0s, noises, ds)`` from ``data``: initial states uniformly
     (with replacement if ``data.replace``), η from the noise set or model, each disturbance
-    component independently from its levels."""
+    component independently from its levels. With ``data.mismatch`` also a fourth entry, one
+    :class:`~distil_jax.Mismatch` per member (``members=batch``), drawn with
+    ``fold_in(key, 3)`` (the first three draws are those of a run without mismatch)."""
     N = data.initial_states.shape[0]
     if not data.replace and batch > N:
         raise ValueError(
@@ -119,7 +132,10 @@ def sample_batch(
         noises = data.noise_set[jax.random.randint(kn, (batch,), 0, data.noise_set.shape[0])]
     else:
         noises = data.noise_model.sample(kn, (batch,))
-    return z0s, noises, _draw_levels(kd, data.d_levels, batch)
+    ds = _draw_levels(kd, data.d_levels, batch)
+    if data.mismatch is None:
+        return z0s, noises, ds
+    return z0s, noises, ds, data.mismatch.sample(jax.random.fold_in(key, 3), batch)
 
 
 def _draw_levels(key: PRNGKeyArray, levels: Float[Array, "L nd"], n: int) -> Float[Array, "n nd"]:

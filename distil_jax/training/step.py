@@ -138,10 +138,14 @@ def elastic_net(params, l1, l2_mix) -> Float[Array, ""]:
 def loss(
     policy: AbstractPolicy, plant: AbstractPlant, batch, spec: LossSpec
 ) -> tuple[Float[Array, ""], tuple[Float[Array, " B"], Bool[Array, " B"]]]:
-    """φ of ``policy`` on ``batch = (z0s, noises, ds)``; returns ``(φ, (J, ok))`` with the
+    """φ of ``policy`` on ``batch = (z0s, noises, ds)`` or ``(z0s, noises, ds, mismatch)``
+    (one :class:`~distil_jax.Mismatch` per member); returns ``(φ, (J, ok))`` with the
     per-trajectory J and solve success."""
-    z0s, noises, ds = batch
-    J, ok = batch_objective(plant, policy, z0s, noises, ds, spec.horizon, options=spec.solver)
+    z0s, noises, ds, *rest = batch
+    mismatch = rest[0] if rest else None
+    J, ok = batch_objective(
+        plant, policy, z0s, noises, ds, spec.horizon, mismatch=mismatch, options=spec.solver
+    )
     return jnp.mean(J) + elastic_net(policy, spec.l1, spec.l2_mix), (J, ok)
 
 
