@@ -12,8 +12,9 @@ generality for a smaller overhead. The measured per-call times are in ``benchmar
   dispatch the policy's matrix–vector products go to a worker thread, and fetching the result
   waits for that thread; synchronous dispatch runs the call in the calling thread.
 
-For the network policies (:class:`~distil_jax.policy.MLPPolicy` and
-:class:`~distil_jax.policy.StatefulMLPPolicy`) two more forms compute the very same function:
+For the network policies (:class:`~distil_jax.policy.MLPPolicy`,
+:class:`~distil_jax.policy.StatefulMLPPolicy` and :class:`~distil_jax.OffsetFreePolicy`) two more
+forms compute the very same function:
 
 * :class:`NumpyPolicy` — NumPy only, so a call has no JAX dispatch at all: the form for a
   network policy in a Python controller process. The diagonal gain H and the sigmoids' affine
@@ -52,6 +53,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
+from .offset_free import OffsetFreePolicy, clamp_excess
 from .policy import AbstractPolicy, MLPPolicy, StatefulMLPPolicy
 
 __all__ = [
@@ -292,7 +294,11 @@ class _Folded:
                                               u1 = ½ (high − low), u0 = low + u1
         dc/dt = Wc h + bc = D t + f,          D = ½ Wc, f = ½ Wc 1 + bc
 
-    A static MLPPolicy has no c (``A_c``, ``D`` and ``f`` are empty). ``tanh`` is NumPy's, or
+    A static MLPPolicy has no c (``A_c``, ``D`` and ``f`` are empty). An
+    :class:`~distil_jax.OffsetFreePolicy` adds its integral path and controlled variables:
+    ``u = u0 + u1 tanh(C t + K c + e)`` with K = ½ K_policy, and
+    ``dc/dt = B ζ + f − k_aw w(c)`` with B = G, f = g₀ − G r and the clamp w (``c_max``); for the
+    other policies K and B are zero and k_aw = 0. ``tanh``, ``fmax`` and ``fmin`` are NumPy's, or
     CasADi's for the symbolic form (:meth:`to_casadi`).
     """
 
@@ -306,17 +312,27 @@ class _Folded:
     u1: Any
     D: Any
     f: Any
+    K: Any
+    B: Any
+    c_max: float = 0.0
+    k_aw: float = 0.0
     tanh: Callable = np.tanh
+    fmax: Callable = np.maximum
+    fmin: Callable = np.minimum
 
     def hidden(self, zeta, c):
         s = self.A @ zeta + self.a
         return self.tanh(s if c is None else s + self.A_c @ c)
 
-    def output(self, t):
-        return self.u0 + self.u1 * self.tanh(self.C @ t + self.e)
+    def output(self, t, c=None):
+        s = self.C @ t + self.e
+        return self.u0 + self.u1 * self.tanh(s if c is None else s + self.K @ c)
 
-    def rate(self, t):
-        return self.D @ t + self.f
+    def rate(self, t, zeta, c):
+        rate = self.D @ t + self.f + self.B @ zeta
+        if not self.k_aw:
+            return rate
+        return rate - self.k_aw * clamp_excess(c, self.c_max, self.fmax, self.fmin)
 
     def to_casadi(self) -> _Folded:
         import casadi as ca
@@ -324,26 +340,34 @@ class _Folded:
         arrays = {
             f.name: ca.DM(getattr(self, f.name))
             for f in dataclasses.fields(self)
-            if f.name not in ("index", "tanh")
+            if f.name not in ("index", "tanh", "fmax", "fmin", "c_max", "k_aw")
         }
-        return dataclasses.replace(self, tanh=ca.tanh, **arrays)
+        return dataclasses.replace(self, tanh=ca.tanh, fmax=ca.fmax, fmin=ca.fmin, **arrays)
 
 
 def _folded(policy) -> _Folded:
-    if not isinstance(policy, MLPPolicy | StatefulMLPPolicy):
+    if not isinstance(policy, MLPPolicy | StatefulMLPPolicy | OffsetFreePolicy):
         raise TypeError(
-            "online evaluation supports the network policies MLPPolicy and StatefulMLPPolicy; "
-            f"got {type(policy).__name__}. Evaluate other policies with JitPolicy."
+            "online evaluation supports the network policies MLPPolicy, StatefulMLPPolicy and "
+            f"OffsetFreePolicy; got {type(policy).__name__}. Evaluate other policies with "
+            "JitPolicy."
         )
     f64 = lambda a: np.asarray(a, dtype=float)
     W0, b0, W1, b1, H = (f64(getattr(policy, k)) for k in ("W0", "b0", "W1", "b1", "H"))
     k = H.shape[0]
     low, high = f64(policy.u_low), f64(policy.u_high)
     u1 = 0.5 * (high - low)
+    nc = int(policy.n_controller_states)
+    integral = {"K": np.zeros((W1.shape[0], nc)), "B": np.zeros((nc, k))}
     if isinstance(policy, StatefulMLPPolicy):
         Wc, bc = f64(policy.Wc), f64(policy.bc)
     else:
-        Wc, bc = np.zeros((0, W0.shape[0])), np.zeros((0,))
+        Wc, bc = np.zeros((nc, W0.shape[0])), np.zeros((nc,))
+    if isinstance(policy, OffsetFreePolicy):
+        G = f64(policy.G)
+        bc = f64(policy.g0) - G @ f64(policy.reference)
+        integral = {"K": 0.5 * f64(policy.K), "B": G}
+        integral.update(c_max=float(policy.c_max), k_aw=float(policy.anti_windup))
     return _Folded(
         index=np.asarray(policy.selection.indices, dtype=np.intp),
         A=np.ascontiguousarray(0.5 * W0[:, :k] * H[None, :]),
@@ -355,15 +379,17 @@ def _folded(policy) -> _Folded:
         u1=u1,
         D=np.ascontiguousarray(0.5 * Wc),
         f=0.5 * Wc.sum(axis=1) + bc,
+        **integral,
     )
 
 
 class NumpyPolicy(_StatefulForm):
     """A network policy evaluated with NumPy: ``NumpyPolicy(policy)(y) -> u``.
 
-    **Arguments:** ``policy``, an :class:`~distil_jax.policy.MLPPolicy` or a
-    :class:`~distil_jax.policy.StatefulMLPPolicy`; ``dt`` and ``substeps`` as for
-    :class:`JitPolicy` (a stateful policy's c is advanced after each call; module doc).
+    **Arguments:** ``policy``, an :class:`~distil_jax.policy.MLPPolicy`, a
+    :class:`~distil_jax.policy.StatefulMLPPolicy` or an :class:`~distil_jax.OffsetFreePolicy`;
+    ``dt`` and ``substeps`` as for :class:`JitPolicy` (a stateful policy's c is advanced after
+    each call; module doc).
 
     ``y`` is the full candidate-measurement vector (m,) as the JAX policy takes it (the policy's
     own measurements are picked from it); the result is a new float64 array of the inputs. The
@@ -374,7 +400,7 @@ class NumpyPolicy(_StatefulForm):
 
     def __init__(
         self,
-        policy: MLPPolicy | StatefulMLPPolicy,
+        policy: MLPPolicy | StatefulMLPPolicy | OffsetFreePolicy,
         *,
         dt: float = SAMPLE_TIME,
         substeps: int = 1,
@@ -390,8 +416,8 @@ class NumpyPolicy(_StatefulForm):
         w = self._w
         if not self.n_controller_states:
             return w.output(w.hidden(zeta, None))
-        u = w.output(w.hidden(zeta, self._c))
-        rate = lambda c: w.rate(w.hidden(zeta, c))
+        u = w.output(w.hidden(zeta, self._c), self._c)
+        rate = lambda c: w.rate(w.hidden(zeta, c), zeta, c)
         c = self._c
         for _ in range(self.substeps):
             c = _rk4_step(rate, c, self._h)
@@ -404,7 +430,7 @@ class NumpyPolicy(_StatefulForm):
 
 
 def to_casadi(
-    policy: MLPPolicy | StatefulMLPPolicy,
+    policy: MLPPolicy | StatefulMLPPolicy | OffsetFreePolicy,
     name: str = "policy",
     *,
     dt: float = SAMPLE_TIME,
@@ -413,9 +439,10 @@ def to_casadi(
     """The policy as a ``casadi.Function`` (SX, weights as constants).
 
     A static :class:`~distil_jax.policy.MLPPolicy`: ``name(y) -> u``. A
-    :class:`~distil_jax.policy.StatefulMLPPolicy`: the sample step ``name(y, c) -> (u, c_next)``,
-    u = κ(y, c) and c_next = c after ``dt`` minutes with y held, by RK4 in ``substeps`` steps
-    (module doc; start from ``policy.initial_controller_state()``). ``y``: the full
+    :class:`~distil_jax.policy.StatefulMLPPolicy` or :class:`~distil_jax.OffsetFreePolicy`: the
+    sample step ``name(y, c) -> (u, c_next)``, u = κ(y, c) and c_next = c after ``dt`` minutes
+    with y held, by RK4 in ``substeps`` steps (module doc; start from
+    ``policy.initial_controller_state()``). ``y``: the full
     candidate-measurement vector (m,); ``u``: the inputs. Generate C code for a deployment target
     with ``to_casadi(policy).generate("policy.c")``.
 
@@ -432,8 +459,8 @@ def to_casadi(
         u = w.output(w.hidden(zeta, None))
         return ca.Function(name, [y], [u], ["y"], ["u"])
     c = ca.SX.sym("c", nc)
-    u = w.output(w.hidden(zeta, c))
-    rate = lambda c: w.rate(w.hidden(zeta, c))
+    u = w.output(w.hidden(zeta, c), c)
+    rate = lambda c: w.rate(w.hidden(zeta, c), zeta, c)
     c_next = c
     for _ in range(substeps):
         c_next = _rk4_step(rate, c_next, dt / substeps)

@@ -1,14 +1,15 @@
 """Saving and loading trained policies (leaves + JSON metadata beside them).
 
 A policy saved as ``PATH`` is two files: ``PATH.eqx`` (``eqx.tree_serialise_leaves`` of the
-:class:`~distil_jax.policy.MLPPolicy` or :class:`~distil_jax.policy.StatefulMLPPolicy`) and
-``PATH.json`` (metadata). ``PATH`` may be given with or without the ``.eqx`` suffix. The metadata
-holds the format version, the policy class, the selected measurement names, the width (and
-``n_memory`` for a stateful policy), the output box (``output_bounds``; ``u_max`` is its upper
-end), the number and names of the candidate measurements, the plant, the training configuration,
-the seed, a loss-history summary (and the full history), the package version, the SHA-256 of
-the leaves file and ``metadata_sha256``, the SHA-256 of the metadata itself (every other field, as
-canonical JSON: sorted keys, no spaces).
+:class:`~distil_jax.policy.MLPPolicy`, :class:`~distil_jax.policy.StatefulMLPPolicy` or
+:class:`~distil_jax.OffsetFreePolicy`) and ``PATH.json`` (metadata). ``PATH`` may be given with or
+without the ``.eqx`` suffix. The metadata holds the format version, the policy class, the selected
+measurement names, the width (and ``n_memory`` for a stateful policy, ``integral`` — reference,
+``c_max``, ``anti_windup`` — for an offset-free one), the output box (``output_bounds``;
+``u_max`` is its upper end), the number and names of the candidate measurements, the plant, the
+training configuration, the seed, a loss-history summary (and the full history), the package
+version, the SHA-256 of the leaves file and ``metadata_sha256``, the SHA-256 of the metadata
+itself (every other field, as canonical JSON: sorted keys, no spaces).
 
 A save is one unit: the leaves file is written first and the metadata last, as the commit marker
 that names the leaves' hash (an overwrite with ``force=True`` removes the old metadata first). A
@@ -49,6 +50,7 @@ from ._version import __version__
 from .column import Column
 from .errors import UserInputError
 from .measurements import select_measurements
+from .offset_free import OffsetFreePolicy
 from .plant import AbstractPlant
 from .policy import AbstractPolicy, MLPPolicy, StatefulMLPPolicy
 
@@ -65,7 +67,11 @@ __all__ = [
 FORMAT_VERSION = 1
 _FORMAT_NAME = "distil_jax.policy"
 #: The policy classes a file can hold, by the name stored as ``policy_class``.
-_CLASSES = {"MLPPolicy": MLPPolicy, "StatefulMLPPolicy": StatefulMLPPolicy}
+_CLASSES = {
+    "MLPPolicy": MLPPolicy,
+    "StatefulMLPPolicy": StatefulMLPPolicy,
+    "OffsetFreePolicy": OffsetFreePolicy,
+}
 
 
 def policy_paths(path: str | os.PathLike) -> tuple[str, str]:
@@ -147,7 +153,7 @@ def _policy_class(policy: AbstractPolicy) -> str:
     policy_class = next((k for k, v in _CLASSES.items() if type(policy) is v), None)
     if policy_class is None:
         raise TypeError(
-            f"save_policy stores MLPPolicy and StatefulMLPPolicy modules; got "
+            f"save_policy stores MLPPolicy, StatefulMLPPolicy and OffsetFreePolicy modules; got "
             f"{type(policy).__name__}. Serialise custom policies with "
             "eqx.tree_serialise_leaves directly."
         )
@@ -214,6 +220,12 @@ def _metadata(
     }
     if isinstance(policy, StatefulMLPPolicy):
         meta["n_memory"] = int(policy.n_memory)
+    if isinstance(policy, OffsetFreePolicy):  # the static fields its constructor takes
+        meta["integral"] = {
+            "reference": list(policy.reference),
+            "c_max": policy.c_max,
+            "anti_windup": policy.anti_windup,
+        }
     if extra:
         meta["extra"] = extra
     return meta
@@ -360,6 +372,13 @@ def _architecture(meta: dict) -> dict:
     }
     if cls is StatefulMLPPolicy:
         arch["n_memory"] = int(meta["n_memory"])
+    if cls is OffsetFreePolicy:
+        integral = meta["integral"]
+        arch["integral"] = {
+            "reference": [float(v) for v in integral["reference"]],
+            "c_max": float(integral["c_max"]),
+            "anti_windup": float(integral["anti_windup"]),
+        }
     bounds = meta.get("output_bounds")
     if bounds is None:
         high = np.asarray([float(v) for v in meta["u_max"]])
@@ -428,6 +447,7 @@ def load_policy(
     kwargs = {"names": arch["names"], "width": arch["width"], "output_bias": "zero"}
     if "n_memory" in arch:
         kwargs["n_memory"] = arch["n_memory"]
+    kwargs.update(arch.get("integral", {}))
     try:
         # The template's values are replaced by the saved leaves; a zero output bias builds it
         # for any plant (the nominal bias needs u_nominal strictly inside the output box).
