@@ -21,6 +21,7 @@ import numpy as np
 
 from ..disturbances import DisturbanceSequence
 from ..errors import SolverFailure
+from ..mismatch import Mismatch, with_mismatch
 from ..plant import AbstractPlant
 from ..policy import AbstractPolicy
 from ..progress import as_progress_meter
@@ -167,6 +168,7 @@ def simulate_sampled(
     dt: float = 0.5,
     noise=None,
     gain_error=None,
+    mismatch: Mismatch | None = None,
     t0: float = 0.0,
     cost_start: float | None = COST_START,
     options: SolverOptions | None = None,
@@ -180,18 +182,21 @@ def simulate_sampled(
     ``ctrl(t, z, y, d)`` per sample with the exact state z, the noisy candidate measurements y
     and the current d). ``disturbances``: a sequence or a constant d. ``t_end`` defaults to the
     sequence's end. ``noise`` (m,): a constant bias on y. ``gain_error`` g (n_u,): the plant
-    receives g ∘ u. ``progress``: bool or an :class:`~distil_jax.progress.AbstractProgressMeter`
-    (Python controllers only).
+    receives g ∘ u. ``mismatch``: a :class:`~distil_jax.Mismatch`; the plant simulated is
+    ``mismatch.apply(plant)`` (its gain error, if any, replaces ``gain_error``) while the
+    controller is unchanged: an NMPC keeps the model it was built on. ``progress``: bool or an
+    :class:`~distil_jax.progress.AbstractProgressMeter` (Python controllers only).
 
     Python controllers' outputs must be finite with shape (n_u,) and within the input bounds up
     to ``clip_tolerance`` (then clipped to the bounds: solver round-off of an NMPC).
 
     **Returns** a :class:`SampledResult`.
 
-    **Raises** ValueError for bad inputs or controller outputs; SolverFailure (with the time) if
-    a plant solve fails.
+    **Raises** ValueError for bad inputs or controller outputs (a mismatch that does not fit
+    the plant, a gain error given twice); SolverFailure (with the time) if a plant solve fails.
     """
     opts = SolverOptions() if options is None else options
+    plant, gain_error = with_mismatch(plant, mismatch, gain_error)
     z0 = jnp.asarray(z0, jnp.float64)
     _checks.check_common(plant, z0, noise, gain_error)
     _checks.check_values(plant, z0, noise, gain_error)

@@ -15,12 +15,17 @@ ever over the input sequence or a saved policy), by one run at a time (the run h
 ``OUT.csv.lock`` beside it; a second run to the same ``--out`` is refused); rows every 30 s, and
 a last row at ``--t-end`` if that is off the 30 s grid (the run's end, where the objectives are
 read). ``--t-end`` may not pass the sequence's last row. The last stdout line is a JSON object
-with ``cumulative_objective`` (∫ l dt from 15 min; docs/model.md, Objective) and
+with ``mismatch`` (the gain error and plant parameters simulated, or null),
+``cumulative_objective`` (∫ l dt from 15 min; docs/model.md, Objective) and
 ``total_objective``; for a policy with internal states also ``controller_states``, its states c
 at the end of the run (the CSV keeps its columns); for ``mpc-ekf``/``mpc-ekf-of`` also
 ``estimator_rms`` (RMS of x̂ − x for x_1 and x_n over the samples), ``estimator_step_median_s``,
 ``nmpc_solve_median_s``, ``nis_median``, ``n_inconsistent``, ``ekf_measurements`` and ``w_hat``
 (the offset-free form's input disturbance estimate at the end; null for ``mpc-ekf``).
+
+``--gain-error GL,GV`` and ``--plant-param NAME=VALUE[,NAME=VALUE...]`` (any of the column's
+``parameter_names``) make the simulated plant differ from the model while the controller stays
+the same (:class:`distil_jax.Mismatch`, docs/mismatch.md); they are checked before any work.
 
 ``--noise``: ``none``; ``sample`` (one truncated-normal realisation from ``--seed``, held);
 ``extreme`` (every entry at ± its bound, signs from ``--seed``). The NMPC receives the exact
@@ -64,6 +69,13 @@ def register(sub) -> None:
     p.add_argument("--noise", choices=("none", "sample", "extreme"), default="none")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--gain-error", default=None, metavar="GL,GV", help="e.g. 1.1,0.9")
+    p.add_argument(
+        "--plant-param",
+        default=None,
+        metavar="NAME=VALUE[,...]",
+        help="simulate the plant with these parameters (e.g. alpha=1.6,tau_L=0.07); the "
+        "controller keeps the nominal model",
+    )
     p.add_argument(
         "--ekf-measurements",
         default=None,
@@ -120,10 +132,10 @@ def parse_controller(spec: str, column, measurements: str | None = None):
     if spec in EKF_CONTROLLERS:
         names = ekf_measurements(measurements, column)  # checked before anything is built
         _nmpc_class(spec)
-        from ..estimation import EstimatorController, ExtendedKalmanFilter
+        from ..studies import mpc_ekf_controller
 
-        ekf = ExtendedKalmanFilter(column, names, disturbance_model=EKF_CONTROLLERS[spec])
-        return spec, EstimatorController(ekf)
+        offset_free = EKF_CONTROLLERS[spec] == "input"
+        return spec, mpc_ekf_controller(column, names, offset_free=offset_free, dt=DT)
     if spec.startswith("constant:"):
         u = floats(spec[len("constant:") :], 2, "--controller constant:LT,VB")
         lo, hi = column.u_min.tolist(), column.u_max.tolist()
@@ -186,6 +198,36 @@ def _checked_gain(spec: str | None) -> list[float] | None:
     return gain
 
 
+def _checked_mismatch(args, column):
+    """The :class:`~distil_jax.Mismatch` of ``--gain-error`` and ``--plant-param``, checked
+    against ``column`` (None for neither); UserInputError naming the option otherwise."""
+    from ..errors import UserInputError
+    from ..mismatch import Mismatch
+
+    gain = _checked_gain(args.gain_error)
+    params = {}
+    for item in [] if args.plant_param is None else args.plant_param.split(","):
+        name, sep, value = (part.strip() for part in item.partition("="))
+        try:
+            number = float(value)
+        except ValueError:
+            sep = ""
+        if not (sep and name) or name in params:
+            raise UserInputError(
+                "--plant-param must be NAME=VALUE[,NAME=VALUE...], each name once with a "
+                f"number; got {args.plant_param!r}."
+            )
+        params[name] = number
+    if gain is None and not params:
+        return None
+    mismatch = Mismatch(gain, params or None)
+    try:
+        mismatch.check(column)
+    except ValueError as err:
+        raise UserInputError(f"--plant-param {args.plant_param}: {err}") from None
+    return mismatch
+
+
 def _noise(column, kind: str, seed: int):
     """The held measurement noise for ``--noise`` ``kind`` (none, sample or extreme)."""
     import jax
@@ -201,7 +243,7 @@ def _noise(column, kind: str, seed: int):
     }[kind]()
 
 
-def _run_policy(args, column, policy, seq, t_end, noise, gain) -> _Run:
+def _run_policy(args, column, policy, seq, t_end, noise, mismatch) -> _Run:
     """A saved policy in the continuous closed loop, sampled every ``DT`` for the CSV."""
     import jax.numpy as jnp
     import numpy as np
@@ -213,16 +255,16 @@ def _run_policy(args, column, policy, seq, t_end, noise, gain) -> _Run:
     z0 = column.equimolar_state()
     try:
         sol = simulate(
-            column, policy, z0, seq, ts, noise=noise, gain_error=gain, cost_start=COST_START
+            column, policy, z0, seq, ts, noise=noise, mismatch=mismatch, cost_start=COST_START
         )
     except SolverFailure as err:  # say it in the command line's terms
         reason = "; ".join(err.reasons) or str(err)
         raise SolverFailure(
             f"the closed loop could not be integrated to t = {t_end:g} min ({reason})"
             + (
-                f"; with --gain-error {args.gain_error} the applied inputs may leave the "
-                "range where the column model can be integrated."
-                if gain is not None
+                "; with the plant's mismatch (--gain-error, --plant-param) the closed loop "
+                "may leave the range where the column model can be integrated."
+                if mismatch is not None
                 else "."
             )
         ) from None
@@ -231,7 +273,7 @@ def _run_policy(args, column, policy, seq, t_end, noise, gain) -> _Run:
     return _Run(t, z, u, d, cumulative, total, np.asarray(sol.cs)[-1])
 
 
-def _run_sampled(args, column, controller, seq, t_end, noise, gain) -> _Run:
+def _run_sampled(args, column, controller, seq, t_end, noise, mismatch) -> _Run:
     """The NMPC (with or without an estimator) or a constant input, sampled every ``DT`` with
     its output held."""
     import equinox as eqx
@@ -249,7 +291,7 @@ def _run_sampled(args, column, controller, seq, t_end, noise, gain) -> _Run:
             t_end,
             dt=DT,
             noise=noise,
-            gain_error=gain,
+            mismatch=mismatch,
             cost_start=COST_START,
             progress=args.progress,
         )
@@ -322,11 +364,11 @@ def _simulate(args) -> int:
     column = Column()
     seq = read_disturbances(args.disturbances)
     t_end = _checked_end(args, seq)
-    gain = _checked_gain(args.gain_error)
+    mismatch = _checked_mismatch(args, column)
     kind, controller = parse_controller(args.controller, column, args.ekf_measurements)
     noise = _noise(column, args.noise, args.seed)
     simulate_one = _run_policy if kind == "policy" else _run_sampled
-    result = simulate_one(args, column, controller, seq, t_end, noise, gain)
+    result = simulate_one(args, column, controller, seq, t_end, noise, mismatch)
     rows = _write_csv(args.out, column, result)
     report = {
         "controller": args.controller,
@@ -334,7 +376,10 @@ def _simulate(args) -> int:
         "t_end": t_end,
         "rows": rows,
         "noise": args.noise,
-        "gain_error": gain,
+        "gain_error": None
+        if mismatch is None or mismatch.gain is None
+        else mismatch.to_json()["gain"],
+        "mismatch": None if mismatch is None else mismatch.to_json(),
         "cumulative_objective": result.cumulative,
         "total_objective": result.total,
         "objective_from": COST_START,
