@@ -4,7 +4,9 @@ Every file the package produces is written to a temporary file beside its target
 place, so an interrupted or failed write never leaves a partial file and keeps the previous one.
 :func:`check_output_file` and :func:`check_output_dir` check, before any work, that an output can
 be written there (a probe file is created and removed); :func:`output_lock` holds a lock file
-beside an output for a run, so that a second run writing the same output is refused.
+beside an output for a run, so that a second run writing the same output is refused;
+:func:`add_commit_check` lets a process that must stop writing (a worker whose launcher has
+ended, :mod:`distil_jax.parallel`) veto every commit.
 """
 
 from __future__ import annotations
@@ -14,12 +16,13 @@ import errno
 import fcntl
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import BinaryIO
 
 from .errors import UserInputError
 
 __all__ = [
+    "add_commit_check",
     "atomic_file",
     "atomic_write",
     "check_output_file",
@@ -34,6 +37,16 @@ _STORAGE_ERRNOS = frozenset(
     {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EFBIG, errno.EIO}
 )
 
+#: Called with the target's path just before each atomic write renames its file into place.
+_COMMIT_CHECKS: list[Callable[[str], None]] = []
+
+
+def add_commit_check(check: Callable[[str], None]) -> None:
+    """Call ``check(path)`` just before every later atomic write of this process commits
+    ``path``; an exception it raises stops that write (``path`` is unchanged and no temporary
+    file is left) and propagates."""
+    _COMMIT_CHECKS.append(check)
+
 
 @contextlib.contextmanager
 def atomic_file(path: str | os.PathLike, *, make_dirs: bool = True) -> Iterator[BinaryIO]:
@@ -42,7 +55,8 @@ def atomic_file(path: str | os.PathLike, *, make_dirs: bool = True) -> Iterator[
     ``make_dirs``: create the parent directory; otherwise a missing one is a FileNotFoundError.
 
     **Raises** UserInputError when the file system refuses the write (a full disk, a read-only
-    or refusing file system); ``path`` is then unchanged and no temporary file is left.
+    or refusing file system), or what a check of :func:`add_commit_check` raises; ``path`` is
+    then unchanged and no temporary file is left.
     """
     path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
@@ -65,6 +79,8 @@ def atomic_file(path: str | os.PathLike, *, make_dirs: bool = True) -> Iterator[
             yield f
             f.flush()
             os.fsync(f.fileno())
+        for check in _COMMIT_CHECKS:
+            check(path)
         os.replace(tmp, path)
         _fsync_dir(directory)  # the rename is on disk before anything written after it
     except BaseException as err:

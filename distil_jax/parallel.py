@@ -19,7 +19,11 @@ processes, one per core.
 
 starts two worker processes of the same command (each pinned to its own core when there are
 enough cores; the coordinator on a free local port), waits for them, and ends all of them if one
-fails or on Ctrl-C. Process 0 writes the policy, the checkpoint and the summary.
+fails or on Ctrl-C. Process 0 writes the policy, the checkpoint and the summary. The workers die
+with their launcher (even one killed with SIGKILL) and never write a file after it has ended:
+on Linux the kernel kills them as it exits (``PR_SET_PDEATHSIG``); on every system a worker
+checks before each write that its launcher is still its parent, and a watcher thread ends it
+within :data:`WATCH_PERIOD` seconds otherwise (docs/reliability.md).
 
 **From Python**, start the same script N times and call, before any other JAX work::
 
@@ -40,16 +44,19 @@ kilobytes per step (gloo over TCP on a CPU).
 
 from __future__ import annotations
 
+import ctypes
 import os
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Sequence
 
 __all__ = [
     "ENV_COORDINATOR",
+    "ENV_LAUNCHER",
     "ENV_NUM_PROCESSES",
     "ENV_PROCESS_ID",
     "check_split",
@@ -61,6 +68,13 @@ __all__ = [
 ENV_COORDINATOR = "DISTIL_JAX_COORDINATOR"
 ENV_NUM_PROCESSES = "DISTIL_JAX_NUM_PROCESSES"
 ENV_PROCESS_ID = "DISTIL_JAX_PROCESS_ID"
+#: The launcher's pid, given by :func:`launch`: the worker dies with that process.
+ENV_LAUNCHER = "DISTIL_JAX_LAUNCHER_PID"
+
+#: Seconds between a worker's checks that its launcher is alive (where the kernel cannot tell it).
+WATCH_PERIOD = 0.5
+
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
 
 def _check_count(n, what: str) -> int:
@@ -89,7 +103,8 @@ def initialize(
     """Join a data-parallel run of ``num_processes`` processes on this host (or several).
 
     Arguments default to the environment variables :func:`launch` sets; without them and without
-    arguments nothing happens and ``False`` is returned (a plain single-process run). With
+    arguments nothing happens and ``False`` is returned (a plain single-process run). A worker
+    of :func:`launch` first ties its life to the launcher's (:func:`die_with_launcher`). With
     ``pin_core`` and at least ``num_processes`` usable cores, process ``i`` is restricted to the
     ``i``-th of them, so that XLA sizes its thread pool to one core. Must be called before any
     JAX computation (``jax.distributed.initialize``'s rule). Returns ``True`` once joined.
@@ -98,6 +113,8 @@ def initialize(
     if num_processes is None and process_id is None and coordinator is None:
         if ENV_NUM_PROCESSES not in env:
             return False
+        if ENV_LAUNCHER in env:  # popped: a process this worker starts is not tied to it
+            die_with_launcher(int(env.pop(ENV_LAUNCHER)))
         num_processes = int(env[ENV_NUM_PROCESSES])
         process_id = int(env[ENV_PROCESS_ID])
         coordinator = env[ENV_COORDINATOR]
@@ -118,6 +135,56 @@ def initialize(
     return True
 
 
+def die_with_launcher(launcher_pid: int, *, parent_death_signal: bool = True) -> None:
+    """End this process when its parent ``launcher_pid`` ends, and never write after that.
+
+    With ``parent_death_signal`` on Linux, the kernel sends this process SIGKILL as the launcher
+    exits (``prctl(PR_SET_PDEATHSIG)``). On every system, every later atomic write of the
+    package (:mod:`distil_jax._io`) first checks that the launcher is still the parent and
+    otherwise raises RuntimeError (the file is not written), and a daemon thread kills this
+    process within :data:`WATCH_PERIOD` seconds of the launcher's end. If the launcher has
+    already ended, this process exits at once (code 1).
+    """
+    from . import _io
+
+    if parent_death_signal:
+        _set_parent_death_signal(signal.SIGKILL)
+
+    def gone() -> bool:  # an orphan is adopted by another process: its parent changes
+        return os.getppid() != launcher_pid
+
+    if gone():  # ended before the death signal was set
+        os._exit(1)
+
+    def check(path: str) -> None:
+        if gone():
+            raise RuntimeError(
+                f"the launcher (pid {launcher_pid}) of this data-parallel worker has ended; "
+                f"{path} is not written."
+            )
+
+    def watch() -> None:
+        while not gone():
+            time.sleep(WATCH_PERIOD)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    _io.add_commit_check(check)
+    threading.Thread(target=watch, name="distil_jax-launcher-watch", daemon=True).start()
+
+
+def _set_parent_death_signal(sig: int) -> bool:
+    """Linux: ask the kernel to send ``sig`` to this process when its parent ends. No public
+    Python API exists for ``prctl``, so libc's is called through ctypes; elsewhere (or if it
+    fails) returns False and the watcher thread of :func:`die_with_launcher` does the work."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(_PR_SET_PDEATHSIG, ctypes.c_ulong(sig), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
 def _free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -130,7 +197,8 @@ def launch(python_args: Sequence[str], num_processes: int, *, poll: float = 0.2)
     :func:`initialize` without arguments, and wait for them; returns the first non-zero exit
     code (the other workers are then ended) or 0. Worker 0 keeps this process's stdout; the
     others' stdout is discarded (their stderr is kept, so that an error in any of them is
-    seen). Ctrl-C is passed on to the workers and 130 returned."""
+    seen). Ctrl-C is passed on to the workers and 130 returned. The workers die with this
+    process however it ends (:func:`die_with_launcher`)."""
     _check_count(num_processes, "num_processes")
     coordinator = f"127.0.0.1:{_free_port()}"
     procs = []
@@ -141,6 +209,7 @@ def launch(python_args: Sequence[str], num_processes: int, *, poll: float = 0.2)
                 ENV_COORDINATOR: coordinator,
                 ENV_NUM_PROCESSES: str(num_processes),
                 ENV_PROCESS_ID: str(i),
+                ENV_LAUNCHER: str(os.getpid()),
             },
         )
         procs.append(

@@ -1,10 +1,13 @@
 """Data-parallel training over processes (distil_jax.parallel; training.make_step splits).
 
 The multi-process runs are real: two worker processes on this host joined by
-``jax.distributed`` (gloo over local TCP), started with :func:`distil_jax.parallel.launch`.
+``jax.distributed`` (gloo over local TCP), started with :func:`distil_jax.parallel.launch`; so are
+the launchers killed to check that their workers die with them (issue 21, item 4).
 """
 
 import json
+import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -208,19 +211,165 @@ def test_cli_processes_bad_values_fail_before_any_launch(tmp_path, capsys):
     assert not list(tmp_path.iterdir())
 
 
-@pytest.mark.slow
-def test_cli_train_on_two_processes_saves_one_policy(tmp_path, capfd):
-    from distil_jax.policy_io import load_policy
+# ----------------------------------------------------------------------------------------------
+# The workers die with their launcher and never write after it (issue 21, item 4).
 
-    out = tmp_path / "p"
-    argv = ["train", "--preset", "all", "--out", str(out), "--iterations", "2", "--batch", "4"]
-    argv += ["--horizon", "2", "--processes", "2", "--no-progress"]
-    assert main(argv) == 0
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _python(code: str, *args, env=None) -> subprocess.Popen:
+    """A real Python process running ``code`` (the repository's package on its path)."""
+    env = dict(os.environ, PYTHONPATH=REPO, **(env or {}))
+    return subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(code), *map(str, args)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def _wait_for(path, proc, timeout=120.0):
+    deadline = time.monotonic() + timeout
+    while not os.path.exists(path):
+        if proc.poll() is not None:
+            raise AssertionError(f"process ended early: {proc.communicate()}")
+        if time.monotonic() > deadline:
+            proc.kill()
+            raise AssertionError(f"{path} did not appear")
+        time.sleep(0.05)
+
+
+def _gone(pid: int, timeout: float) -> bool:
+    """Whether process ``pid`` has ended (or is a zombie) within ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                if f.read().rsplit(")", 1)[1].split()[0] == "Z":
+                    return True
+        except FileNotFoundError:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+# A launcher that starts one worker (argv[2] run as Python code, argv[3:] its arguments).
+LAUNCHER = """
+    import subprocess, sys, time
+    worker = subprocess.Popen([sys.executable, "-c", sys.argv[2], *sys.argv[3:]])
+    open(sys.argv[1], "w").write(str(worker.pid))
+    time.sleep(600)
+"""
+
+
+def test_a_worker_is_killed_by_the_kernel_with_its_launcher(tmp_path):
+    worker = """
+        import ctypes, os, sys, time
+        from distil_jax import parallel
+        parallel.die_with_launcher(os.getppid())
+        sig = ctypes.c_int()
+        ctypes.CDLL(None).prctl(2, ctypes.byref(sig))  # PR_GET_PDEATHSIG
+        open(sys.argv[1], "w").write(str(sig.value))
+        time.sleep(600)
+    """
+    ready = tmp_path / "ready"
+    launcher = _python(LAUNCHER, tmp_path / "pid", textwrap.dedent(worker), ready)
+    _wait_for(ready, launcher)
+    assert ready.read_text() == str(int(signal.SIGKILL))
+    worker_pid = int((tmp_path / "pid").read_text())
+    launcher.kill()
+    launcher.wait()
+    assert _gone(worker_pid, timeout=5.0)
+
+
+def test_an_orphaned_worker_writes_nothing_and_ends_itself(tmp_path):
+    # Without the kernel's signal (other systems): the commit check and the watcher thread.
+    worker = _python(
+        """
+        import os, sys, time
+        from distil_jax import _io, parallel
+        parallel.die_with_launcher(os.getppid(), parent_death_signal=False)
+        _io.atomic_write(sys.argv[1], "before\\n")
+        os.getppid = lambda: 1  # adopted: the launcher has ended
+        try:
+            _io.atomic_write(sys.argv[1], "after\\n")
+        except RuntimeError as err:
+            print(err, flush=True)
+        time.sleep(600)
+        """,
+        tmp_path / "out.txt",
+    )
+    out, _ = worker.communicate(timeout=120)
+    assert worker.returncode == -signal.SIGKILL  # by the watcher, within its period
+    assert "data-parallel worker has ended;" in out and "out.txt is not written" in out
+    assert (tmp_path / "out.txt").read_text() == "before\n"
+    assert [p.name for p in tmp_path.iterdir()] == ["out.txt"]  # no temporary file left
+
+
+# Loaded at start-up by every process of the first run below (PYTHONPATH): worker 0 commits its
+# first checkpoint, then stops inside the commit of the second until it is killed.
+HOLD_AT_SECOND_CHECKPOINT = """
+import os, time
+if os.environ.get("DISTIL_JAX_PROCESS_ID") == "0":
+    from distil_jax import _io
+
+    commits = []
+
+    def hold(path):
+        if path.endswith(".ckpt"):
+            commits.append(path)
+            if len(commits) == 2:
+                open(os.environ["HOLD_MARKER"], "w").close()
+                time.sleep(600)
+
+    _io.add_commit_check(hold)
+"""
+
+
+@pytest.mark.slow
+def test_cli_train_on_two_processes_dies_with_its_launcher_and_resumes(tmp_path, capfd):
+    from distil_jax.policy_io import load_policy
+    from distil_jax.training import checkpoint_progress
+
+    hooks, run, marker = tmp_path / "hooks", tmp_path / "run", tmp_path / "holding"
+    hooks.mkdir()
+    run.mkdir()
+    (hooks / "sitecustomize.py").write_text(HOLD_AT_SECOND_CHECKPOINT)
+    argv = ["train", "--preset", "all", "--out", str(run / "p"), "--iterations", "3"]
+    argv += ["--batch", "4", "--horizon", "2", "--checkpoint-every", "1", "--no-progress"]
+    argv += ["--processes", "2"]
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "distil_jax.cli", *argv],
+        env=dict(os.environ, PYTHONPATH=f"{hooks}{os.pathsep}{REPO}", HOLD_MARKER=str(marker)),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    _wait_for(marker, launcher, timeout=900)  # worker 0 is inside its second checkpoint write
+    with open(f"/proc/{launcher.pid}/task/{launcher.pid}/children") as f:
+        workers = [int(c) for c in f.read().split()]
+    assert len(workers) == 2
+    launcher.kill()
+    launcher.wait()
+    assert all(_gone(w, timeout=5.0) for w in workers)
+    time.sleep(1.0)  # nothing written after the launcher's end: the first checkpoint only
+    assert sorted(p.name for p in run.iterdir() if not p.name.startswith(".")) == [
+        "p.ckpt",
+        "p.lock",  # left by the killed launcher; the system released its lock
+    ]
+    assert checkpoint_progress(str(run / "p.ckpt")) == (1, 3)
+    capfd.readouterr()
+
+    assert main([*argv, "--resume"]) == 0
     lines = [ln for ln in capfd.readouterr().out.splitlines() if ln.startswith("{")]
     assert len(lines) == 1  # one summary: process 0's
     summary = json.loads(lines[0])
-    assert summary["iterations"] == 2 and summary["n_skipped"] == 0
-    meta = json.loads((tmp_path / "p.json").read_text())
+    assert summary["iterations"] == 3 and summary["n_skipped"] == 0
+    meta = json.loads((run / "p.json").read_text())
     assert meta["extra"]["processes"] == 2
-    load_policy(str(out))
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.ckpt", "p.eqx", "p.json"]
+    load_policy(str(run / "p"))
+    assert sorted(p.name for p in run.iterdir() if not p.name.startswith(".")) == [
+        "p.ckpt",
+        "p.eqx",
+        "p.json",
+    ]
