@@ -323,12 +323,17 @@ def _predict_core(ekf: ExtendedKalmanFilter, state: EKFState, u, d, dt, substeps
     # and dW/dt = A W + W Aᵀ + Q, W(0) = 0. Integrating Φ and W (not P) keeps the congruence
     # Φ P Φᵀ positive semi-definite in round-off: after an update P is nearly singular (well
     # measured directions), and RK4 on P itself can then make it indefinite.
-    def rhs(z, Phi, W):
-        A = jax.jacfwd(f)(z)
-        return f(z), A @ Phi, A @ W + W @ A.T + ekf.Q
+    h = dt / substeps
 
     def rk4(carry, _):
-        h = dt / substeps
+        # A is held over a substep, taken at its midpoint (an Euler half step): the Jacobian is
+        # the step's dominant cost, and once per substep instead of per stage is a quarter of it.
+        z = carry[0]
+        A = jax.jacfwd(f)(z + 0.5 * h * f(z))
+
+        def rhs(z, Phi, W):
+            return f(z), A @ Phi, A @ W + W @ A.T + ekf.Q
+
         k1 = rhs(*carry)
         k2 = rhs(*(c + 0.5 * h * k for c, k in zip(carry, k1, strict=True)))
         k3 = rhs(*(c + 0.5 * h * k for c, k in zip(carry, k2, strict=True)))

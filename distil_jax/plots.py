@@ -28,6 +28,7 @@ __all__ = [
     "plot_loss_curves",
     "plot_selected_measurements",
     "plot_gain_mismatch",
+    "plot_estimate",
     "save",
 ]
 
@@ -129,6 +130,36 @@ def plot_gain_mismatch(
         plot_temperature_profile(column, t, z, title=label, ax=ax)
     for ax in list(axs.flat)[k:]:
         ax.set_visible(False)
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+def plot_estimate(
+    t: np.ndarray,
+    runs: Mapping[str, tuple[np.ndarray, np.ndarray]],
+    names: Sequence[str],
+    *,
+    title: str | None = None,
+):
+    """A state estimator's estimate against the truth, one panel per tracked state (columns of
+    the arrays, named by ``names``, e.g. x_1 and x_25), one row per run.
+
+    ``runs`` maps a run's label to ``(estimate, truth)``, each (len(t), len(names)); the truth is
+    drawn solid, the estimate dashed.
+    """
+    k = len(runs)
+    fig, axs = plt.subplots(
+        k, len(names), figsize=(5.5 * len(names), 3.0 * k), squeeze=False, constrained_layout=True
+    )
+    for row, (label, (est, truth)) in zip(axs, runs.items(), strict=True):
+        for i, (ax, name) in enumerate(zip(row, names, strict=True)):
+            ax.plot(t, np.asarray(truth)[:, i], "k-", lw=1.2, label="true")
+            ax.plot(t, np.asarray(est)[:, i], "C1--", lw=1.2, label="estimate")
+            ax.set_title(f"{label}: {name}", fontsize=9)
+            ax.set_xlabel("t (min)")
+            ax.grid(alpha=0.3)
+    axs[0, 0].legend(fontsize=8)
     if title:
         fig.suptitle(title)
     return fig

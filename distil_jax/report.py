@@ -24,12 +24,20 @@ __all__ = [
 
 LABELS = {
     "mpc": "κ_mpc",
+    "mpc_ekf": "κ_mpc^EKF",
+    "mpc_ekf_of": "κ_mpc^EKF-OF",
     "all_nonoise": "κ_all^no-noise",
     "all": "κ_all",
     "reg": "κ_reg",
     "sel": "κ_sel",
 }
-_ORDER = ("mpc", "all_nonoise", "all", "sel", "reg")  # the rows of results.md's tables
+_ORDER = ("mpc", "mpc_ekf", "mpc_ekf_of", "all_nonoise", "all", "sel", "reg")  # table rows
+_ESTIMATED = ("mpc_ekf", "mpc_ekf_of")  # the output-feedback baselines (docs/estimation.md)
+_POLICIES = (
+    "all",
+    "sel",
+    "reg",
+)  # the policies the paper's conclusions are about
 _PAPER_RATIO = {"all": 1.21, "sel": 1.14, "reg": 1.87}
 _GOALS = {"all": 1.15, "sel": 1.10, "reg": 1.50}
 _STUDIES = ("no_noise", "one_noise", "mean_noise", "extreme_mean", "extreme_worst", "gain_error")
@@ -43,9 +51,42 @@ def _f(v, digits=4) -> str:
     return f"{v:.{digits}f}"
 
 
+def _baseline_checks(controllers, key: str) -> dict[str, Any]:
+    """The paper's conclusions about its baseline, checked with κ_mpc (exact state) and with
+    ``key`` (an output-feedback baseline) in its place: best without noise, best under noise
+    (κ_mpc's objective does not depend on the noise: it reads the exact state), best under the
+    gain error; and each policy's ratio to either."""
+    mpc, est = controllers["mpc"], controllers[key]
+    pols = {p: controllers[p] for p in _POLICIES if p in controllers}
+    best = {s: min(m[s] for m in pols.values()) for s in ("no_noise", "mean_noise", "gain_error")}
+    checks = {}
+    for name, study, full_state in (
+        ("baseline_best_without_noise", "no_noise", mpc["no_noise"]),
+        ("baseline_best_under_noise", "mean_noise", mpc["no_noise"]),
+        ("baseline_best_under_gain_error", "gain_error", mpc.get("gain_error", np.inf)),
+    ):
+        a, e = bool(full_state < best[study]), bool(est[study] < best[study])
+        checks[name] = {"full_state": a, "estimator": e, "changes": a != e}
+    ratios = {
+        p: {
+            "no_noise_to_mpc": m["no_noise"] / mpc["no_noise"],
+            "no_noise_to_baseline": m["no_noise"] / est["no_noise"],
+            "mean_noise_to_baseline": m["mean_noise"] / est["mean_noise"],
+        }
+        for p, m in pols.items()
+    }
+    changed = [name for name, c in checks.items() if c["changes"]]
+    return {"checks": checks, "policy_ratios": ratios, "changed": changed}
+
+
 def findings(controllers: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
-    """The paper's qualitative findings, checked with numbers (see :mod:`distil_jax.studies`)."""
+    """The paper's qualitative findings, checked with numbers (see :mod:`distil_jax.studies`);
+    with an output-feedback baseline present, which of its conclusions about κ_mpc change once
+    the baseline sees only the measurements (``baseline_<key>``)."""
     out: dict[str, Any] = {}
+    if "mpc" in controllers and all(p in controllers for p in _POLICIES):
+        for key in (k for k in _ESTIMATED if k in controllers):
+            out[f"baseline_{key}"] = _baseline_checks(controllers, key)
     ge = {k: controllers[k]["gain_error"] for k in ("all", "reg", "sel") if k in controllers}
     if len(ge) == 3:
         out["sel_most_robust_to_gain_error"] = {
@@ -202,7 +243,39 @@ def _findings_section(fnd: Mapping[str, Any]) -> list[str]:
             f"κ_all L_T {s['spread_all']['LT']:.4f}, V_B {s['spread_all']['VB']:.4f} "
             f"(ratio {s['ratio']:.2f})."
         )
+    for key in _ESTIMATED:
+        if f"baseline_{key}" in fnd:
+            lines += _baseline_lines(LABELS[key], fnd[f"baseline_{key}"])
     return lines + [""]
+
+
+_CHECK_TEXT = {
+    "baseline_best_without_noise": "the baseline beats every policy without noise",
+    "baseline_best_under_noise": "the baseline beats every policy under noise (mean)",
+    "baseline_best_under_gain_error": "the baseline beats every policy under the gain error",
+}
+
+
+def _baseline_lines(label: str, f: Mapping[str, Any]) -> list[str]:
+    """The findings lines of one output-feedback baseline (:func:`_baseline_checks`)."""
+    changed = [_CHECK_TEXT[c] for c in f["changed"]]
+    lines = [
+        f"- With {label} as the baseline (the NMPC on the estimate from the noisy measurements, "
+        "not the exact state), the paper's conclusions about κ_mpc: "
+        + (f"**change**: {'; '.join(changed)}." if changed else "**unchanged**.")
+    ]
+    for name, c in f["checks"].items():
+        verdict = lambda v: "holds" if v else "does not hold"
+        lines.append(
+            f"  - {_CHECK_TEXT[name]}: κ_mpc {verdict(c['full_state'])}, {label} "
+            f"{verdict(c['estimator'])}."
+        )
+    ratios = ", ".join(
+        f"{LABELS[p]} {r['no_noise_to_mpc']:.3f} → {r['no_noise_to_baseline']:.3f}"
+        for p, r in f["policy_ratios"].items()
+    )
+    lines.append(f"  - policies' no-noise ratio, to κ_mpc → to {label}: {ratios}.")
+    return lines
 
 
 def _figure_list(figs: list[str]) -> list[str]:
@@ -266,7 +339,8 @@ def _comparison_figures(fig_dir, column, evals, loss_histories, selected) -> lis
     """The gain-error runs, the training losses and κ_reg's selection against the paper's."""
     gain_runs = {
         LABELS[k]: (evals[k].traces["t"], evals[k].traces["z_gain_error"])
-        for k in ("mpc", "all", "reg", "sel")
+        for k in ("mpc", *_ESTIMATED, "all", "reg", "sel")
+        if k in evals
     }
     gain = plots.plot_gain_mismatch(column, gain_runs, title="input gain error [1.1 L_T, 0.9 V_B]")
     losses = plots.plot_loss_curves({LABELS[k]: h for k, h in loss_histories.items()})
@@ -331,7 +405,22 @@ def draw_policy_figures(
         column, tr["t"], tr["z_nominal"], used=used, title=f"{label}: test sequence, no noise"
     )
     paths.append(plots.save(fig, os.path.join(fig_dir, f"temperature_{name}.png")))
-    if "z_one_noise" not in tr:  # κ_mpc: exact state, no noise studies
+    if "estimate_nominal" in tr:  # an output-feedback NMPC: its estimate against the truth
+        fig = plots.plot_estimate(
+            tr["t_estimate"],
+            {
+                study: (tr[f"estimate_{k}"], tr[f"truth_{k}"])
+                for study, k in (
+                    ("no noise", "nominal"),
+                    ("first noise realisation", "first_noise"),
+                    ("gain error", "gain_error"),
+                )
+            },
+            ev.metrics["tracked"],
+            title=f"{label}: estimate against truth",
+        )
+        paths.append(plots.save(fig, os.path.join(fig_dir, f"estimate_{name}.png")))
+    if "z_one_noise" not in tr:  # κ_mpc (with or without an estimator): no band figures
         return paths
     n_noise, n_ext = ev.metrics["n_noise"], ev.metrics["n_extreme"]
     for kind, z_key, band, profile_title, band_title in (
