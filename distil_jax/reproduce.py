@@ -1,6 +1,6 @@
 """The whole case study as one resumable run (paper §6; docs/studies.md, docs/cli.md).
 
-:func:`reproduce` writes under ``out``, each stage's outputs before the next starts:
+:func:`reproduce` writes under ``out``, each output before the work that uses it:
 
 1. ``sequences/train.csv``, ``sequences/test.csv`` — the training and test disturbance sequences
    (docs/model.md, Disturbance sequences; seeds :data:`~distil_jax.disturbances.TRAINING_SEED`
@@ -8,14 +8,25 @@
 2. ``region/region.npz`` — the operating region under κ_mpc and its discretisation.
 3. ``policies/{all_nonoise,all,reg,sel}.eqx`` + ``.json`` — the four trained policies
    (checkpoints ``.ckpt`` beside them while training).
-4. ``evaluations/<controller>.npz`` — each controller's studies on the test sequence.
+4. ``evaluations/<controller>.npz`` — each controller's studies on the test sequence
+   (:data:`EVALUATIONS`).
 5. ``results.json``, ``results.md``, ``figures/*.png``.
 
-**Resuming.** A stage whose output exists is loaded, not redone; a policy in training resumes
-from its last checkpoint, bit-identically. ``out/reproduce.json`` records the preset and seed,
-and a run into a directory made with other settings is refused. **Keeping results.** A directory
-holding a finished study (``results.json``) is refused unless ``force=True``; then its contents
-are moved to ``out/previous/<timestamp>/`` and the study starts afresh.
+**Side by side.** The region, the trainings and the evaluations are jobs run ``workers`` at a
+time in one-core processes (:mod:`distil_jax._workers`): κ_mpc's evaluation beside the region,
+then the four trainings two by two (κ_reg, the longest, first), each policy's evaluation once
+it is trained. Every job reads its inputs from ``out`` and writes its output there, so the
+results do not depend on ``workers``.
+
+**Resuming.** An output that exists and verifies is reused; one that does not (truncated,
+corrupted, or out of date: a sequence other than its seed's, a checkpoint of other settings)
+is moved to ``out/previous/damaged-<timestamp>/`` with a logged line and redone; a policy in
+training resumes from its last checkpoint, bit-identically. ``out/reproduce.json`` records the
+preset and seed; a run into a directory made with other settings, or whose ``reproduce.json``
+is damaged, is refused. **One writer:** the run holds the lock ``<out>.lock`` beside the
+directory; a second run into it is refused. **Keeping results.** A directory holding a finished
+study (``results.json``) is refused unless ``force=True``; then its contents are moved to
+``out/previous/<timestamp>/`` and the study starts afresh.
 
 **Presets** (:data:`PRESETS`; docs/training.md, The study's preset). ``full`` is the study:
 100-change sequences, a 1000-point region, 10000 + 2000 iterations with minibatches of 4 then 8,
@@ -31,24 +42,42 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import functools
 import json
 import os
 import platform
 import shutil
 import time
-from typing import Any
 
-import numpy as np
-
-from ._io import atomic_file, atomic_write, check_output_dir
+from ._io import atomic_write, check_output_dir, output_lock
+from ._study_jobs import (
+    EVALUATIONS,
+    POLICY_NAMES,
+    REGION,
+    EvaluationJob,
+    StudyRun,
+    evaluation_path,
+    load_evaluation,
+    load_policies,
+    log,
+    stamp,
+    study_jobs,
+    study_sequences,
+    training_config,
+)
 from ._version import __version__
+from ._workers import default_workers, run_jobs
 from .column import Column
 from .errors import UserInputError, check_seed
 
-__all__ = ["ReproducePreset", "PRESETS", "reproduce", "POLICY_NAMES"]
-
-POLICY_NAMES = ("all_nonoise", "all", "reg", "sel")
+__all__ = [
+    "EVALUATIONS",
+    "EvaluationJob",
+    "POLICY_NAMES",
+    "PRESETS",
+    "ReproducePreset",
+    "reproduce",
+    "training_config",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,17 +119,6 @@ PRESETS = {
 }
 
 
-@dataclasses.dataclass(frozen=True)
-class _Run:
-    """What every stage of one reproduction shares."""
-
-    out: str
-    column: Column
-    preset: ReproducePreset
-    seed: int
-    progress: bool
-
-
 # κ_reg's λ1 against the paper's, as results.json and results.md state it.
 _REG_L1_WHY = (
     "with λ1 = 0.01 every |H| fell to RMSProp's noise floor (< 0.001) and "
@@ -108,22 +126,30 @@ _REG_L1_WHY = (
 )
 
 
-def _log(msg: str) -> None:
-    print(f"[reproduce {time.strftime('%H:%M:%S')}] {msg}", flush=True)
-
-
 # ----------------------------------------------------------------------------- the directory
 
 
 def _read_state(out: str, force: bool) -> dict | None:
-    """``out/reproduce.json`` if there is one; refuses a non-empty directory without it."""
+    """``out/reproduce.json`` if there is one; refuses a damaged one, and a non-empty directory
+    without it (each unless ``force``)."""
     state_path = os.path.join(out, "reproduce.json")
     if os.path.exists(state_path):
         try:
             with open(state_path) as f:
-                return json.load(f)
-        except (OSError, json.JSONDecodeError) as err:
-            raise UserInputError(f"{state_path} is unreadable ({err}); use force=True.") from None
+                state = json.load(f)
+            if not isinstance(state, dict) or not isinstance(state.get("preset"), dict):
+                raise ValueError("no preset recorded")
+            if not isinstance(state.get("elapsed_seconds", 0.0), int | float):
+                raise ValueError("elapsed_seconds is not a number")
+            return state
+        except (OSError, ValueError) as err:
+            if force:
+                return None
+            raise UserInputError(
+                f"{state_path} is damaged ({err}): it records the run's settings, so the run "
+                "cannot resume; use force=True to start afresh (the earlier contents are moved "
+                "to previous/)."
+            ) from None
     if os.path.isdir(out) and os.listdir(out) and not force:
         raise UserInputError(
             f"{out} is a non-empty directory not made by `distil-jax reproduce` or reproduce(); "
@@ -134,13 +160,12 @@ def _read_state(out: str, force: bool) -> dict | None:
 
 def _move_aside(out: str) -> None:
     """Move everything in ``out`` but ``previous/`` to ``out/previous/<timestamp>/``."""
-    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    backup = os.path.join(out, "previous", stamp)
+    backup = os.path.join(out, "previous", stamp())
     os.makedirs(backup)
     for entry in os.listdir(out):
         if entry != "previous":
             shutil.move(os.path.join(out, entry), os.path.join(backup, entry))
-    _log(f"earlier contents of {out} moved to {backup}")
+    log(f"earlier contents of {out} moved to {backup}")
 
 
 def _new_state(preset: ReproducePreset, seed: int) -> dict:
@@ -157,7 +182,8 @@ def _prepare_dir(out: str, preset: ReproducePreset, seed: int, force: bool) -> d
     """Create/validate ``out``; with ``force``, move earlier contents aside. Returns the state.
 
     **Raises** ``UserInputError`` for a directory not made by :func:`reproduce`, one holding a
-    finished study, or an unfinished run with other settings (each unless ``force``).
+    finished study, an unfinished run with other settings or a damaged ``reproduce.json``
+    (each unless ``force``).
     """
     check_output_dir(out, what="out")
     finished = os.path.exists(os.path.join(out, "results.json"))
@@ -175,163 +201,20 @@ def _prepare_dir(out: str, preset: ReproducePreset, seed: int, force: bool) -> d
         )
     elif state is not None and not same:
         raise UserInputError(
-            f"{out} holds an unfinished run with other settings (preset {state['preset']['name']},"
-            f" seed {state.get('seed')}); resume it with those settings or use force=True."
+            f"{out} holds an unfinished run with other settings (preset "
+            f"{state['preset'].get('name')}, seed {state.get('seed')}); resume it with those "
+            "settings or use force=True."
         )
     os.makedirs(out, exist_ok=True)
     if state is None:
         state = _new_state(preset, seed)
         atomic_write(os.path.join(out, "reproduce.json"), json.dumps(state, indent=2))
     elif same:
-        _log(f"resuming the unfinished run in {out}")
+        log(f"resuming the unfinished run in {out}")
     return state
 
 
-# ----------------------------------------------------------------------------- the stages
-
-
-def _sequences(run: _Run):
-    from .disturbances import (
-        TEST_SEED,
-        TRAINING_SEED,
-        SequenceSettings,
-        generate_sequence,
-        read_disturbances,
-        write_disturbances,
-    )
-
-    settings = SequenceSettings(n_changes=run.preset.n_changes)
-    seqs = {}
-    for name, seed in (("train", TRAINING_SEED), ("test", TEST_SEED)):
-        path = os.path.join(run.out, "sequences", f"{name}.csv")
-        if os.path.exists(path):
-            seqs[name] = read_disturbances(path)
-        else:
-            seqs[name] = generate_sequence(seed, run.column, settings)
-            write_disturbances(path, seqs[name], force=False)
-            _log(f"wrote {path} ({float(seqs[name].t_end):.1f} min)")
-    return seqs["train"], seqs["test"]
-
-
-def _region(run: _Run, train_seq):
-    from .region import RegionSettings, build_region, load_region, save_region
-
-    path = os.path.join(run.out, "region", "region.npz")
-    if os.path.exists(path):
-        return load_region(path, run.column)
-    _log("operating region: NMPC through the training sequence")
-    region = build_region(
-        run.column,
-        seed=run.seed,
-        sequence=train_seq,
-        settings=RegionSettings(n_points=run.preset.region_points),
-        progress=run.progress,
-    )
-    save_region(path, region)
-    _log(f"wrote {path}")
-    return region
-
-
-def training_config(name: str, preset: ReproducePreset):
-    """The :class:`~distil_jax.training.TrainingConfig` the study trains policy ``name`` with."""
-    from .training import preset as training_preset
-
-    overrides: dict[str, Any] = {"schedule": preset.schedule}
-    if preset.horizon is not None:
-        overrides["horizon"] = preset.horizon
-    if preset.final_learning_rate is not None:
-        overrides["final_learning_rate"] = preset.final_learning_rate
-    if name == "reg":
-        overrides["l1"] = preset.reg_l1
-        if preset.reg_schedule is not None:
-            overrides["schedule"] = preset.reg_schedule
-            overrides["retrain_schedule"] = preset.schedule
-    return training_preset(name, **overrides)
-
-
-def _train_policy(run: _Run, name: str, region):
-    """Policy ``name`` and its metadata: loaded if saved, else trained (resuming a checkpoint)."""
-    from .policy_io import load_policy, policy_status, save_training_result
-    from .training import train
-
-    path = os.path.join(run.out, "policies", name)
-    # "saved": verified whole; "damaged": load_policy says what is wrong; "unfinished" (leaves
-    # without metadata, an interrupted save) and "absent": train, resuming any checkpoint.
-    if policy_status(path) in ("saved", "damaged"):
-        return load_policy(path, run.column)
-    config = training_config(name, run.preset)
-    ckpt = path + ".ckpt"
-    its = config.phase_lengths
-    what = f"{its[0]} penalised + {its[1]} retrain" if len(its) == 2 else f"{its[0]}"
-    _log(f"training {name} ({what} iterations)")
-    tic = time.perf_counter()
-    result = train(
-        run.column,
-        config,
-        region.initial_states,
-        seed=run.seed,
-        noise_set=region.noise,
-        checkpoint_path=ckpt,
-        resume=os.path.exists(ckpt),
-        progress=run.progress,
-    )
-    save_training_result(
-        path,
-        result,
-        column=run.column,
-        extra={
-            "region": os.path.join("region", "region.npz"),
-            "reproduce_preset": run.preset.name,
-            "train_wall_seconds": time.perf_counter() - tic,
-        },
-    )
-    if os.path.exists(ckpt):
-        os.unlink(ckpt)  # the saved policy supersedes it
-    return load_policy(path, run.column)
-
-
-def _cached_eval(out: str, name: str, compute):
-    """``evaluations/<name>.npz`` if it exists, else ``compute()`` saved there."""
-    from .studies import PolicyEvaluation
-
-    path = os.path.join(out, "evaluations", f"{name}.npz")
-    if os.path.exists(path):
-        with np.load(path, allow_pickle=False) as f:
-            metrics = json.loads(str(f["metrics_json"]))
-            traces = {
-                k[len("trace_") :]: np.asarray(f[k]) for k in f.files if k.startswith("trace_")
-            }
-        return PolicyEvaluation(metrics, traces)
-    ev = compute()
-    with atomic_file(path) as f:
-        np.savez(
-            f,
-            metrics_json=np.asarray(json.dumps(ev.metrics)),
-            **{f"trace_{k}": v for k, v in ev.traces.items()},
-        )
-    return ev
-
-
-def _evaluations(run: _Run, policies: dict, test_seq) -> dict:
-    """Every controller's studies on the test sequence, κ_mpc first."""
-    from .studies import evaluate_mpc, evaluate_policy
-
-    _log("evaluating κ_mpc on the test sequence")
-    mpc = functools.partial(evaluate_mpc, run.column, test_seq, progress=run.progress)
-    evals = {"mpc": _cached_eval(run.out, "mpc", mpc)}
-    for name in POLICY_NAMES:
-        _log(f"evaluating {name} on the test sequence")
-        compute = functools.partial(
-            evaluate_policy,
-            run.column,
-            policies[name],
-            test_seq,
-            seed=run.seed,
-            n_noise=run.preset.n_noise,
-            n_extreme=run.preset.n_extreme,
-        )
-        evals[name] = _cached_eval(run.out, name, compute)
-    return evals
+# ----------------------------------------------------------------------------- the results
 
 
 def _controllers(evals: dict, metas: dict) -> dict:
@@ -377,7 +260,7 @@ def _run_record(elapsed: float) -> dict:
     }
 
 
-def _results(run: _Run, *, controllers, selected, figures, test_t_end, elapsed) -> dict:
+def _results(run: StudyRun, *, controllers, selected, figures, test_t_end, elapsed) -> dict:
     """The results dictionary (results.json's content)."""
     from .report import findings
     from .studies import PAPER_SELECTION, PAPER_TABLE5
@@ -412,6 +295,14 @@ def _write_results(out: str, results: dict, state: dict) -> None:
     atomic_write(os.path.join(out, "reproduce.json"), json.dumps(state, indent=2))
 
 
+def _check_workers(workers) -> int:
+    if workers is None:
+        return default_workers()
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise UserInputError(f"workers must be a positive integer; got {workers!r}.")
+    return workers
+
+
 def reproduce(
     out: str,
     *,
@@ -420,6 +311,7 @@ def reproduce(
     seed: int = 0,
     progress: bool = True,
     column: Column | None = None,
+    workers: int | None = None,
 ) -> dict:
     """Run the study into ``out`` (module doc), resuming an unfinished run there.
 
@@ -430,55 +322,75 @@ def reproduce(
     - `force`: start afresh in a directory holding a finished study, moving its contents to
       ``out/previous/<timestamp>/``.
     - `seed`: the seed of the region's sampling, the training and the noise studies.
-    - `progress`: show progress meters.
+    - `progress`: show progress meters (with ``workers=1``; the workers show none).
     - `column`: the plant (default: the paper's :class:`~distil_jax.Column`).
+    - `workers`: how many jobs run at a time, each in a one-core process (default: the number
+      of usable cores, at most 2; 1: all in this process). The results do not depend on it.
+      The workers are spawned processes: a script calling ``reproduce`` with ``workers > 1``
+      must do so under ``if __name__ == "__main__":``.
 
     **Returns** the results dictionary, also written to ``out/results.json``.
 
-    **Raises** ``UserInputError`` for a bad seed or ``out``, or a directory the run may not use
-    (module doc).
+    **Raises** ``UserInputError`` for a bad seed, ``workers`` or ``out``, a directory the run may
+    not use (module doc), or one another run is writing.
     """
-    from .report import draw_study_figures
-
     check_seed(seed)
+    workers = _check_workers(workers)
     preset = PRESETS["quick" if quick else "full"]
     if not os.fspath(out).strip():
         raise UserInputError("out must name the study's directory; got an empty path.")
     out = os.path.abspath(os.fspath(out))
-    state = _prepare_dir(out, preset, seed, force)
-    column = Column() if column is None else column
-    run = _Run(out, column, preset, seed, progress)
-    tic = time.perf_counter()
+    check_output_dir(out, what="out")
+    os.makedirs(os.path.dirname(out), exist_ok=True)  # checked: creatable; the lock goes there
+    with output_lock(out, what="out"):
+        state = _prepare_dir(out, preset, seed, force)
+        column = Column() if column is None else column
+        run = StudyRun(out, column, preset, seed, progress)
+        tic = time.perf_counter()
+        train_seq, test_seq = study_sequences(run)
+        jobs = study_jobs(run)
+        if workers > 1:  # one meter per worker would interleave; the log says what runs
+            jobs = [dataclasses.replace(j, args=_quiet(j.args)) for j in jobs]
+        run_jobs(jobs, workers, log=log)
+        results = _finish(run, train_seq, test_seq, state.get("elapsed_seconds", 0.0), tic)
+        _write_results(out, results, state)
+    minutes = results["run"]["wall_seconds"] / 60
+    log(f"done in {minutes:.1f} min: {os.path.join(out, 'results.md')}")
+    return results
 
-    train_seq, test_seq = _sequences(run)
-    region = _region(run, train_seq)
-    policies, metas = {}, {}
-    for name in POLICY_NAMES:
-        policies[name], metas[name] = _train_policy(run, name, region)
-    evals = _evaluations(run, policies, test_seq)
+
+def _quiet(args: tuple) -> tuple:
+    return tuple(
+        dataclasses.replace(a, progress=False) if isinstance(a, StudyRun) else a for a in args
+    )
+
+
+def _finish(run: StudyRun, train_seq, test_seq, elapsed_before: float, tic: float) -> dict:
+    """Every output loaded, the figures drawn; returns the results dictionary."""
+    from .region import load_region
+    from .report import draw_study_figures
+
+    region = load_region(run.path(REGION), run.column)
+    policies, metas = load_policies(run)
+    evals = {job.name: load_evaluation(evaluation_path(run, job.name)) for job in EVALUATIONS}
     controllers = _controllers(evals, metas)
     selected = _selected(policies, metas)
     figs = draw_study_figures(
-        column,
-        os.path.join(out, "figures"),
+        run.column,
+        run.path("figures"),
         sequences={"train": train_seq, "test": test_seq},
         region=region,
         evals=evals,
         used={k: list(p.measurement_names) for k, p in policies.items()},
         loss_histories={k: metas[k].get("loss_history", []) for k in POLICY_NAMES},
         selected=selected,
-        quick=quick,
+        quick=run.preset.name == "quick",
     )
-
-    elapsed = state.get("elapsed_seconds", 0.0) + (time.perf_counter() - tic)
-    results = _results(
+    return _results(
         run,
         controllers=controllers,
         selected=selected,
-        figures=[os.path.relpath(f, out) for f in figs],
+        figures=[os.path.relpath(f, run.out) for f in figs],
         test_t_end=float(test_seq.t_end),
-        elapsed=elapsed,
+        elapsed=elapsed_before + (time.perf_counter() - tic),
     )
-    _write_results(out, results, state)
-    _log(f"done in {elapsed / 60:.1f} min: {os.path.join(out, 'results.md')}")
-    return results

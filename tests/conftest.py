@@ -55,7 +55,8 @@ def column_a():
 
 @pytest.fixture(scope="session")
 def quick_study(tmp_path_factory):
-    """``distil-jax reproduce --quick`` run once per test session (through the real CLI)."""
+    """``distil-jax reproduce --quick --workers 2`` run once per test session (through the real
+    CLI)."""
     import json
     import subprocess
     import sys
@@ -71,6 +72,8 @@ def quick_study(tmp_path_factory):
             "--out",
             str(out),
             "--no-progress",
+            "--workers",
+            "2",  # test_reproduce reruns part of it with workers=1: the same results
         ],
         capture_output=True,
         text=True,

@@ -122,37 +122,46 @@ def test_saved_policies_simulate(quick_study, tmp_path):
     assert csv.read_text().splitlines()[0].startswith("t,x1,")
 
 
-def test_rerun_refuses_then_resumes_and_force_keeps_old(quick_study, tmp_path):
+def test_rerun_refuses_then_resumes_and_force_keeps_old(quick_study, tmp_path, capsys):
+    from distil_jax.cli import main
+    from distil_jax.reproduce import PRESETS, _prepare_dir, reproduce
+
     src, _ = quick_study
     out = tmp_path / "copy"
     shutil.copytree(src, out)
     # A finished study is never overwritten without --force.
-    proc = _cli("reproduce", "--quick", "--out", str(out), "--no-progress")
-    assert proc.returncode == 2 and "already holds a finished study" in proc.stderr
-    assert "Traceback" not in proc.stderr
+    rc = main(["reproduce", "--quick", "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "already holds a finished study" in err and "Traceback" not in err
     # Other settings into an unfinished run: refused.
     os.unlink(out / "results.json")
-    proc = _cli("reproduce", "--out", str(out), "--no-progress")
-    assert proc.returncode == 2 and "other settings" in proc.stderr
-    # Interrupted run (one evaluation and the results missing): resumes, reusing the rest.
-    os.unlink(out / "evaluations" / "sel.npz")
-    stamps = {p: os.stat(out / "policies" / p).st_mtime_ns for p in os.listdir(out / "policies")}
+    rc = main(["reproduce", "--out", str(out), "--no-progress"])
+    assert rc == 2 and "other settings" in capsys.readouterr().err
+    # Interrupted run (sel's save unfinished, its evaluation truncated, the results missing):
+    # resumes in this one process, reusing the rest; sel, trained again here, is the policy the
+    # study's worker process trained, bit for bit.
+    os.unlink(out / "policies" / "sel.json")
+    sel_npz = out / "evaluations" / "sel.npz"
+    sel_npz.write_bytes(sel_npz.read_bytes()[:1000])
+    kept = [p for p in os.listdir(out / "policies") if not p.startswith("sel.")]
+    stamps = {p: os.stat(out / "policies" / p).st_mtime_ns for p in kept}
     mpc_stamp = os.stat(out / "evaluations" / "mpc.npz").st_mtime_ns
-    proc = _cli("reproduce", "--quick", "--out", str(out), "--no-progress")
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "resuming" in proc.stdout
-    assert (out / "evaluations" / "sel.npz").is_file() and (out / "results.json").is_file()
+    new = reproduce(out, quick=True, progress=False, workers=1)
+    log = capsys.readouterr().out
+    assert "resuming" in log and "evaluations/sel.npz does not load (BadZipFile)" in log
     assert stamps == {p: os.stat(out / "policies" / p).st_mtime_ns for p in stamps}
     assert os.stat(out / "evaluations" / "mpc.npz").st_mtime_ns == mpc_stamp
-    new = json.loads((out / "results.json").read_text())
+    assert (out / "policies" / "sel.eqx").read_bytes() == (
+        src / "policies" / "sel.eqx"
+    ).read_bytes()
     old = json.loads((src / "results.json").read_text())
-    assert new["controllers"]["sel"]["no_noise"] == old["controllers"]["sel"]["no_noise"]
+    for name in CONTROLLERS:
+        for study in ("no_noise", "gain_error", *NN_STUDIES[1:] * (name != "mpc")):
+            assert new["controllers"][name][study] == old["controllers"][name][study], study
     # --force: the earlier contents are moved aside, never deleted.
-    (out / "results.json").write_text(json.dumps(new))  # keep it finished
     marker = (out / "results.json").read_text()
-    os.makedirs(out / "previous", exist_ok=True)
-    from distil_jax.reproduce import _prepare_dir, PRESETS  # noqa: I001
-
+    shutil.rmtree(out / "previous")
+    os.makedirs(out / "previous")
     _prepare_dir(str(out), PRESETS["quick"], 0, force=True)
     backups = os.listdir(out / "previous")
     assert len(backups) == 1

@@ -1,4 +1,4 @@
-"""``distil-jax reproduce [--quick] --out DIR``: the paper's study end to end (docs/cli.md)."""
+"""``distil-jax reproduce [--quick] [--workers N] --out DIR``: the paper's study (docs/cli.md)."""
 
 from __future__ import annotations
 
@@ -23,6 +23,13 @@ def register(sub) -> None:
     )
     p.add_argument("--seed", type=int, default=0, help="seed of region sampling and training")
     p.add_argument("--force", action="store_true", help="start afresh in a finished DIR")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="jobs run at a time, each in a one-core process (default: the cores, at most 2)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -38,6 +45,8 @@ def run(args) -> int:
     check_seed(args.seed, "--seed")
     if not args.out.strip():
         raise UserInputError("--out must name the study's directory; got an empty path.")
+    if args.workers is not None and args.workers < 1:
+        raise UserInputError(f"--workers must be a positive integer; got {args.workers}.")
     check_output_dir(args.out, what="--out")
     results = reproduce(
         args.out,
@@ -45,6 +54,7 @@ def run(args) -> int:
         force=args.force,
         seed=args.seed,
         progress=not args.no_progress,
+        workers=args.workers,
     )
     ctrl = results["controllers"]
     print(

@@ -1,0 +1,383 @@
+"""The study's jobs: each output of :func:`~distil_jax.reproduce.reproduce`, verified or redone.
+
+For every output (the sequences, the region, the policies and their checkpoints, the
+evaluations) this module says whether the file in the study's directory can be reused — it loads
+and verifies, and is of this run's settings — and, if not, moves it to
+``out/previous/damaged-<timestamp>/`` (logged) and makes the job that redoes it
+(:class:`~distil_jax._workers.Job`). The jobs read their inputs from the directory and write
+their outputs there, so that they can run in worker processes (docs/studies.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import os
+import time
+import zipfile
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ._io import atomic_file
+from ._workers import Job
+from .column import Column
+from .errors import UserInputError
+
+if TYPE_CHECKING:
+    from .reproduce import ReproducePreset
+
+__all__ = [
+    "EVALUATIONS",
+    "REGION",
+    "POLICY_NAMES",
+    "EvaluationJob",
+    "StudyRun",
+    "evaluation_path",
+    "load_evaluation",
+    "load_policies",
+    "log",
+    "stamp",
+    "study_jobs",
+    "study_sequences",
+    "training_config",
+]
+
+POLICY_NAMES = ("all_nonoise", "all", "reg", "sel")
+#: The order the trainings start in: the longest (κ_reg: a penalised phase, then a retrain) first.
+_TRAINING_ORDER = ("reg", "sel", "all", "all_nonoise")
+#: What a file that does not load can raise (a truncated .npz: BadZipFile or EOFError).
+_LOAD_ERRORS = (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile)
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyRun:
+    """What every stage of one reproduction shares (pickled into the worker processes)."""
+
+    out: str
+    column: Column
+    preset: ReproducePreset
+    seed: int
+    progress: bool
+
+    def path(self, *parts: str) -> str:
+        return os.path.join(self.out, *parts)
+
+
+def log(msg: str) -> None:
+    print(f"[reproduce {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def stamp() -> str:
+    return datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+
+
+def _set_aside(run: StudyRun, rel: str, why: str) -> None:
+    """Move the output ``out/rel`` that cannot be reused to ``out/previous/damaged-<timestamp>/``
+    (logged; it is redone)."""
+    target = run.path("previous", f"damaged-{stamp()}", rel)
+    n = 1
+    while os.path.exists(target):
+        target, n = run.path("previous", f"damaged-{stamp()}-{n}", rel), n + 1
+    os.makedirs(os.path.dirname(target), exist_ok=True)
+    os.replace(run.path(rel), target)
+    log(f"{rel} {why}: moved to {os.path.relpath(target, run.out)}; it is redone")
+
+
+# ----------------------------------------------------------------------------- the sequences
+
+
+def study_sequences(run: StudyRun):
+    """The training and test sequences: generated from their seeds; the files are written if
+    missing, set aside and rewritten if they do not hold the same sequence. Returns them as
+    read back from the files (what every job reads)."""
+    from .disturbances import (
+        TEST_SEED,
+        TRAINING_SEED,
+        SequenceSettings,
+        generate_sequence,
+        read_disturbances,
+        write_disturbances,
+    )
+
+    settings = SequenceSettings(n_changes=run.preset.n_changes)
+    seqs = {}
+    for name, seed in (("train", TRAINING_SEED), ("test", TEST_SEED)):
+        rel = os.path.join("sequences", f"{name}.csv")
+        expected = generate_sequence(seed, run.column, settings)
+        if os.path.exists(run.path(rel)):
+            try:
+                seq = read_disturbances(run.path(rel))
+                same = np.array_equal(seq.times, expected.times) and np.array_equal(
+                    seq.values, expected.values
+                )
+            except _LOAD_ERRORS as err:
+                _set_aside(run, rel, f"does not load ({type(err).__name__})")
+            else:
+                if same:
+                    seqs[name] = seq
+                    continue
+                _set_aside(run, rel, f"is not the sequence of seed {seed}")
+        write_disturbances(run.path(rel), expected, force=False)
+        log(f"wrote {run.path(rel)} ({float(expected.t_end):.1f} min)")
+        seqs[name] = read_disturbances(run.path(rel))
+    return seqs["train"], seqs["test"]
+
+
+def _read_sequence(run: StudyRun, name: str):
+    from .disturbances import read_disturbances
+
+    return read_disturbances(run.path("sequences", f"{name}.csv"))
+
+
+# ----------------------------------------------------------------------------- the region
+
+REGION = os.path.join("region", "region.npz")
+
+
+def _region_ready(run: StudyRun) -> bool:
+    """Whether ``region/region.npz`` loads; a file that does not is set aside."""
+    from .region import load_region
+
+    if not os.path.exists(run.path(REGION)):
+        return False
+    try:
+        load_region(run.path(REGION), run.column)
+    except _LOAD_ERRORS as err:
+        _set_aside(run, REGION, f"does not load ({type(err).__name__})")
+        return False
+    return True
+
+
+def _build_region(run: StudyRun) -> None:
+    """Job: the operating region under κ_mpc through the training sequence."""
+    from .region import RegionSettings, build_region, save_region
+
+    region = build_region(
+        run.column,
+        seed=run.seed,
+        sequence=_read_sequence(run, "train"),
+        settings=RegionSettings(n_points=run.preset.region_points),
+        progress=run.progress,
+    )
+    save_region(run.path(REGION), region)
+
+
+# ----------------------------------------------------------------------------- the policies
+
+
+def training_config(name: str, preset: ReproducePreset):
+    """The :class:`~distil_jax.training.TrainingConfig` the study trains policy ``name`` with."""
+    from .training import preset as training_preset
+
+    overrides: dict[str, Any] = {"schedule": preset.schedule}
+    if preset.horizon is not None:
+        overrides["horizon"] = preset.horizon
+    if preset.final_learning_rate is not None:
+        overrides["final_learning_rate"] = preset.final_learning_rate
+    if name == "reg":
+        overrides["l1"] = preset.reg_l1
+        if preset.reg_schedule is not None:
+            overrides["schedule"] = preset.reg_schedule
+            overrides["retrain_schedule"] = preset.schedule
+    return training_preset(name, **overrides)
+
+
+def _policy_ready(run: StudyRun, name: str) -> bool:
+    """Whether policy ``name`` is saved whole; a damaged one is set aside, and so is a checkpoint
+    that does not verify or was written by other settings (the training then starts afresh)."""
+    from .policy_io import policy_paths, policy_status
+
+    rel = os.path.join("policies", name)
+    status = policy_status(run.path(rel))
+    if status == "saved":
+        return True
+    if status == "damaged":  # tampered with or corrupted after it was saved
+        for part in policy_paths(rel):
+            if os.path.exists(run.path(part)):
+                _set_aside(run, part, "does not verify")
+    ckpt = rel + ".ckpt"
+    if os.path.exists(run.path(ckpt)):
+        why = _checkpoint_problem(run.path(ckpt), training_config(name, run.preset), run.seed)
+        if why is not None:
+            _set_aside(run, ckpt, why)
+    return False
+
+
+def _checkpoint_problem(path: str, config, seed: int) -> str | None:
+    """Why the checkpoint at ``path`` cannot resume a run of ``config`` and ``seed``, or None."""
+    from .training import TrainingConfig
+    from .training.checkpoint import read
+
+    try:
+        header, _ = read(path)  # its checksum verified
+        saved = TrainingConfig.from_json(header["config"]).to_json()
+    except (*_LOAD_ERRORS, UserInputError) as err:
+        return f"does not verify ({type(err).__name__})"
+    if saved != config.to_json() or header.get("seed") != seed:
+        return "was written by other training settings"
+    return None
+
+
+def _train_policy(run: StudyRun, name: str) -> float:
+    """Job: train policy ``name`` (resuming its checkpoint) and save it; returns the seconds."""
+    from .policy_io import save_training_result
+    from .region import load_region
+    from .training import train
+
+    region = load_region(run.path(REGION), run.column)
+    path = run.path("policies", name)
+    ckpt = path + ".ckpt"
+    tic = time.perf_counter()
+    result = train(
+        run.column,
+        training_config(name, run.preset),
+        region.initial_states,
+        seed=run.seed,
+        noise_set=region.noise,
+        checkpoint_path=ckpt,
+        resume=os.path.exists(ckpt),
+        progress=run.progress,
+    )
+    seconds = time.perf_counter() - tic
+    save_training_result(
+        path,
+        result,
+        column=run.column,
+        extra={
+            "region": REGION,
+            "reproduce_preset": run.preset.name,
+            "train_wall_seconds": seconds,
+        },
+    )
+    if os.path.exists(ckpt):
+        os.unlink(ckpt)  # the saved policy supersedes it
+    return seconds
+
+
+def load_policies(run: StudyRun) -> tuple[dict, dict]:
+    from .policy_io import load_policy
+
+    policies, metas = {}, {}
+    for name in POLICY_NAMES:
+        policies[name], metas[name] = load_policy(run.path("policies", name), run.column)
+    return policies, metas
+
+
+# ----------------------------------------------------------------------------- the evaluations
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluationJob:
+    """One controller's studies on the test sequence, saved as ``evaluations/<name>.npz``.
+
+    ``evaluate(run, test_sequence, policy)`` returns a
+    :class:`~distil_jax.studies.PolicyEvaluation`; ``policy`` is the trained policy named
+    ``policy`` (None if none is needed). ``evaluate`` must be a module-level function (it runs
+    in a worker process).
+    """
+
+    name: str
+    evaluate: Callable[..., Any]
+    policy: str | None = None
+
+
+def _evaluate_mpc(run: StudyRun, sequence, policy):
+    from .studies import evaluate_mpc
+
+    return evaluate_mpc(run.column, sequence, progress=run.progress)
+
+
+def _evaluate_nn(run: StudyRun, sequence, policy):
+    from .studies import evaluate_policy
+
+    return evaluate_policy(
+        run.column,
+        policy,
+        sequence,
+        seed=run.seed,
+        n_noise=run.preset.n_noise,
+        n_extreme=run.preset.n_extreme,
+    )
+
+
+#: The evaluations of the study, κ_mpc first (the reference of every ratio); results.json lists
+#: the controllers in this order.
+EVALUATIONS: tuple[EvaluationJob, ...] = (
+    EvaluationJob("mpc", _evaluate_mpc),
+    *(EvaluationJob(name, _evaluate_nn, policy=name) for name in POLICY_NAMES),
+)
+
+
+def evaluation_path(run: StudyRun, name: str) -> str:
+    return run.path("evaluations", f"{name}.npz")
+
+
+def load_evaluation(path: str):
+    """The :class:`~distil_jax.studies.PolicyEvaluation` saved at ``path``."""
+    from .studies import PolicyEvaluation
+
+    with np.load(path, allow_pickle=False) as f:
+        metrics = json.loads(str(f["metrics_json"]))
+        traces = {k[len("trace_") :]: np.asarray(f[k]) for k in f.files if k.startswith("trace_")}
+    if not isinstance(metrics, dict) or not isinstance(metrics.get("no_noise"), int | float):
+        raise ValueError("no metrics")
+    return PolicyEvaluation(metrics, traces)
+
+
+def _evaluation_ready(run: StudyRun, job: EvaluationJob, retrained: set) -> bool:
+    """Whether ``job``'s saved evaluation loads and its policy is not retrained in this run;
+    one that does not load, or is of an earlier policy, is set aside."""
+    path = evaluation_path(run, job.name)
+    if not os.path.exists(path):
+        return False
+    rel = os.path.relpath(path, run.out)
+    try:
+        load_evaluation(path)
+    except _LOAD_ERRORS as err:
+        _set_aside(run, rel, f"does not load ({type(err).__name__})")
+        return False
+    if job.policy in retrained:
+        _set_aside(run, rel, f"is of an earlier {job.policy} policy")
+        return False
+    return True
+
+
+def _evaluate(run: StudyRun, job: EvaluationJob) -> None:
+    """Job: ``job``'s evaluation on the test sequence, saved."""
+    from .policy_io import load_policy
+
+    policy = None
+    if job.policy is not None:
+        policy, _ = load_policy(run.path("policies", job.policy), run.column)
+    ev = job.evaluate(run, _read_sequence(run, "test"), policy)
+    with atomic_file(evaluation_path(run, job.name)) as f:
+        np.savez(
+            f,
+            metrics_json=np.asarray(json.dumps(ev.metrics)),
+            **{f"trace_{k}": v for k, v in ev.traces.items()},
+        )
+
+
+# ----------------------------------------------------------------------------- the jobs
+
+
+def study_jobs(run: StudyRun) -> list[Job]:
+    """The jobs whose outputs are missing or were set aside, in the order they start when ready:
+    the region and the evaluations that need nothing, the trainings, the policies' evaluations."""
+    region = [] if _region_ready(run) else [Job("region", _build_region, (run,))]
+    retrained = [name for name in _TRAINING_ORDER if not _policy_ready(run, name)]
+    trainings = [
+        Job(f"train {name}", _train_policy, (run, name), tuple(j.name for j in region))
+        for name in retrained
+    ]
+    now, after = [], []
+    for job in EVALUATIONS:
+        if not _evaluation_ready(run, job, set(retrained)):
+            needs = (f"train {job.policy}",) if job.policy in retrained else ()
+            (after if needs else now).append(
+                Job(f"evaluate {job.name}", _evaluate, (run, job), needs)
+            )
+    return [*region, *now, *trainings, *after]
