@@ -39,7 +39,7 @@ MATCH_RTOL = 1e-6
 POLICIES = ("all_nonoise", "all", "sel", "reg")
 COST_START = 15.0  # minutes; docs/model.md, Objective
 DT = 0.5  # minutes between saved points and NMPC samples
-WHAT_POLICY = "committed full-study policy, re-evaluated now"
+WHAT_POLICY = "committed {preset}-study policy, re-evaluated now"
 WHAT_QUICK = "this run's quick-trained policy"
 
 
@@ -260,61 +260,62 @@ def _summary(lines, *, results_dir, t_end, stretch, wall) -> dict:
     }
 
 
+def _committed_lines(column, results_dir, results, seq, ts, k_stretch) -> list[_Line]:
+    """The study's four policies re-evaluated now."""
+    from ..policy_io import load_policy
+    from ..report import LABELS
+
+    what = WHAT_POLICY.format(preset=results.get("preset", "?"))
+    lines = []
+    for name in POLICIES:
+        _log(f"re-evaluating the committed {LABELS[name]} on the test sequence")
+        policy, _ = load_policy(results_dir / "policies" / name, column)
+        committed = float(results["controllers"][name]["no_noise"])
+        line = dict(key=name, label=LABELS[name], what=what, committed=committed)
+        lines.append(_policy_line(column, policy, seq, ts, k_stretch, **line))
+    return lines
+
+
+def _quick_line(column, results_dir, results, seq, ts, k_stretch, args) -> _Line:
+    """κ_sel trained now (:func:`_quick_train`), evaluated like the committed policies."""
+    _log("training κ_sel now (the quick preset's iterations, unless --train-iterations)")
+    progress = not args.no_progress
+    policy, n, secs = _quick_train(column, results_dir, args.train_iterations, args.seed, progress)
+    done = results["controllers"]["sel"].get("training", {}).get("iterations", "?")
+    what = f"{WHAT_QUICK} ({n} iterations, {secs:.0f} s; committed: {done})"
+    line = dict(key="sel_quick", label="κ_sel (quick)", what=what)
+    return _policy_line(column, policy, seq, ts, k_stretch, **line)
+
+
 def run(args) -> int:
     from ..column import Column
     from ..disturbances import read_disturbances
-    from ..policy_io import load_policy
-    from ..report import LABELS
 
     tic = time.perf_counter()
     _check_args(args)
     results_dir = pathlib.Path(args.results) if args.results else default_results_dir()
     results = _read_study(results_dir)
-    ctrl = results["controllers"]
+    committed_mpc = float(results["controllers"]["mpc"]["no_noise"])
     column = Column()
     seq = read_disturbances(results_dir / "sequences" / "test.csv")
     t_end = float(seq.t_end)
     stretch = min(args.nmpc_minutes, t_end)
     ts, k_stretch = _save_times(t_end, stretch)
-    progress = not args.no_progress
+    study = (column, results_dir, results, seq, ts, k_stretch)
 
-    lines = []
-    for name in POLICIES:
-        _log(f"re-evaluating the committed {LABELS[name]} on the test sequence")
-        policy, _ = load_policy(results_dir / "policies" / name, column)
-        line = dict(
-            key=name, label=LABELS[name], what=WHAT_POLICY, committed=ctrl[name]["no_noise"]
-        )
-        lines.append(_policy_line(column, policy, seq, ts, k_stretch, **line))
+    lines = _committed_lines(*study)
     if args.train_iterations != 0:
-        _log("training κ_sel now with the quick preset's iterations")
-        policy, n, secs = _quick_train(
-            column, results_dir, args.train_iterations, args.seed, progress
-        )
-        done = ctrl["sel"].get("training", {}).get("iterations", "?")
-        what = f"{WHAT_QUICK} ({n} iterations, {secs:.0f} s; committed: {done})"
-        lines.append(
-            _policy_line(
-                column,
-                policy,
-                seq,
-                ts,
-                k_stretch,
-                key="sel_quick",
-                label="κ_sel (quick)",
-                what=what,
-            )
-        )
+        lines.append(_quick_line(*study, args))
     _log(f"running the NMPC over the first {stretch:g} min of the test sequence")
-    J_mpc, n_solves = _nmpc_run(column, seq, stretch, progress)
+    J_mpc, n_solves = _nmpc_run(column, seq, stretch, not args.no_progress)
     whole_now = stretch >= t_end
     mpc_line = _Line(
         "mpc",
-        LABELS["mpc"],
+        "κ_mpc",
         "",
-        whole=J_mpc if whole_now else float(ctrl["mpc"]["no_noise"]),
+        whole=J_mpc if whole_now else committed_mpc,
         stretch=J_mpc,
-        committed=float(ctrl["mpc"]["no_noise"]) if whole_now else None,
+        committed=committed_mpc if whole_now else None,
     )
     lines.insert(0, mpc_line)
     mpc_now = f"NMPC run now (every 30 s, exact state; {n_solves} solves)"
@@ -333,8 +334,7 @@ def run(args) -> int:
         + ("all match" if ok else "SOME DIFFER")
         + f" (relative difference ≤ {MATCH_RTOL:.0e})."
     )
-    summary = _summary(
-        lines, results_dir=results_dir, t_end=t_end, stretch=stretch, wall=time.perf_counter() - tic
-    )
+    wall = time.perf_counter() - tic
+    summary = _summary(lines, results_dir=results_dir, t_end=t_end, stretch=stretch, wall=wall)
     print(json.dumps(summary))
     return 0 if ok else 1
