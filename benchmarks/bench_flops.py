@@ -29,10 +29,19 @@ of the minibatch: the integrator alone per step (above: what no vector field can
 this solver), and the closed loop's vector field in a *minimal* fixed-step loop
 (:func:`minimal_loop`: the solver's stages in a ``lax.fori_loop``, no error control — what no
 integrator can go below with this vector field as XLA compiles it).
+
+The lean solve (third table): one training step's loss and gradient
+(:func:`distil_jax.training.loss` through reverse mode, minibatches 4 and 8) with the default
+adaptive solve against the opt-in fixed-step one (``SolverOptions(step="fixed", dt=FIXED_DT)``,
+``diffrax.ConstantStepSize`` at a step below Bosh3's stability limit on the column), timed
+alternately in the same run: the ratio per solver step and per call, and how far the fixed
+step's loss and gradient are from the adaptive ones and (full run) from a Tsit5 reference at
+rtol 1e-8, atol 1e-10.
 """
 
 from __future__ import annotations
 
+import math
 import statistics
 import time
 
@@ -44,6 +53,10 @@ from benchmarks import Figure, Result, time_alternating, time_calls, training_se
 
 ITEM = 6
 TITLE = "Flop count of one forward trajectory vs measured time"
+
+#: The fixed step (min) of the lean-solve comparison: 320 steps over 20 min, below Bosh3's
+#: stability limit on the column (2.51 / 33.7 ≈ 0.074 min; docs/simulation.md, "Fixed steps").
+FIXED_DT = 0.0625
 
 
 def matmul_peak(n: int = 1024, repeats: int = 5) -> float:
@@ -218,6 +231,69 @@ def time_breakdown(setup, z0s, noises, ds, repeats: int) -> dict:
     }
 
 
+def lean_solve_comparison(setup, batches, repeats: int, reference: bool) -> dict:
+    """The training step's loss and gradient, adaptive against fixed steps (module doc): per
+    minibatch the wall times (alternating, medians), the steps, the per-step and per-call
+    ratios (adaptive time / fixed time: > 1 means the fixed step is faster) and the relative
+    differences of the loss and the gradient."""
+    import diffrax
+    import equinox as eqx
+
+    from distil_jax import training
+    from distil_jax.closed_loop import SolverOptions, default_max_steps
+
+    horizon = float(setup.config.horizon)
+    solvers = {
+        "adaptive": SolverOptions(),
+        "fixed": SolverOptions(step="fixed", dt=FIXED_DT),
+    }
+    if reference:
+        solvers["reference"] = SolverOptions(
+            solver=diffrax.Tsit5(), rtol=1e-8, atol=1e-10, max_steps=default_max_steps(horizon)
+        )
+    value_and_grad = eqx.filter_jit(eqx.filter_value_and_grad(training.loss, has_aux=True))
+    flat = lambda g: np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(g)])
+    out = {}
+    for batch in batches:
+        samples = tuple(jnp.asarray(a) for a in setup.samples(jax.random.PRNGKey(11), batch))
+        specs = {k: training.LossSpec(horizon, 0.0, 0.99, o) for k, o in solvers.items()}
+
+        def call(k, samples=samples, specs=specs):
+            return jax.block_until_ready(
+                value_and_grad(setup.policy, setup.column, samples, specs[k])
+            )
+
+        values = {k: call(k) for k in solvers}
+        timed = ("adaptive", "fixed")
+        timings = time_alternating({k: (lambda k=k: call(k)) for k in timed}, repeats)
+        steps = {
+            "adaptive": int(np.max(np.asarray(setup.forward(*samples).num_steps))),
+            "fixed": math.ceil(horizon / FIXED_DT),
+        }
+        per_step = {k: timings[k].median / steps[k] for k in timed}
+        truth = values["reference" if reference else "adaptive"]
+        rel = {}
+        for k in ("adaptive", "fixed") if reference else ("fixed",):
+            (loss_k, _), g_k = values[k]
+            (loss_t, _), g_t = truth
+            rel[k] = {
+                "loss": abs(float(loss_k) - float(loss_t)) / abs(float(loss_t)),
+                "gradient": float(
+                    np.linalg.norm(flat(g_k) - flat(g_t)) / np.linalg.norm(flat(g_t))
+                ),
+            }
+        out[f"batch_{batch}"] = {
+            "median_s": {k: timings[k].median for k in timed},
+            "steps": steps,
+            "per_step_s": per_step,
+            "ratio_per_step": per_step["adaptive"] / per_step["fixed"],
+            "ratio_per_call": timings["adaptive"].median / timings["fixed"].median,
+            "rel_diff_against": "reference" if reference else "adaptive",
+            "rel_diff": rel,
+        }
+    return out
+
+
 def _breakdown_note(parts: dict) -> str:
     med, steps, per = parts["median_s"], parts["steps"], parts["per_step_s"]
 
@@ -245,6 +321,28 @@ def _breakdown_note(parts: dict) -> str:
         f"differs from the adaptive solve's by {parts['minimal_loop_rel_diff_J']:.1e} relative), "
         f"forward {med['minimal loop, forward'] * 1e3:.1f} ms "
         f"({per['minimal loop, forward'] * 1e6:.0f} µs/step)."
+    )
+
+
+def _lean_note(lean: dict) -> str:
+    parts = []
+    for key, e in lean.items():
+        med, steps = e["median_s"], e["steps"]
+        errs = "; ".join(
+            f"{k} loss {v['loss']:.1e}, gradient {v['gradient']:.1e}"
+            for k, v in e["rel_diff"].items()
+        )
+        parts.append(
+            f"minibatch {key.split('_')[1]}: adaptive {steps['adaptive']} steps "
+            f"{med['adaptive'] * 1e3:.1f} ms, fixed {steps['fixed']} steps "
+            f"{med['fixed'] * 1e3:.1f} ms → {e['ratio_per_step']:.2f}× per step, "
+            f"{e['ratio_per_call']:.2f}× per call "
+            f"(relative to the {e['rel_diff_against']}: {errs})"
+        )
+    return (
+        f"Lean solve: the training step's loss and gradient with the adaptive solve against "
+        f"SolverOptions(step='fixed', dt={FIXED_DT}) (alternating calls; ratio > 1: the fixed "
+        "step is faster): " + "; ".join(parts) + "."
     )
 
 
@@ -315,8 +413,24 @@ def run(quick: bool = False) -> Result:
         Figure(f"integrator alone per step / flop bound per step, forward, batch {big}", floor, ""),
         Figure(f"minimal fixed-step loop / flop bound, forward, batch {big}", minimal, ""),
     ]
+    lean = lean_solve_comparison(setup, (4,) if quick else (4, 8), repeats, reference=not quick)
+    for key, entry in lean.items():
+        b = key.split("_")[1]
+        figures += [
+            Figure(
+                f"training step, adaptive / fixed-step time per step, batch {b}",
+                entry["ratio_per_step"],
+                "",
+            ),
+            Figure(
+                f"training step, adaptive / fixed-step time per call, batch {b}",
+                entry["ratio_per_call"],
+                "",
+            ),
+        ]
     data.update(
         {
+            "lean_solve": lean,
             "integrator_floor_ratio": floor,
             "minimal_loop_ratio": minimal,
             "breakdown": parts,
@@ -348,6 +462,7 @@ def run(quick: bool = False) -> Result:
         f"loop's vector field in a minimal fixed-step loop (no integrator work to speak of) takes "
         f"{minimal:.1f}× the bound per step: the vector field alone, as XLA compiles it for this "
         f"CPU, is {'above' if minimal > 3 else 'within'} the 3× target.",
+        _lean_note(lean),
     ]
     return Result(
         name="flops",
