@@ -37,6 +37,7 @@ from .errors import SolverFailure, UserInputError
 from .estimation import EKFState, EstimatorController, ExtendedKalmanFilter, InputDisturbancePlant
 from .measurements import MeasurementSelection, NoiseModel, select_measurements
 from .mismatch import Mismatch, MismatchDistribution
+from .offset_free import OffsetFreePolicy
 from .online import JitPolicy, NumpyPolicy, to_casadi, use_synchronous_dispatch
 from .plant import AbstractPlant
 from .policy import AbstractPolicy, AbstractStatefulPolicy, MLPPolicy, StatefulMLPPolicy
@@ -77,6 +78,7 @@ __all__ = [
     "NoProgressMeter",
     "NoiseModel",
     "NumpyPolicy",
+    "OffsetFreePolicy",
     "OperatingRegion",
     "PRESETS",
     "RegionSettings",

@@ -12,6 +12,8 @@ the selection.
   the paper). Initialisation and the reasons for it: docs/training.md ("Policies").
 * :class:`StatefulMLPPolicy` carries internal states c integrated with the plant in the same ODE
   (:class:`AbstractStatefulPolicy`): the form an integrating or memory policy needs.
+* :class:`~distil_jax.OffsetFreePolicy` (:mod:`distil_jax.offset_free`) is stateful too: clamped
+  integrators of learned controlled variables, offset-free by structure (docs/offset_free.md).
 
 Your own policy: subclass :class:`AbstractPolicy` (a ``selection`` field and ``__call__(y)``) or
 :class:`AbstractStatefulPolicy` (``output(y, c)``, ``state_rhs(y, c)``, ``n_controller_states``).

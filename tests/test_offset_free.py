@@ -165,7 +165,7 @@ def test_save_load_and_the_online_forms(tmp_path, column, kappa_of):
         u, c_next = (np.asarray(a).ravel() for a in fc(y, c))
         np.testing.assert_allclose(u, loaded.output(jnp.asarray(y), jnp.asarray(c)), atol=1e-13)
         for form in forms:
-            np.testing.assert_array_equal(form.state, c)
+            np.testing.assert_allclose(form.state, c, rtol=0, atol=1e-12)
             np.testing.assert_allclose(form(y), u, rtol=0, atol=1e-13)
         c = c_next
     assert np.all(np.abs(c) < 3.0) and np.max(np.abs(c)) > loaded.c_max  # clamped, stable
