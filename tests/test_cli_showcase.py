@@ -69,7 +69,8 @@ def test_showcase_reruns_the_committed_policies_and_labels_every_line(
     assert "the NMPC's committed objective (results.json), not re-run" in whole[0]
     assert "NMPC run now" in stretch[0]
     assert all("matches results.json" in r for r in whole[1:5])
-    assert "4 objectives re-run now checked against results.json: all match" in out
+    assert "4 objectives re-run now checked against results.json (a match: relative " in out
+    assert out.splitlines()[-2].endswith("all match.")
     assert summary["stretch"]["mpc"]["ratio_to_mpc"] == 1.0
     assert summary["whole"]["sel_quick"]["objective"] == summary["whole"]["sel"]["objective"]
 
@@ -86,10 +87,10 @@ def test_showcase_reports_a_mismatch_and_a_missing_study(capsys, committed, tmp_
         capsys, "--results", str(study), "--nmpc-minutes", "15.5", "--train-iterations", "0"
     )
     assert code == 1
-    assert "DIFFERS" in next(r for r in out.splitlines() if r.lstrip().startswith("κ_sel "))
-    assert (
-        "SOME DIFFER" in out and json.loads(out.splitlines()[-1])["matches_results_json"] is False
-    )
+    sel = next(r for r in out.splitlines() if r.lstrip().startswith("κ_sel "))
+    assert f"DIFFERS from results.json's {changed['controllers']['sel']['no_noise']:.6f}" in sel
+    assert out.splitlines()[-2].endswith("SOME DIFFER.")
+    assert json.loads(out.splitlines()[-1])["matches_results_json"] is False
 
     code, out, err = _showcase(capsys, "--results", str(tmp_path / "none"))
     assert code == 2 and out == ""

@@ -205,8 +205,10 @@ def _check_args(args) -> None:
 def _row(line: _Line, what: str, objective: float, reference: float, match: bool) -> str:
     text = f"  {line.label:<15} {objective:10.6f} {objective / reference:8.3f}   {what}"
     if match and line.rel_diff is not None:
-        verdict = "matches" if line.matches else f"DIFFERS from its {line.committed:.6f}:"
-        text += f"; {verdict} results.json (relative difference {line.rel_diff:.0e})"
+        verdict = "matches results.json" if line.matches else "DIFFERS from results.json's"
+        if not line.matches:
+            verdict += f" {line.committed:.6f}"
+        text += f"; {verdict} (relative difference {line.rel_diff:.0e})"
     return text
 
 
@@ -330,9 +332,8 @@ def run(args) -> int:
     ok = all(ln.matches for ln in lines)
     n_checked = sum(ln.committed is not None for ln in lines)
     print(
-        f"\n{n_checked} objectives re-run now checked against results.json: "
-        + ("all match" if ok else "SOME DIFFER")
-        + f" (relative difference ≤ {MATCH_RTOL:.0e})."
+        f"\n{n_checked} objectives re-run now checked against results.json (a match: relative "
+        f"difference ≤ {MATCH_RTOL:.0e}): " + ("all match." if ok else "SOME DIFFER.")
     )
     wall = time.perf_counter() - tic
     summary = _summary(lines, results_dir=results_dir, t_end=t_end, stretch=stretch, wall=wall)
