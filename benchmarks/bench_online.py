@@ -181,6 +181,25 @@ def _policy_timings(policy, inputs, reference, repeats: int):
     return out, notes
 
 
+EKF_FORMS = {"ekf": "κ_mpc^EKF", "ekf_of": "κ_mpc^EKF-OF"}
+
+
+def _estimator_timings(col, seq, z0, t_end, dt, forms) -> dict[str, dict[str, float]]:
+    """Median EKF step and NMPC solve (s) of the output-feedback NMPC in the closed loop
+    through ``seq``, after the first two samples (the filter's compilation, the cold solve)."""
+    from distil_jax.closed_loop import simulate_sampled
+    from distil_jax.studies import mpc_ekf_controller
+
+    out = {}
+    for key in forms:
+        ctrl = mpc_ekf_controller(col, offset_free=key == "ekf_of", dt=dt)
+        simulate_sampled(col, ctrl, seq, z0, t_end, dt=dt, cost_start=None)
+        ekf_s = ctrl.records["estimator_seconds"][2:]
+        nmpc_s = [r.wall_time for r in ctrl.nmpc.stats[2:] if r.success]
+        out[key] = {"ekf_s": float(np.median(ekf_s)), "nmpc_s": float(np.median(nmpc_s))}
+    return out
+
+
 def run(quick: bool = False) -> Result:
     from distil_jax.closed_loop import simulate_sampled
     from distil_jax.disturbances import DisturbanceSequence
@@ -213,6 +232,7 @@ def run(quick: bool = False) -> Result:
     median, p95 = float(np.median(walls)), float(np.percentile(walls, 95))
 
     ratios = {k: median / v for k, v in pol.items()}
+    ekf = _estimator_timings(col, seq, z_ss, t_end, dt, ("ekf_of",) if quick else EKF_FORMS)
     labels = {
         "jit_sync": "NN policy, JitPolicy (jax.jit, weights constant), synchronous dispatch, "
         "NumPy in → NumPy out",
@@ -236,6 +256,19 @@ def run(quick: bool = False) -> Result:
         ["NMPC solve, warm (p95)", f"{p95 * 1e3:.1f} ms", f"{iters.max()}", ""],
         ["NMPC solve, cold (first)", f"{cold * 1e3:.1f} ms", f"{records[0].iterations}", ""],
     ]
+    for key, e in ekf.items():
+        name = EKF_FORMS[key]
+        rows += [
+            [f"{name}: EKF step (median)", f"{e['ekf_s'] * 1e3:.2f} ms", "", "<= 5 ms"],
+            [f"{name}: its NMPC solve (median)", f"{e['nmpc_s'] * 1e3:.1f} ms", "", "<= 100 ms"],
+            [
+                f"ratio {name} step (EKF + NMPC) / JitPolicy call, sync",
+                f"{(e['ekf_s'] + e['nmpc_s']) / pol['jit_sync']:.3g}",
+                "",
+                "",
+            ],
+            [f"ratio {name} EKF step / NMPC solve", f"{e['ekf_s'] / e['nmpc_s']:.3g}", "", ""],
+        ]
     rows += [
         [
             f"ratio NMPC median / {_short(labels[k])}",
@@ -267,6 +300,10 @@ def run(quick: bool = False) -> Result:
             else "overhead alone is within it; the rest is the policy's compiled work."
         )
         + " The NumPy and generated-C forms compute the same function without that overhead.",
+        "Output-feedback NMPC (distil_jax.studies.mpc_ekf_controller: the EKF on T5, T10, T16, "
+        "T21, plain or offset-free, docs/estimation.md) in the same closed loop: the EKF step "
+        "(prediction over 30 s and update, jitted, result on the host) and the NMPC solve on "
+        "the estimate, medians after the first two samples (compilation, cold solve).",
     ]
     figures = [
         Figure(
@@ -284,6 +321,17 @@ def run(quick: bool = False) -> Result:
         Figure("NMPC solve median", median * 1e3, "", "ms"),
         Figure("NMPC solve p95", p95 * 1e3, "", "ms"),
     ]
+    for key, e in ekf.items():
+        name = EKF_FORMS[key]
+        figures += [
+            Figure(f"{name}: EKF step median", e["ekf_s"] * 1e3, "<= 5", "ms"),
+            Figure(f"{name}: NMPC solve median", e["nmpc_s"] * 1e3, "<= 100", "ms"),
+            Figure(
+                f"{name} step (EKF + NMPC) / NN eval (jit, sync)",
+                (e["ekf_s"] + e["nmpc_s"]) / pol["jit_sync"],
+                "",
+            ),
+        ]
     return Result(
         name="online",
         title=TITLE,
@@ -298,5 +346,7 @@ def run(quick: bool = False) -> Result:
             "nmpc_p95_s": p95,
             "nmpc_cold_s": cold,
             "n_warm_solves": len(warm),
+            **{f"{k}_ekf_step_s": e["ekf_s"] for k, e in ekf.items()},
+            **{f"{k}_nmpc_s": e["nmpc_s"] for k, e in ekf.items()},
         },
     )

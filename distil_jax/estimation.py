@@ -7,8 +7,9 @@ as optax's ``init``/``update``). Between samples the model and the covariance,
 
     dẑ/dt = f(ẑ, u, d),        dP/dt = A P + P Aᵀ + Q,        A = ∂f/∂z (ẑ, u, d),
 
-are integrated together with the classical fixed-step Runge–Kutta method (RK4; the covariance as
-P(t) = Φ P Φᵀ + W, which stays positive semi-definite); at a sample the selected measurements y
+are integrated together with the classical fixed-step Runge–Kutta method (RK4; the covariance by
+RK4's transition matrix of A held over each substep, a congruence that stays positive
+semi-definite); at a sample the selected measurements y
 update them (H = ∂h/∂z, Joseph form). Both Jacobians are ``jax.jacfwd``
 of the plant's one model definition.
 
@@ -318,36 +319,28 @@ def _vector(value, n: int, name: str) -> np.ndarray:
 
 def _predict_core(ekf: ExtendedKalmanFilter, state: EKFState, u, d, dt, substeps: int):
     f = lambda z: ekf.plant.rhs(z, u, d)
+    h, n = dt / substeps, state.z.shape[0]
+    eye = jnp.eye(n)
 
-    # dP/dt = A P + P Aᵀ + Q is linear in P: P(t) = Φ P(0) Φᵀ + W(t) with dΦ/dt = A Φ, Φ(0) = I
-    # and dW/dt = A W + W Aᵀ + Q, W(0) = 0. Integrating Φ and W (not P) keeps the congruence
-    # Φ P Φᵀ positive semi-definite in round-off: after an update P is nearly singular (well
-    # measured directions), and RK4 on P itself can then make it indefinite.
-    h = dt / substeps
+    # Per substep: ẑ by RK4; A held over the substep at its midpoint estimate, where RK4 on the
+    # linear dP/dt = A P + P Aᵀ + Q is P ↦ T P Tᵀ + Q_h with T = Σ_{k≤4} (hA)^k / k! (RK4's own
+    # transition matrix) and Q_h = h/2 (Q + T Q Tᵀ) (trapezoid rule). The congruence keeps P
+    # positive semi-definite in round-off (after an update P is nearly singular in the well
+    # measured directions); one Jacobian and seven matrix products per substep.
+    def substep(carry, _):
+        z, P = carry
+        k1 = f(z)
+        z_mid = z + 0.5 * h * k1
+        A = jax.jacfwd(f)(z_mid)
+        k2 = f(z_mid)
+        k3 = f(z + 0.5 * h * k2)
+        k4 = f(z + h * k3)
+        hA = h * A
+        T = eye + hA @ (eye + hA / 2 @ (eye + hA / 3 @ (eye + hA / 4)))
+        P = T @ P @ T.T + 0.5 * h * (ekf.Q + T @ ekf.Q @ T.T)
+        return (z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), 0.5 * (P + P.T)), None
 
-    def rk4(carry, _):
-        # A is held over a substep, taken at its midpoint (an Euler half step): the Jacobian is
-        # the step's dominant cost, and once per substep instead of per stage is a quarter of it.
-        z = carry[0]
-        A = jax.jacfwd(f)(z + 0.5 * h * f(z))
-
-        def rhs(z, Phi, W):
-            return f(z), A @ Phi, A @ W + W @ A.T + ekf.Q
-
-        k1 = rhs(*carry)
-        k2 = rhs(*(c + 0.5 * h * k for c, k in zip(carry, k1, strict=True)))
-        k3 = rhs(*(c + 0.5 * h * k for c, k in zip(carry, k2, strict=True)))
-        k4 = rhs(*(c + h * k for c, k in zip(carry, k3, strict=True)))
-        new = tuple(
-            c + h / 6 * (a + 2 * b + 2 * e + g)
-            for c, a, b, e, g in zip(carry, k1, k2, k3, k4, strict=True)
-        )
-        return new, None
-
-    n = state.z.shape[0]
-    carry = (state.z, jnp.eye(n), jnp.zeros((n, n)))
-    (z, Phi, W), _ = jax.lax.scan(rk4, carry, None, length=substeps)
-    P = Phi @ state.P @ Phi.T + 0.5 * (W + W.T)
+    (z, P), _ = jax.lax.scan(substep, (state.z, state.P), None, length=substeps)
     return EKFState(z, P, state.nis)
 
 
