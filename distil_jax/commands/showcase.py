@@ -91,8 +91,9 @@ def _log(msg: str) -> None:
     print(f"[showcase {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
-def _read_study(results_dir: pathlib.Path) -> dict:
-    """``results.json`` of the study in ``results_dir``, its policies and test sequence checked."""
+def _read_study(results_dir: pathlib.Path, train: bool) -> dict:
+    """``results.json`` of the study in ``results_dir``; its policies, test sequence and (to
+    ``train``) region checked to exist."""
     path = results_dir / "results.json"
     if not path.exists():
         raise UserInputError(
@@ -108,6 +109,7 @@ def _read_study(results_dir: pathlib.Path) -> dict:
         raise UserInputError(f"{path} is not a study's results.json ({err!r}).") from None
     needed = [results_dir / "sequences" / "test.csv"]
     needed += [results_dir / "policies" / f"{name}.eqx" for name in POLICIES]
+    needed += [results_dir / "region" / "region.npz"] if train else []
     missing = [str(p) for p in needed if not p.exists()]
     if missing:
         raise UserInputError(f"the study in {results_dir} is incomplete: {', '.join(missing)}.")
@@ -296,7 +298,7 @@ def run(args) -> int:
     tic = time.perf_counter()
     _check_args(args)
     results_dir = pathlib.Path(args.results) if args.results else default_results_dir()
-    results = _read_study(results_dir)
+    results = _read_study(results_dir, train=args.train_iterations != 0)
     committed_mpc = float(results["controllers"]["mpc"]["no_noise"])
     column = Column()
     seq = read_disturbances(results_dir / "sequences" / "test.csv")
