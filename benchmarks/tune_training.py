@@ -1,0 +1,306 @@
+"""Screen the training levers on the validation sequence (issue 20; a script, not a test).
+
+Run from the repository root, one training at a time (pin it to a core on a shared machine)::
+
+    python benchmarks/tune_training.py mpc                  # κ_mpc on the validation sequence
+    python benchmarks/tune_training.py baseline [--test]     # results/paper/policies/* on it
+    python benchmarks/tune_training.py evaluate --preset sel --load RUN.final.eqx [--test]
+    python benchmarks/tune_training.py train --preset sel --schedule 2000x4,500x8 \\
+        [--optimizer rmsprop|adam] [--lr 1e-3] [--decay none|last|cosine|exp] [--final-lr 1e-4] \\
+        [--warmup 0] [--width 150] [--output-bias nominal|zero] [--horizon 20] \\
+        [--curriculum 5:500] [--validate-every 0] [--seed 0] [--save PATH] [--test]
+
+Every number it prints is a ratio of the cumulative objective (no noise, from t = 15 min, from the
+equimolar start; docs/model.md, Objective) to κ_mpc's on the **validation sequence**: a
+100-change sequence of seed ``dj.VALIDATION_SEED`` with the study's ``SequenceSettings``. κ_mpc's
+value is computed once (``mpc``, about a minute) and cached in ``--cache`` (default
+``/tmp/distil_jax_validation_mpc.json``). ``--test`` also prints the ratio on the study's test
+sequence, read from ``results/paper/`` (its κ_mpc value from ``results/paper/results.json``): for
+reporting a frozen choice only, never for choosing.
+
+``train`` runs the study's training (``distil_jax.reproduce.training_config`` of the ``full``
+preset, initial states and noise set of ``results/paper/region/region.npz``) with one lever
+changed, through the package's own step (:func:`distil_jax.training.make_step`): the same
+sampling, loss, gradient and guarded update as ``dj.train``, with the optimiser built here, so that
+Adam and other step-size schedules can be tried without a training-config field for them.
+
+- ``--schedule``: ``ITERSxBATCH,...`` (default: the study's).
+- ``--optimizer``: ``rmsprop`` (Flux.jl's defaults, as the package) or ``adam`` (optax's
+  defaults). ``--lr``: the initial step size.
+- ``--decay``: ``last`` (geometric to ``--final-lr`` over the schedule's last stage, as the
+  package), ``cosine`` or ``exp`` (cosine / geometric to ``--final-lr`` over the whole run), or
+  ``none``. ``--warmup N``: a linear warm-up from 0 over the first N iterations.
+- ``--width``, ``--output-bias``: the policy's hidden width and output-bias initialisation.
+- ``--horizon``: t_f (minutes); ``--curriculum T:N``: the first N iterations on a T-minute horizon.
+- ``--validate-every N``: validate every N iterations and keep the best validated policy (the
+  printed ``best`` line; the ``final`` line is the last iterate's).
+
+Prints one line per validation and a closing summary (``RESULT ...``), with the wall time of the
+training alone (validations excluded) and its CPU time (the process's, which on a machine shared
+with other jobs is the better measure of the cost: pin the run to one core).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+
+import equinox as eqx
+import jax
+import numpy as np
+import optax
+
+import distil_jax as dj
+from distil_jax.closed_loop import simulate
+from distil_jax.disturbances import SequenceSettings, generate_sequence, read_disturbances
+from distil_jax.policy import MLPPolicy
+from distil_jax.reproduce import POLICY_NAMES, training_config
+from distil_jax.reproduce import PRESETS as STUDY_PRESETS
+from distil_jax.training import LossSpec, TrainState, make_step, make_training_data
+
+PAPER = "results/paper"
+CACHE = "/tmp/distil_jax_validation_mpc.json"
+DT = 0.5  # the studies' save/sample interval (distil_jax.studies)
+
+
+# ----------------------------------------------------------------------------- the sequences
+def validation_sequence(col):
+    """The validation sequence: seed VALIDATION_SEED, the full study's settings."""
+    n = STUDY_PRESETS["full"].n_changes
+    return generate_sequence(dj.VALIDATION_SEED, col, SequenceSettings(n_changes=n))
+
+
+def _save_times(seq) -> np.ndarray:
+    t_end = float(seq.t_end)
+    ts = DT * np.arange(int(np.ceil(t_end / DT - 1e-9)) + 1, dtype=float)
+    ts[-1] = t_end
+    return ts
+
+
+def policy_objective(col, policy, seq) -> float:
+    """Cumulative objective of ``policy`` on ``seq``, no noise, from the equimolar start."""
+    sol = simulate(col, policy, col.initial_state(), seq, jax.numpy.asarray(_save_times(seq)))
+    return float(sol.cumulative_objective)
+
+
+def mpc_objective(col, seq, cache: str) -> float:
+    """κ_mpc's cumulative objective on the validation sequence (cached in ``cache``)."""
+    if os.path.exists(cache):
+        with open(cache) as f:
+            return float(json.load(f)["mpc_no_noise"])
+    from distil_jax.closed_loop import simulate_sampled
+    from distil_jax.nmpc import NMPC
+
+    tic = time.perf_counter()
+    res = simulate_sampled(col, NMPC(col, sample_time=DT), seq, col.initial_state(), dt=DT)
+    value = float(res.cumulative_objective)
+    record = {
+        "mpc_no_noise": value,
+        "seed": dj.VALIDATION_SEED,
+        "n_changes": STUDY_PRESETS["full"].n_changes,
+        "t_end": float(seq.t_end),
+        "wall_seconds": time.perf_counter() - tic,
+    }
+    with open(cache, "w") as f:
+        json.dump(record, f, indent=2)
+    return value
+
+
+class Judge:
+    """Ratios to κ_mpc on the validation sequence (and, if asked, the test sequence)."""
+
+    def __init__(self, col, cache: str, test: bool):
+        self.col = col
+        self.val_seq = validation_sequence(col)
+        self.val_mpc = mpc_objective(col, self.val_seq, cache)
+        self.test_seq = read_disturbances(f"{PAPER}/sequences/test.csv") if test else None
+        if test:
+            with open(f"{PAPER}/results.json") as f:
+                self.test_mpc = json.load(f)["controllers"]["mpc"]["no_noise"]
+
+    def validation(self, policy) -> float:
+        return policy_objective(self.col, policy, self.val_seq) / self.val_mpc
+
+    def test(self, policy) -> float:
+        return policy_objective(self.col, policy, self.test_seq) / self.test_mpc
+
+
+# ----------------------------------------------------------------------------- the optimiser
+def step_sizes(args, n: int, last: int) -> optax.Schedule:
+    """The step size of each of ``n`` iterations (``last``: the schedule's last stage)."""
+    lr0, lr1 = args.lr, args.final_lr
+    if args.decay == "none":
+        main = optax.constant_schedule(lr0)
+    elif args.decay == "last":
+        decay = optax.exponential_decay(lr0, max(1, last - 1), lr1 / lr0)
+        main = optax.join_schedules([optax.constant_schedule(lr0), decay], [n - last])
+    elif args.decay == "cosine":
+        main = optax.cosine_decay_schedule(lr0, max(1, n - args.warmup), alpha=lr1 / lr0)
+    else:  # exp over the whole run
+        main = optax.exponential_decay(lr0, max(1, n - args.warmup - 1), lr1 / lr0)
+    if args.warmup:
+        warm = optax.linear_schedule(0.0, lr0, args.warmup)
+        main = optax.join_schedules([warm, main], [args.warmup])
+    # The count as float64: optax's int32 count would make the step size float32.
+    return lambda count: main(jax.numpy.asarray(count, jax.numpy.float64))
+
+
+def optimiser(args, n: int, last: int) -> optax.GradientTransformation:
+    never = int(np.iinfo(np.int32).max)
+
+    def build(learning_rate):
+        if args.optimizer == "adam":
+            inner = optax.adam(learning_rate)
+        else:  # the package's: Flux.jl's RMSProp defaults
+            inner = optax.rmsprop(learning_rate, decay=0.9, eps=1e-8, eps_in_sqrt=False)
+        return optax.apply_if_finite(inner, max_consecutive_errors=never)
+
+    return optax.inject_hyperparams(build)(learning_rate=step_sizes(args, n, last))
+
+
+# ----------------------------------------------------------------------------- the run
+def parse_schedule(text: str | None, default):
+    if not text:
+        return tuple(default)
+    return tuple(tuple(int(v) for v in s.split("x")) for s in text.split(","))
+
+
+def batch_at(schedule, i: int) -> int:
+    end = 0
+    for its, b in schedule:
+        end += its
+        if i < end:
+            return b
+    return schedule[-1][1]
+
+
+def run_training(args, judge: Judge) -> None:
+    col = judge.col
+    config = training_config(args.preset, STUDY_PRESETS["full"])
+    if config.n_phases != 1:
+        raise SystemExit("train screens one-phase presets (all, all_nonoise, sel).")
+    schedule = parse_schedule(args.schedule, config.schedule)
+    width = args.width or config.width
+    config = dataclasses.replace(config, schedule=schedule, width=width)
+    region = dj.load_region(f"{PAPER}/region/region.npz", col)
+    data = make_training_data(col, config, region.initial_states, region.noise)
+    k_init, k_train = jax.random.split(jax.random.PRNGKey(args.seed))
+    key = jax.random.fold_in(k_train, 0)
+    policy = MLPPolicy(col, k_init, names=config.names, width=width, output_bias=args.output_bias)
+    n = sum(its for its, _ in schedule)
+    state = TrainState.initial(policy, optimiser(args, n, schedule[-1][0]))
+    short = None
+    if args.curriculum:
+        t_short, n_short = args.curriculum.split(":")
+        short = (LossSpec(float(t_short), 0.0, 0.99, config.solver), int(n_short))
+    spec = LossSpec(args.horizon or config.horizon, 0.0, 0.99, config.solver)
+    best = (np.inf, -1, None)
+    train_seconds, tic = 0.0, time.perf_counter()
+    cpu_seconds, cpu = 0.0, time.process_time()
+    losses = []
+    for i in range(n):
+        s = short[0] if short is not None and i < short[1] else spec
+        state, loss, _ = make_step(
+            state, col, data, jax.random.fold_in(key, i), batch_at(schedule, i), s
+        )
+        losses.append(float(loss))
+        done = i + 1
+        if args.validate_every and (done % args.validate_every == 0 or done == n):
+            train_seconds += time.perf_counter() - tic
+            cpu_seconds += time.process_time() - cpu
+            r = judge.validation(state.policy)
+            if r < best[0]:
+                best = (r, done, state.policy)
+            print(
+                f"  it {done:6d}  loss(last 100) {np.mean(losses[-100:]):.3e}  val {r:.4f}",
+                flush=True,
+            )
+            tic, cpu = time.perf_counter(), time.process_time()
+    train_seconds += time.perf_counter() - tic
+    cpu_seconds += time.process_time() - cpu
+    final = judge.validation(state.policy)
+    if final < best[0]:
+        best = (final, n, state.policy)
+    line = (
+        f"RESULT preset={args.preset} schedule={schedule} opt={args.optimizer} lr={args.lr:g} "
+        f"decay={args.decay} final_lr={args.final_lr:g} warmup={args.warmup} width={width} "
+        f"bias={args.output_bias} horizon={spec.horizon:g} curriculum={args.curriculum} "
+        f"seed={args.seed} | train {train_seconds:.0f} s wall, {cpu_seconds:.0f} s CPU "
+        f"({1e3 * cpu_seconds / n:.1f} ms/it CPU) "
+        f"skipped {int(state.n_skipped)} | validation final {final:.4f} best {best[0]:.4f} "
+        f"(it {best[1]})"
+    )
+    if judge.test_seq is not None:
+        line += f" | TEST final {judge.test(state.policy):.4f}"
+        if best[1] != n:
+            line += f" best {judge.test(best[2]):.4f}"
+    print(line, flush=True)
+    if args.save:
+        eqx.tree_serialise_leaves(args.save + ".final.eqx", state.policy)
+        eqx.tree_serialise_leaves(args.save + ".best.eqx", best[2])
+
+
+def run_evaluate(args, judge: Judge) -> None:
+    """Ratios of policies saved by ``train --save`` (``--load PATH.final.eqx`` ...)."""
+    config = training_config(args.preset, STUDY_PRESETS["full"])
+    like = MLPPolicy(
+        judge.col, jax.random.PRNGKey(0), names=config.names, width=args.width or config.width
+    )
+    for path in args.load:
+        policy = eqx.tree_deserialise_leaves(path, like)
+        line = f"EVALUATE {path} validation {judge.validation(policy):.4f}"
+        if judge.test_seq is not None:
+            line += f"  TEST {judge.test(policy):.4f}"
+        print(line, flush=True)
+
+
+def run_baseline(judge: Judge) -> None:
+    for name in POLICY_NAMES:
+        policy, _ = dj.load_policy(f"{PAPER}/policies/{name}", judge.col)
+        line = f"BASELINE {name:12s} validation {judge.validation(policy):.4f}"
+        if judge.test_seq is not None:
+            line += f"  TEST {judge.test(policy):.4f}"
+        print(line, flush=True)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("what", choices=("mpc", "baseline", "train", "evaluate"))
+    p.add_argument("--cache", default=CACHE)
+    p.add_argument("--test", action="store_true", help="also the test ratio (reporting only)")
+    p.add_argument("--preset", default="sel")
+    p.add_argument("--schedule", default=None)
+    p.add_argument("--optimizer", choices=("rmsprop", "adam"), default="rmsprop")
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--decay", choices=("none", "last", "cosine", "exp"), default="last")
+    p.add_argument("--final-lr", type=float, default=1e-4)
+    p.add_argument("--warmup", type=int, default=0)
+    p.add_argument("--width", type=int, default=None)
+    p.add_argument("--output-bias", choices=("nominal", "zero"), default="nominal")
+    p.add_argument("--horizon", type=float, default=None)
+    p.add_argument("--curriculum", default=None, help="T:N, the first N iterations at t_f = T")
+    p.add_argument("--validate-every", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--save", default=None)
+    p.add_argument("--load", nargs="+", default=(), help="evaluate: saved .eqx files")
+    args = p.parse_args(argv)
+    col = dj.Column()
+    judge = Judge(col, args.cache, args.test)
+    print(
+        f"κ_mpc on the validation sequence: {judge.val_mpc:.6g} (seed {dj.VALIDATION_SEED}, "
+        f"{float(judge.val_seq.t_end):.1f} min)",
+        flush=True,
+    )
+    if args.what == "baseline":
+        run_baseline(judge)
+    elif args.what == "train":
+        run_training(args, judge)
+    elif args.what == "evaluate":
+        run_evaluate(args, judge)
+
+
+if __name__ == "__main__":
+    main()
