@@ -35,17 +35,36 @@ NAMES = [f"T{i}" for i in range(1, 26)] + ["F", "TF", "qF"]
 GAIN = (1.1, 0.9)
 
 
-def initial_kappa_of(col, gain: float, init: str = "local"):
+def initial_kappa_of(col, gain: float, init: str = "local", coupling: bool = True):
     """κ_sel's network with two integrators. ``init="pair"``: L_T integrates gain·(T̄21 − r),
     V_B −gain·(T̄5 − r). ``init="regression"``: g = gain·[0.99 − x̂_25, x̂_1 − 0.01] with x̂
     the noise-regularised least-squares estimate from the temperatures over the operating
     region's states (ridge weight N σ² per temperature: the held noise's variance)."""
     sel, _ = dj.load_policy(SEL, col)
     if init == "pair":
-        return offset_free_from_static(sel, col, NAMES, controlled=[("T21", gain), ("T5", -gain)])
-    of = offset_free_from_static(sel, col, NAMES)
-    G, g0 = local_controlled_variables(col, of, gain)
-    return eqx.tree_at(lambda p: (p.G, p.g0), of, (jnp.asarray(G), jnp.asarray(g0)))
+        of = offset_free_from_static(sel, col, NAMES, controlled=[("T21", gain), ("T5", -gain)])
+    else:
+        of = offset_free_from_static(sel, col, NAMES)
+        G, g0 = local_controlled_variables(col, of, gain)
+        of = eqx.tree_at(lambda p: (p.G, p.g0), of, (jnp.asarray(G), jnp.asarray(g0)))
+    if coupling:
+        of = eqx.tree_at(lambda p: p.P, of, jnp.asarray(saturation_coupling(col, of)))
+    return of
+
+
+def saturation_coupling(col, of):
+    """P so that, with input i saturated and its integrator clamped, integrator j's condition
+    g_j = P_ji g_i is (locally) the constrained optimum of (x_1 − 0.01)² + (x_25 − 0.99)²:
+    the error e = x − x_spec orthogonal to x's response to input j."""
+    idx = np.asarray(of.selection.indices)
+    Gy, Gx, *_ = _sensitivities(col, idx)
+    T = np.asarray(of.G) @ Gy @ np.linalg.inv(Gx)  # g ≈ T e near nominal
+    P = np.zeros((2, 2))
+    for j, i in ((0, 1), (1, 0)):
+        # T[j] − P_ji T[i] = λ Gx[:, j]ᵀ, solved for (P_ji, λ).
+        P[j, i] = np.linalg.solve(np.stack([T[i], Gx[:, j]], axis=1), T[j])[0]
+    print("saturation coupling P", P.tolist())
+    return P
 
 
 def _sensitivities(col, idx):
@@ -122,7 +141,9 @@ def _evaluate(args, col, sequence) -> None:
         runs[args.policy] = dj.load_policy(args.policy, col)[0]
     else:
         for g in args.gains:
-            runs[f"of_untrained_{args.init}_gain{g:g}"] = initial_kappa_of(col, g, args.init)
+            for cp in (False, True):
+                key = f"of_untrained_{args.init}_gain{g:g}" + ("_coupled" if cp else "")
+                runs[key] = initial_kappa_of(col, g, args.init, cp)
     for name, policy in runs.items():
         t = time.perf_counter()
         print(
@@ -143,7 +164,7 @@ def _train(args, col) -> None:
         learning_rate=args.learning_rate,
         mismatch=mismatch,
     )
-    init = initial_kappa_of(col, args.gain, args.init)
+    init = initial_kappa_of(col, args.gain, args.init, not args.no_coupling)
     result = dj.train(
         col,
         config,
@@ -167,6 +188,7 @@ def main(argv=None) -> None:
     p.add_argument("--gains", type=float, nargs="+", default=[1.0, 2.0, 4.0])
     p.add_argument("--gain", type=float, default=10.0, help="the initial integral gain")
     p.add_argument("--init", choices=["local", "pair"], default="local")
+    p.add_argument("--no-coupling", action="store_true")
     p.add_argument("--n-noise", type=int, default=20)
     p.add_argument("--out", default="/tmp/kappa_of")
     p.add_argument("--iterations", type=int, default=200)

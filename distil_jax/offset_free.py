@@ -5,7 +5,7 @@ The paper's policies are static, so under model mismatch none is offset-free (pa
 measurements only::
 
     g(ζ)  = G (ζ − r) + g₀                                   the learned controlled variables
-    dc/dt = g(ζ) − k_aw · w(c)                              clamped integrators (back-calculation)
+    dc/dt = g(ζ) − k_aw · (I + P) w(c)                      clamped integrators (back-calculation)
     h     = σ(W0 [H ∘ ζ; c] + b0)
     u     = low + (high − low) · σ(W1 h + b1 + K c)
 
@@ -14,12 +14,18 @@ steady-state values). At any closed-loop steady state with |c| < c_max the rate 
 exactly, whatever the plant–model mismatch: the n_u combinations g are held at zero by structure,
 and training (over mismatch and the held measurement bias) chooses which combinations.
 
+When an input saturates and its integrator is clamped, the coupling P (off-diagonal, learned;
+zero to start) passes the clamped integrator's unmet rate to the others: at such a steady state
+integrator j holds g_j = P_ji g_i instead of g_j = 0, a compromise between the two controlled
+variables (the constrained optimum's, not one variable at any price). With no integrator clamped
+w = 0 and P plays no part.
+
 The clamp w (:func:`clamp_excess`) is zero inside the box |c| ≤ c_max and grows like the excess
 |c| − c_max outside it (quadratically over its first δ = c_max/10, so it is C¹), with slope at
 most 1: the anti-windup pulls c back at most at rate k_aw per minute, a bounded stiffness the
-online forms' one RK4 step per sample handles (k_aw·dt < 2.7). |c_i| never exceeds
-max(|c_i(0)|, c_max + δ + sup|g_i| / k_aw). The design and the alternatives considered:
-docs/offset_free.md.
+online forms' one RK4 step per sample handles (k_aw·dt < 2.7). Without coupling |c_i| never
+exceeds max(|c_i(0)|, c_max + δ + sup|g_i| / k_aw); a coupling adds its term to g_i's. The
+design and the alternatives considered: docs/offset_free.md.
 """
 
 from __future__ import annotations
@@ -67,8 +73,8 @@ class OffsetFreePolicy(AbstractStatefulPolicy):
     """κ_of: a sigmoid network with n_u clamped integrators of learned controlled variables.
 
     Equations in the module doc. The trained parameters are the network's (H, W0, b0, W1, b1),
-    the integral path K (n_u, n_u) and the controlled variables (G, g₀); the reference r, the
-    clamp c_max and its gain k_aw are static.
+    the integral path K (n_u, n_u), the controlled variables (G, g₀) and the coupling P; the
+    reference r, the clamp c_max and its gain k_aw are static.
 
     **Arguments:** ``plant``, ``key``, ``names``, ``width``, ``output_bias`` as for
     :class:`~distil_jax.MLPPolicy`, and
@@ -82,6 +88,7 @@ class OffsetFreePolicy(AbstractStatefulPolicy):
       reference values).
     - ``integral_range``: K starts as ``integral_range / c_max`` · I, so the integrators can
       shift each output's pre-activation by ± ``integral_range``.
+    - ``coupling``: P (n_u, n_u; its diagonal is not used), default zero.
     - ``c_max``, ``anti_windup``: the clamp's box and gain k_aw (per minute).
 
     At c = 0 the network's c-inputs start at zero weight, so an untrained policy is the static
@@ -99,6 +106,7 @@ class OffsetFreePolicy(AbstractStatefulPolicy):
     K: Float[Array, "nu nu"]
     G: Float[Array, "nu k"]
     g0: Float[Array, " nu"]
+    P: Float[Array, "nu nu"]
     reference: tuple[float, ...] = eqx.field(static=True)
     c_max: float = eqx.field(static=True)
     anti_windup: float = eqx.field(static=True)
@@ -117,6 +125,7 @@ class OffsetFreePolicy(AbstractStatefulPolicy):
         reference: Sequence[float] | None = None,
         controlled: Sequence[tuple[str, float]] | None = None,
         setpoints: Sequence[float] | None = None,
+        coupling=None,
         integral_range: float = 4.0,
         c_max: float = 1.0,
         anti_windup: float = 2.0,
@@ -132,6 +141,9 @@ class OffsetFreePolicy(AbstractStatefulPolicy):
         self.K = _positive(integral_range, "integral_range") / self.c_max * jnp.eye(nu)
         self.reference = _reference(plant, self.selection, reference)
         self.G, self.g0 = _controlled(self.selection, self.reference, nu, controlled, setpoints)
+        self.P = jnp.zeros((nu, nu)) if coupling is None else jnp.asarray(coupling, jnp.float64)
+        if self.P.shape != (nu, nu):
+            raise ValueError(f"coupling must have shape ({nu}, {nu}); got {self.P.shape}.")
 
     @property
     def n_controller_states(self) -> int:
@@ -157,9 +169,14 @@ class OffsetFreePolicy(AbstractStatefulPolicy):
         h = sigmoid(self.W0 @ jnp.concatenate([zeta, cs]) + col(self.b0))
         return _bounded(self.u_low, self.u_high, self.W1 @ h + col(self.b1) + self.K @ cs)
 
+    def anti_windup_matrix(self) -> Float[Array, "nu nu"]:
+        """k_aw (I + P) with P's diagonal removed: dc/dt = g(ζ) − this @ w(c)."""
+        eye = jnp.eye(self.P.shape[0])
+        return self.anti_windup * (eye + self.P * (1.0 - eye))
+
     def state_rhs(self, y, c):
         excess = clamp_excess(jnp.asarray(c), self.c_max)
-        return self.controlled_variables(y) - self.anti_windup * excess
+        return self.controlled_variables(y) - self.anti_windup_matrix() @ excess
 
     # The formulas broadcast along a trailing member axis: the batch forms are the same code.
     def output_batch(self, ys, cs):

@@ -297,9 +297,9 @@ class _Folded:
     A static MLPPolicy has no c (``A_c``, ``D`` and ``f`` are empty). An
     :class:`~distil_jax.OffsetFreePolicy` adds its integral path and controlled variables:
     ``u = u0 + u1 tanh(C t + K c + e)`` with K = ½ K_policy, and
-    ``dc/dt = B ζ + f − k_aw w(c)`` with B = G, f = g₀ − G r and the clamp w (``c_max``); for the
-    other policies K and B are zero and k_aw = 0. ``tanh``, ``fmax`` and ``fmin`` are NumPy's, or
-    CasADi's for the symbolic form (:meth:`to_casadi`).
+    ``dc/dt = B ζ + f − A_w w(c)`` with B = G, f = g₀ − G r, the clamp w (``c_max``) and
+    A_w = k_aw (I + P); for the other policies K and B are zero and A_w is None. ``tanh``,
+    ``fmax`` and ``fmin`` are NumPy's, or CasADi's for the symbolic form (:meth:`to_casadi`).
     """
 
     index: np.ndarray
@@ -315,7 +315,7 @@ class _Folded:
     K: Any
     B: Any
     c_max: float = 0.0
-    k_aw: float = 0.0
+    A_w: Any = None
     tanh: Callable = np.tanh
     fmax: Callable = np.maximum
     fmin: Callable = np.minimum
@@ -330,9 +330,9 @@ class _Folded:
 
     def rate(self, t, zeta, c):
         rate = self.D @ t + self.f + self.B @ zeta
-        if not self.k_aw:
+        if self.A_w is None:
             return rate
-        return rate - self.k_aw * clamp_excess(c, self.c_max, self.fmax, self.fmin)
+        return rate - self.A_w @ clamp_excess(c, self.c_max, self.fmax, self.fmin)
 
     def to_casadi(self) -> _Folded:
         import casadi as ca
@@ -340,7 +340,8 @@ class _Folded:
         arrays = {
             f.name: ca.DM(getattr(self, f.name))
             for f in dataclasses.fields(self)
-            if f.name not in ("index", "tanh", "fmax", "fmin", "c_max", "k_aw")
+            if f.name not in ("index", "tanh", "fmax", "fmin", "c_max")
+            and getattr(self, f.name) is not None
         }
         return dataclasses.replace(self, tanh=ca.tanh, fmax=ca.fmax, fmin=ca.fmin, **arrays)
 
@@ -367,7 +368,7 @@ def _folded(policy) -> _Folded:
         G = f64(policy.G)
         bc = f64(policy.g0) - G @ f64(policy.reference)
         integral = {"K": 0.5 * f64(policy.K), "B": G}
-        integral.update(c_max=float(policy.c_max), k_aw=float(policy.anti_windup))
+        integral.update(c_max=float(policy.c_max), A_w=f64(policy.anti_windup_matrix()))
     return _Folded(
         index=np.asarray(policy.selection.indices, dtype=np.intp),
         A=np.ascontiguousarray(0.5 * W0[:, :k] * H[None, :]),

@@ -91,6 +91,13 @@ def test_the_integrators_stay_bounded_under_an_unreachable_specification(column,
     # would have moved by more than 0.4.
     assert g[-1, 1] > 0.01
     np.testing.assert_allclose(cs[-1], cs[-5], atol=1e-4)
+    # With the coupling P, L_T's integrator holds g_L = P_LV g_V instead of g_L = 0: it gives up
+    # some x_25 for x_1.
+    coupled = eqx.tree_at(lambda p: p.P, of, jnp.array([[0.0, 1.0], [0.0, 0.0]]))
+    sol_c = _run(column, coupled, d, jnp.array([1.1, 0.9]))
+    g_c = np.asarray(coupled.controlled_variables(column.measurements(sol_c.zs[-1], d)))
+    assert g_c[1] > 0.005 and abs(g_c[0] - g_c[1]) < 1e-5
+    assert float(sol_c.zs[-1, 0]) < float(sol.zs[-1, 0]) and float(sol_c.zs[-1, 24]) < 0.9899
     # The clamp is zero inside the box, C¹ at its edge and of slope ≤ 1 beyond.
     c = jnp.array([-3.0, -1.05, -0.5, 0.0, 0.99, 1.05, 1.1, 3.0])
     w = clamp_excess(c, 1.0)
@@ -102,7 +109,7 @@ def test_the_integrators_stay_bounded_under_an_unreachable_specification(column,
 def test_gradient_against_central_finite_differences(column, kappa_of):
     # One member from the equimolar state (its integrators run into the clamp within the
     # horizon) and one from the steady state under another d: every direction, and one along
-    # the integral parameters alone (G, g₀, K act only through c).
+    # the integral parameters alone (G, g₀, K, P act only through c).
     _, of = kappa_of
     small = offset_free_from_static(
         dj.MLPPolicy(column, jax.random.PRNGKey(4), names=["T5", "T21"], width=4),
@@ -129,7 +136,9 @@ def test_gradient_against_central_finite_differences(column, kappa_of):
         tree, [jax.random.normal(k, x.shape) for k, x in zip(keys, leaves, strict=True)]
     )
     zeros = jax.tree_util.tree_map(jnp.zeros_like, v_all)
-    integral = eqx.tree_at(lambda p: (p.G, p.g0, p.K), zeros, (v_all.G, v_all.g0, v_all.K))
+    integral = eqx.tree_at(
+        lambda p: (p.G, p.g0, p.K, p.P), zeros, (v_all.G, v_all.g0, v_all.K, v_all.P)
+    )
     for v in (v_all, integral):
         along = lambda s, v=v: jax.tree_util.tree_map(lambda x, d: x + s * d, params, v)
         eps = 1e-5
@@ -142,7 +151,9 @@ def test_gradient_against_central_finite_differences(column, kappa_of):
 
 def test_save_load_and_the_online_forms(tmp_path, column, kappa_of):
     _, of = kappa_of
-    of = eqx.tree_at(lambda p: p.g0, of, of.g0 + jnp.array([0.1, -0.2]))
+    of = eqx.tree_at(
+        lambda p: (p.g0, p.P), of, (of.g0 + jnp.array([0.1, -0.2]), jnp.array([[0, 0.5], [-1, 0]]))
+    )
     dj.save_policy(tmp_path / "of", of, plant=column)
     loaded, meta = dj.load_policy(tmp_path / "of")
     assert type(loaded) is OffsetFreePolicy and meta["policy_class"] == "OffsetFreePolicy"
@@ -187,5 +198,7 @@ def test_bad_arguments_are_refused(column):
         make(controlled=[("T1", 1.0), ("T5", 1.0)])
     with pytest.raises(ValueError, match="setpoints need controlled"):
         make(setpoints=[0.0, 1.0])
+    with pytest.raises(ValueError, match="coupling must have shape \\(2, 2\\)"):
+        make(coupling=[1.0, 0.0])
     with pytest.raises(ValueError, match="must include the static policy's measurements"):
         offset_free_from_static(dj.MLPPolicy(column, key, ["T5"], width=2), column, ["T1"])
