@@ -314,9 +314,10 @@ class Column(AbstractPlant):
     def check_parameters(self, params: dict) -> None:
         """Raise ValueError unless each concrete value in ``params`` (name -> array, any leading
         member axis) lies in the range the constructor accepts for it: α > 1, τ_L > 0, holdups
-        M⁰ > 0, flows and gains ≥ 0, λ finite. Traced values are not checked."""
+        M⁰ > 0, flows and gains ≥ 0, λ (and any other name) finite. Traced values are not
+        checked."""
         for name, value in params.items():
-            _check_scalar(name, value, **_PARAMETER_RANGES[name])
+            _check_scalar(name, value, **_PARAMETER_RANGES.get(name, {}))
 
     def physical_disturbance_range(self) -> tuple[np.ndarray, np.ndarray]:
         """F ≥ 0, 0 ≤ z_F ≤ 1, 0 ≤ q_F ≤ 1 (:data:`PHYSICAL_DISTURBANCE_RANGES`)."""

@@ -243,6 +243,12 @@ def _noise(column, kind: str, seed: int):
     }[kind]()
 
 
+def _mismatch_options(args) -> str:
+    """The mismatch's options as given, e.g. ``--gain-error 2,2 --plant-param alpha=1.6``."""
+    given = (("--gain-error", args.gain_error), ("--plant-param", args.plant_param))
+    return " ".join(f"{flag} {value}" for flag, value in given if value is not None)
+
+
 def _run_policy(args, column, policy, seq, t_end, noise, mismatch) -> _Run:
     """A saved policy in the continuous closed loop, sampled every ``DT`` for the CSV."""
     import jax.numpy as jnp
@@ -262,8 +268,8 @@ def _run_policy(args, column, policy, seq, t_end, noise, mismatch) -> _Run:
         raise SolverFailure(
             f"the closed loop could not be integrated to t = {t_end:g} min ({reason})"
             + (
-                "; with the plant's mismatch (--gain-error, --plant-param) the closed loop "
-                "may leave the range where the column model can be integrated."
+                f"; with {_mismatch_options(args)} the closed loop may leave the range where "
+                "the column model can be integrated."
                 if mismatch is not None
                 else "."
             )

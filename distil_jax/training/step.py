@@ -174,8 +174,9 @@ def _train_step(state: TrainState, plant: AbstractPlant, batch, spec: LossSpec):
 
 
 #: ``train_step(state, plant, batch, spec)``: the update for a given minibatch
-#: ``batch = (z0s, noises, ds)``, jitted: :func:`make_step` without the sampling, so that the
-#: caller can place the batch (e.g. sharded over devices, :mod:`distil_jax.sharding`). Returns
+#: ``batch = (z0s, noises, ds)`` (or with a fourth entry, one :class:`~distil_jax.Mismatch` per
+#: member), jitted: :func:`make_step` without the sampling, so that the caller can place the
+#: batch (e.g. sharded over devices, :mod:`distil_jax.sharding`). Returns
 #: ``(new_state, loss, info)`` as :func:`make_step`.
 train_step = eqx.filter_jit(_train_step)
 
