@@ -378,6 +378,12 @@ def evaluate_mpc_ekf(
         cost_start=cost_start,
         nmpc_options=nmpc_options,
     )
+    return _ekf_evaluation(runs, offset_free, workers, time.perf_counter() - wall)
+
+
+def _ekf_evaluation(runs: list[dict], offset_free: bool, workers: int, wall: float):
+    """:func:`evaluate_mpc_ekf`'s metrics and traces from its runs (no noise, the noise
+    realisations, the gain error)."""
     nominal, noisy, gain = runs[0], runs[1:-1], runs[-1]
     J_noise = np.array([r["J"] for r in noisy])
     tracked = nominal["tracked"]
@@ -389,8 +395,8 @@ def evaluate_mpc_ekf(
         "no_noise": nominal["J"],
         "one_noise": float(J_noise[0]),
         "mean_noise": float(J_noise.mean()),
-        "std_noise": float(J_noise.std(ddof=1)) if n_noise > 1 else 0.0,
-        "n_noise": int(n_noise),
+        "std_noise": float(J_noise.std(ddof=1)) if J_noise.size > 1 else 0.0,
+        "n_noise": int(J_noise.size),
         "gain_error": gain["J"],
         "total_objective_no_noise": nominal["total"],
         "offset_free": bool(offset_free),
@@ -411,7 +417,7 @@ def evaluate_mpc_ekf(
         "solver_gain_error": gain["summary"]["nmpc"],
         "tracked": tracked,
         "workers": int(workers),
-        "wall_seconds": time.perf_counter() - wall,
+        "wall_seconds": wall,
     }
     traces = {
         "t": nominal["t"],
