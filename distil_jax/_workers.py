@@ -4,22 +4,21 @@
 ``workers=1`` they run here, one after the other, in the order given. With more, up to
 ``workers`` of them run at a time in spawned processes (JAX is not fork-safe) of a
 ``concurrent.futures.ProcessPoolExecutor``; each worker is restricted to one core before it
-touches JAX, so that XLA sizes its thread pools to one core, and dies with its parent (Linux:
-``PR_SET_PDEATHSIG``). The first job that fails, or Ctrl-C, ends the other workers; the error is
-raised here. Jobs communicate through files: a job's function writes its output and returns a
-small result (it must be a module-level function, pickled by reference).
+touches JAX, so that XLA sizes its thread pools to one core, and dies with its parent, never
+writing a file after it (:func:`distil_jax.parallel.die_with_launcher`). The first job that
+fails, or Ctrl-C, ends the other workers; the error is raised here. Jobs communicate through
+files: a job's function writes its output and returns a small result (it must be a
+module-level function, pickled by reference).
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
 import contextlib
-import ctypes
 import dataclasses
 import multiprocessing
 import os
 import signal
-import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
@@ -28,7 +27,6 @@ __all__ = ["Job", "ONE_CORE_XLA_FLAGS", "default_workers", "run_jobs", "usable_c
 
 #: XLA flags every worker runs with: no multi-threaded Eigen, one intra-op thread.
 ONE_CORE_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-_PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,9 +83,8 @@ def run_jobs(
     with _pool(workers) as (pool, end_workers):
         try:
             return _run_in(pool, workers, jobs, log)
-        except BaseException:
-            end_workers()
-            raise
+        finally:
+            end_workers()  # the idle ones too: one still starting up is not waited for
 
 
 def _ready(jobs: Sequence[Job], done: dict, started: set) -> list[Job]:
@@ -162,11 +159,9 @@ def _pool(workers: int) -> Iterator[tuple[cf.ProcessPoolExecutor, Callable[[], N
 def _init_worker(parent: int, cores: list[int], counter) -> None:
     """Each worker, before any JAX work: die with ``parent``, ignore Ctrl-C (the parent ends
     the workers), and run on one core."""
-    if sys.platform.startswith("linux"):
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
-        if os.getppid() != parent:  # the parent died before the line above
-            os._exit(1)
+    from .parallel import die_with_launcher
+
+    die_with_launcher(parent)  # Linux: PR_SET_PDEATHSIG; everywhere: no write after it ended
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     with counter.get_lock():
         index = counter.value
