@@ -14,7 +14,8 @@ start, objective from t = 15 min as in the studies:
 
 It prints one line per g and the ratio J(κ_mpc^EKF-OF) / J(mismatch-aware NMPC) (the goal:
 ≤ 1.3 everywhere); ``--out`` saves them as JSON. ``--corners``: only the four corners and the
-centre; ``--no-full-state``: skip the plain NMPC. docs/estimation.md reports a run.
+centre; ``--gain GL,GV`` (repeatable): these gains; ``--no-full-state``: skip the plain NMPC.
+docs/estimation.md reports a run.
 """
 
 from __future__ import annotations
@@ -108,6 +109,9 @@ def main(argv=None) -> list[dict]:
         "--corners", action="store_true", help="only the 4 corners and the centre of the grid"
     )
     ap.add_argument(
+        "--gain", action="append", default=None, metavar="GL,GV", help="these gains (repeatable)"
+    )
+    ap.add_argument(
         "--no-full-state", action="store_true", help="skip the plain full-state NMPC runs"
     )
     ap.add_argument("--out", default=None, metavar="FILE.json")
@@ -122,6 +126,8 @@ def main(argv=None) -> list[dict]:
     grid = [(float(a), float(b)) for a in levels for b in levels]
     if args.corners:
         grid = [(0.9, 0.9), (0.9, 1.1), (1.1, 0.9), (1.1, 1.1), (1.0, 1.0)]
+    if args.gain:
+        grid = [tuple(float(v) for v in g.split(",")) for g in args.gain]
     for g in grid:
         aware = dj.NMPC(GainPlant(col, g), **bounds)
         J_of, s_of = _run(col, ekf_of, seq, g)
