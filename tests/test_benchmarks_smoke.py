@@ -137,6 +137,9 @@ def test_flops_benchmark_tiny():
     assert parts["minimal_loop_rel_diff_J"] < 1e-2
     slow, fast = parts["rates_per_min"]
     assert 0 < slow < 0.1 and 25 < fast < 40  # the column's modes: ~0.008 to ~33 /min
+    lean = r.data["lean_solve"]["batch_4"]  # the training step, adaptive vs fixed steps
+    assert lean["ratio_per_step"] > 0 and lean["steps"]["fixed"] == 32  # 2 min / 0.0625
+    assert lean["rel_diff"]["fixed"]["loss"] < 1e-3
 
 
 def test_minimal_loop_probe_is_the_fixed_step_solve_of_the_closed_loop():
