@@ -373,7 +373,7 @@ def test_train_never_clobbers_a_checkpoint_and_checks_its_flags_first(tmp_path, 
     # An --out under a file is refused before training, not when the policy is saved.
     (tmp_path / "f.csv").write_text("x")
     rc, _, err = _run(capsys, base + ["--out", str(tmp_path / "f.csv" / "p")])
-    _one_line_error(rc, err, f"the directory of --out, {tmp_path / 'f.csv'} exists and is not a")
+    _one_line_error(rc, err, f"the directory of --out {tmp_path / 'f.csv'} exists and is not a")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f.csv", "p.ckpt"]
 
 

@@ -166,7 +166,7 @@ def _checkpoint_path(args) -> str:
     stem = leaves[: -len(".eqx")]  # policy_paths: stem + ".eqx"
     if os.path.basename(stem) in ("", ".", ".."):
         raise UserInputError(f"--out must name a policy file (PATH); got {args.out!r}.")
-    check_output_dir(os.path.dirname(os.path.abspath(leaves)), what="the directory of --out,")
+    check_output_dir(os.path.dirname(os.path.abspath(leaves)), what="the directory of --out")
     # A saved policy is its metadata file (written last); leaves alone are an unfinished save,
     # which the run replaces.
     if not args.force and os.path.exists(meta):
