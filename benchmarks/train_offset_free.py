@@ -164,7 +164,10 @@ def _train(args, col) -> None:
         learning_rate=args.learning_rate,
         mismatch=mismatch,
     )
-    init = initial_kappa_of(col, args.gain, args.init, not args.no_coupling)
+    if args.start:
+        init = dj.load_policy(args.start, col)[0]
+    else:
+        init = initial_kappa_of(col, args.gain, args.init, not args.no_coupling)
     result = dj.train(
         col,
         config,
@@ -189,6 +192,7 @@ def main(argv=None) -> None:
     p.add_argument("--gain", type=float, default=10.0, help="the initial integral gain")
     p.add_argument("--init", choices=["local", "pair"], default="local")
     p.add_argument("--no-coupling", action="store_true")
+    p.add_argument("--start", help="train on from this saved κ_of")
     p.add_argument("--n-noise", type=int, default=20)
     p.add_argument("--out", default="/tmp/kappa_of")
     p.add_argument("--iterations", type=int, default=200)

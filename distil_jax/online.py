@@ -349,8 +349,8 @@ class _Folded:
 def _folded(policy) -> _Folded:
     if not isinstance(policy, MLPPolicy | StatefulMLPPolicy | OffsetFreePolicy):
         raise TypeError(
-            "online evaluation supports the network policies MLPPolicy, StatefulMLPPolicy and "
-            f"OffsetFreePolicy; got {type(policy).__name__}. Evaluate other policies with "
+            "online evaluation supports the network policies OffsetFreePolicy, MLPPolicy and "
+            f"StatefulMLPPolicy; got {type(policy).__name__}. Evaluate other policies with "
             "JitPolicy."
         )
     f64 = lambda a: np.asarray(a, dtype=float)
