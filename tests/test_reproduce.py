@@ -170,15 +170,17 @@ def test_rerun_refuses_then_resumes_and_force_keeps_old(quick_study, tmp_path, c
     assert not (out / "results.json").exists()
 
 
-def test_bad_out_is_refused(tmp_path):
+def test_bad_out_is_refused(tmp_path, capsys):
+    from distil_jax.cli import main
+
     (tmp_path / "notes.txt").write_text("mine")
-    proc = _cli("reproduce", "--quick", "--out", str(tmp_path), "--no-progress")
-    assert proc.returncode == 2 and "not made by `distil-jax reproduce`" in proc.stderr
+    rc = main(["reproduce", "--quick", "--out", str(tmp_path), "--no-progress"])
+    assert rc == 2 and "not made by `distil-jax reproduce`" in capsys.readouterr().err
     assert (tmp_path / "notes.txt").read_text() == "mine"
     f = tmp_path / "file"
     f.write_text("x")
-    proc = _cli("reproduce", "--quick", "--out", str(f), "--no-progress")
-    assert proc.returncode == 2 and "not a directory" in proc.stderr
+    rc = main(["reproduce", "--quick", "--out", str(f), "--no-progress"])
+    assert rc == 2 and "not a directory" in capsys.readouterr().err
 
 
 def test_the_full_study_trains_reg_with_a_short_penalty_and_a_full_retrain():
