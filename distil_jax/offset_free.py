@@ -1,6 +1,6 @@
 """The offset-free output-feedback policy κ_of: learned controlled variables with integral action.
 
-The paper's policies are static, so under model mismatch none is offset-free (paper §6,
+The paper's policies are static, so under model mismatch none is offset-free (paper §7,
 "Further work"). :class:`OffsetFreePolicy` adds n_u integrators c whose rate depends on the
 measurements only::
 
