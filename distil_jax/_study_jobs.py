@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import functools
 import json
 import os
 import time
@@ -175,13 +176,17 @@ def training_config(name: str, preset: ReproducePreset):
     overrides: dict[str, Any] = {"schedule": preset.schedule}
     if preset.horizon is not None:
         overrides["horizon"] = preset.horizon
+    if preset.learning_rate is not None:
+        overrides["learning_rate"] = preset.learning_rate
     if preset.final_learning_rate is not None:
         overrides["final_learning_rate"] = preset.final_learning_rate
     if name == "reg":
         overrides["l1"] = preset.reg_l1
+        if preset.reg_learning_rate is not None:
+            overrides["learning_rate"] = preset.reg_learning_rate
         if preset.reg_schedule is not None:
             overrides["schedule"] = preset.reg_schedule
-            overrides["retrain_schedule"] = preset.schedule
+            overrides["retrain_schedule"] = preset.reg_retrain_schedule or preset.schedule
     return training_preset(name, **overrides)
 
 
@@ -276,18 +281,34 @@ class EvaluationJob:
     ``evaluate(run, test_sequence, policy)`` returns a
     :class:`~distil_jax.studies.PolicyEvaluation`; ``policy`` is the trained policy named
     ``policy`` (None if none is needed). ``evaluate`` must be a module-level function (it runs
-    in a worker process).
+    in a worker process). ``early``: an evaluation that needs no policy starts before the
+    trainings (κ_mpc's, beside the region), or, if False, after them (the longer ones, so that
+    the trainings start first).
     """
 
     name: str
     evaluate: Callable[..., Any]
     policy: str | None = None
+    early: bool = True
 
 
 def _evaluate_mpc(run: StudyRun, sequence, policy):
     from .studies import evaluate_mpc
 
     return evaluate_mpc(run.column, sequence, progress=run.progress)
+
+
+def _evaluate_mpc_ekf(run: StudyRun, sequence, policy, *, offset_free: bool):
+    from .studies import evaluate_mpc_ekf
+
+    return evaluate_mpc_ekf(
+        run.column,
+        sequence,
+        offset_free=offset_free,
+        seed=run.seed,
+        n_noise=run.preset.ekf_n_noise,
+        progress=run.progress,
+    )
 
 
 def _evaluate_nn(run: StudyRun, sequence, policy):
@@ -307,6 +328,10 @@ def _evaluate_nn(run: StudyRun, sequence, policy):
 #: the controllers in this order.
 EVALUATIONS: tuple[EvaluationJob, ...] = (
     EvaluationJob("mpc", _evaluate_mpc),
+    EvaluationJob("mpc_ekf", functools.partial(_evaluate_mpc_ekf, offset_free=False), early=False),
+    EvaluationJob(
+        "mpc_ekf_of", functools.partial(_evaluate_mpc_ekf, offset_free=True), early=False
+    ),
     *(EvaluationJob(name, _evaluate_nn, policy=name) for name in POLICY_NAMES),
 )
 
@@ -366,18 +391,18 @@ def _evaluate(run: StudyRun, job: EvaluationJob) -> None:
 
 def study_jobs(run: StudyRun) -> list[Job]:
     """The jobs whose outputs are missing or were set aside, in the order they start when ready:
-    the region and the evaluations that need nothing, the trainings, the policies' evaluations."""
+    the region and κ_mpc's evaluation, the trainings, the evaluations that need no policy but
+    take long (the output-feedback NMPCs), the policies' evaluations."""
     region = [] if _region_ready(run) else [Job("region", _build_region, (run,))]
     retrained = [name for name in _TRAINING_ORDER if not _policy_ready(run, name)]
     trainings = [
         Job(f"train {name}", _train_policy, (run, name), tuple(j.name for j in region))
         for name in retrained
     ]
-    now, after = [], []
+    now, later, after = [], [], []
     for job in EVALUATIONS:
         if not _evaluation_ready(run, job, set(retrained)):
             needs = (f"train {job.policy}",) if job.policy in retrained else ()
-            (after if needs else now).append(
-                Job(f"evaluate {job.name}", _evaluate, (run, job), needs)
-            )
-    return [*region, *now, *trainings, *after]
+            queue = after if needs else now if job.early else later
+            queue.append(Job(f"evaluate {job.name}", _evaluate, (run, job), needs))
+    return [*region, *now, *trainings, *later, *after]

@@ -29,11 +29,15 @@ study (``results.json``) is refused unless ``force=True``; then its contents are
 ``out/previous/<timestamp>/`` and the study starts afresh.
 
 **Presets** (:data:`PRESETS`; docs/training.md, The study's preset). ``full`` is the study:
-100-change sequences, a 1000-point region, 10000 + 2000 iterations with minibatches of 4 then 8,
-the step size decaying to 1e-4 over the last stage, 100 noise and 20 extreme-noise realisations.
-κ_reg is penalised with λ1 = 0.001 (``reg_l1``) rather than the paper's 0.01, with which no
-measurement is selected, for 2000 + 750 iterations (``reg_schedule``); its unpenalised retrain on
-the selected measurements runs ``schedule``. results.md states the deviation. ``quick`` (CI and a
+100-change sequences, a 1000-point region, 3000 + 1000 iterations with minibatches of 4 then 8
+at RMSProp's step size 1e-2 (``learning_rate``), decaying to 1e-4 over the last stage, 100 noise
+and 20 extreme-noise realisations. κ_reg is penalised with λ1 = 0.001 (``reg_l1``) rather than
+the paper's 0.01, with which no measurement is selected, for 2000 + 750 iterations
+(``reg_schedule``) at the step size 1e-3 (``reg_learning_rate``: λ1 is set against RMSProp's noise
+floor, which grows with the step size); its unpenalised retrain on the selected measurements runs
+``reg_retrain_schedule`` (10000 + 2000) at the same step size. results.md states the deviation.
+The choices were made on the validation sequence (docs/training.md, Tuning on the validation
+sequence). ``quick`` (CI and a
 first look, labelled in every output) uses 8-change sequences, a 300-point region and 40 + 10
 iterations.
 """
@@ -87,21 +91,26 @@ class ReproducePreset:
     name: str
     n_changes: int = 100
     region_points: int = 1000
-    schedule: tuple[tuple[int, int], ...] = ((10000, 4), (2000, 8))
+    schedule: tuple[tuple[int, int], ...] = ((3000, 4), (1000, 8))
+    learning_rate: float | None = 1e-2  # None: the training preset's default
     final_learning_rate: float | None = 1e-4
     n_noise: int = 100
     n_extreme: int = 20
+    ekf_n_noise: int = 10  # noise realisations of κ_mpc^EKF and κ_mpc^EKF-OF (their first)
     horizon: float | None = None  # None: the training preset's default
     reg_l1: float = 1e-3  # κ_reg's λ1 (the paper's: 0.01; see the module doc)
     # κ_reg's penalised phase; None = ``schedule``. λ1 and the length of the penalised phase set
-    # the sparsity together; the unpenalised retrain runs ``schedule`` (module doc).
+    # the sparsity together (module doc).
     reg_schedule: tuple[tuple[int, int], ...] | None = ((2000, 4), (750, 8))
+    # κ_reg's step size (both phases) and its retrain; None = ``learning_rate``, ``schedule``.
+    reg_learning_rate: float | None = 1e-3
+    reg_retrain_schedule: tuple[tuple[int, int], ...] | None = ((10000, 4), (2000, 8))
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
-        d["schedule"] = [list(s) for s in self.schedule]
-        if self.reg_schedule is not None:
-            d["reg_schedule"] = [list(s) for s in self.reg_schedule]
+        for key in ("schedule", "reg_schedule", "reg_retrain_schedule"):
+            if d[key] is not None:
+                d[key] = [list(s) for s in d[key]]
         return d
 
 
@@ -112,9 +121,13 @@ PRESETS = {
         n_changes=8,
         region_points=300,
         schedule=((40, 1), (10, 2)),
+        learning_rate=None,
         n_noise=100,
         n_extreme=20,
+        ekf_n_noise=2,
         reg_schedule=None,
+        reg_learning_rate=None,
+        reg_retrain_schedule=None,
     ),
 }
 

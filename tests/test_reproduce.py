@@ -10,13 +10,14 @@ import sys
 
 import pytest
 
-from distil_jax.reproduce import POLICY_NAMES
+from distil_jax.reproduce import POLICY_NAMES, PRESETS
 
 # One worker under pytest-xdist (--dist loadgroup) runs every user of the session's quick study,
 # so that it is computed once.
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("quick_study")]
 
-CONTROLLERS = ("mpc", *POLICY_NAMES)
+ESTIMATED = ("mpc_ekf", "mpc_ekf_of")  # the output-feedback NMPCs
+CONTROLLERS = ("mpc", *ESTIMATED, *POLICY_NAMES)
 NN_STUDIES = ("no_noise", "one_noise", "mean_noise", "extreme_mean", "extreme_worst", "gain_error")
 
 
@@ -58,6 +59,7 @@ def test_every_output_exists(quick_study):
         "gain_error.png",
         "training_loss.png",
         "reg_selection.png",
+        *(f"estimate_{name}.png" for name in ESTIMATED),
     }
     for name in POLICY_NAMES:
         expected |= {
@@ -86,6 +88,11 @@ def test_results_are_sane(quick_study):
             assert m["ratio_to_mpc"][study] == pytest.approx(m[study] / ctrl["mpc"]["no_noise"])
         assert m["extreme_worst"] >= m["extreme_mean"]
         assert m["n_noise"] >= 100 and m["n_extreme"] >= 20
+    for name in ESTIMATED:
+        m = ctrl[name]
+        for study in ("no_noise", "one_noise", "mean_noise", "gain_error"):
+            assert math.isfinite(m[study]) and m[study] > 0, (name, study)
+        assert m["n_noise"] == PRESETS["quick"].ekf_n_noise
     assert ctrl["all_nonoise"]["training"]["iterations"] > 0
     sel = results["selected_measurements"]
     assert sel["paper"] == ["T1", "T3", "T5", "T6", "T7", "T10", "T13", "F", "qF"]
@@ -93,6 +100,7 @@ def test_results_are_sane(quick_study):
     assert set(results["findings"]) == {
         "sel_most_robust_to_gain_error",
         "all_nonoise_more_noise_sensitive",
+        *(f"baseline_{name}" for name in ESTIMATED),
     }
     md = (out / "results.md").read_text()
     assert "QUICK PRESET" in md and "κ_mpc" in md and "0.0076" in md  # beside the paper's values
@@ -156,7 +164,7 @@ def test_rerun_refuses_then_resumes_and_force_keeps_old(quick_study, tmp_path, c
     ).read_bytes()
     old = json.loads((src / "results.json").read_text())
     for name in CONTROLLERS:
-        for study in ("no_noise", "gain_error", *NN_STUDIES[1:] * (name != "mpc")):
+        for study in ("no_noise", "gain_error", *NN_STUDIES[1:] * (name in POLICY_NAMES)):
             assert new["controllers"][name][study] == old["controllers"][name][study], study
     # --force: the earlier contents are moved aside, never deleted.
     marker = (out / "results.json").read_text()
@@ -189,10 +197,12 @@ def test_the_full_study_trains_reg_with_a_short_penalty_and_a_full_retrain():
     full = PRESETS["full"]
     reg = training_config("reg", full)
     assert reg.l1 == full.reg_l1 and reg.schedule == full.reg_schedule
-    assert reg.phase_schedule(1) == full.schedule
+    assert reg.phase_schedule(1) == full.reg_retrain_schedule
+    assert reg.learning_rate == full.reg_learning_rate != full.learning_rate
     for name in ("all", "all_nonoise", "sel"):
         cfg = training_config(name, full)
         assert cfg.schedule == full.schedule and cfg.l1 == 0
+        assert cfg.learning_rate == full.learning_rate
         assert cfg.final_learning_rate == full.final_learning_rate
     quick = training_config("reg", PRESETS["quick"])
     assert quick.phase_schedule(0) == quick.phase_schedule(1) == PRESETS["quick"].schedule
