@@ -255,27 +255,25 @@ def test_a_policy_with_a_zero_output_bias_loads_for_any_column(tmp_path):
     assert _equal(loaded, p)
 
 
-# The objectives of the committed paper policies before the plant interface and stateful
-# policies were added (computed then: batch_objective over 5 min from the steady and the
-# equimolar state, nominal d and d·(1.05, 0.95, 0.9), no noise; and simulate over the test
-# sequence's first 60 min, its cumulative objective).
+# The first committed study's κ_sel, a file of the first policy format (tests/data/policy_format1),
+# and its objectives before the plant interface and stateful policies were added (computed then:
+# batch_objective over 5 min from the steady and the equimolar state, nominal d and
+# d·(1.05, 0.95, 0.9), no noise; and simulate over the test sequence's first 60 min, its
+# cumulative objective).
 PAPER_OBJECTIVES = {
-    "all": (6.690641264438578e-06, 0.34182075367499887, 0.0006008404307820403),
     "sel": (1.0151358687292595e-05, 0.32097284474282184, 0.0008504542878433302),
-    "reg": (1.9221662155897663e-05, 0.3273430027497653, 0.0007555304500443271),
-    "all_nonoise": (5.915394301193584e-06, 0.3383590853148783, 0.0005912219475458223),
 }
 
 
 @pytest.mark.parametrize("name", sorted(PAPER_OBJECTIVES))
-def test_the_committed_paper_policies_load_and_give_their_objectives(column, name):
+def test_a_first_format_policy_loads_and_gives_its_objectives(column, name):
     import pathlib
 
     from distil_jax.closed_loop import batch_objective, sample_times, simulate
     from distil_jax.disturbances import read_disturbances
 
-    root = pathlib.Path(__file__).resolve().parents[1] / "results" / "paper"
-    policy, meta = load_policy(root / "policies" / name)
+    here = pathlib.Path(__file__).resolve().parent
+    policy, meta = load_policy(here / "data" / "policy_format1" / name)
     # Files of the first format: u_max only, no output box, candidate names or plant record.
     assert meta["policy_class"] == "MLPPolicy" and "output_bounds" not in meta
     assert (policy.u_low, policy.u_high) == ((1.375, 1.625), (2.75, 3.25))
@@ -285,7 +283,7 @@ def test_the_committed_paper_policies_load_and_give_their_objectives(column, nam
     assert np.all(ok)
     np.testing.assert_allclose(J, PAPER_OBJECTIVES[name][:2], rtol=1e-10)
     if name == "sel":  # one long run as well
-        seq = read_disturbances(root / "sequences" / "test.csv")
+        seq = read_disturbances(here.parent / "results" / "paper" / "sequences" / "test.csv")
         ts = jnp.asarray(sample_times(0.0, 60.0, 0.5))
         sol = simulate(column, policy, column.equimolar_state(), seq, ts)
         np.testing.assert_allclose(sol.cumulative_objective, PAPER_OBJECTIVES[name][2], rtol=1e-10)
