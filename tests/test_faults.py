@@ -5,16 +5,13 @@ import errno
 import json
 import os
 import signal
-import subprocess
-import sys
-import textwrap
-import time
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _processes import python_process, wait_for
 
 from distil_jax import closed_loop
 from distil_jax._io import atomic_write, check_output_dir, check_writable, output_lock
@@ -52,30 +49,6 @@ def _one_line_error(rc, err, match):
     lines = [line for line in err.strip().splitlines() if line]
     assert len(lines) == 1 and "Traceback" not in err, err
     assert match in lines[0], lines[0]
-
-
-def _python(code: str, *args, **kw) -> subprocess.Popen:
-    """A real Python process running ``code`` (the repository's package on its path)."""
-    env = dict(os.environ, PYTHONPATH=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    return subprocess.Popen(
-        [sys.executable, "-c", textwrap.dedent(code), *map(str, args)],
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        **kw,
-    )
-
-
-def _wait_for(path, proc, timeout=120.0):
-    deadline = time.monotonic() + timeout
-    while not os.path.exists(path):
-        if proc.poll() is not None:
-            raise AssertionError(f"process ended early: {proc.communicate()}")
-        if time.monotonic() > deadline:
-            proc.kill()
-            raise AssertionError(f"{path} did not appear")
-        time.sleep(0.05)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -182,7 +155,7 @@ def test_the_lock_names_its_holder_and_goes_with_the_block(tmp_path):
 
 def test_a_lock_left_by_a_killed_process_does_not_block(tmp_path):
     out = tmp_path / "o.csv"
-    holder = _python(
+    holder = python_process(
         """
         import sys, time
         from distil_jax._io import output_lock
@@ -192,7 +165,7 @@ def test_a_lock_left_by_a_killed_process_does_not_block(tmp_path):
         """,
         out,
     )
-    _wait_for(f"{out}.held", holder)
+    wait_for(f"{out}.held", holder)
     with pytest.raises(UserInputError, match=f"pid {holder.pid};"):
         with output_lock(out):
             pass
@@ -228,9 +201,11 @@ def test_a_second_simulate_to_the_same_out_is_refused_while_the_first_runs(
     tmp_path, seq_csv, column
 ):
     out = tmp_path / "out.csv"
-    first = _python(_WAITING_SIMULATE, out, *_simulate_argv(seq_csv, out, "constant:2.5,3.0"))
-    _wait_for(f"{out}.running", first)
-    second = _python(
+    first = python_process(
+        _WAITING_SIMULATE, out, *_simulate_argv(seq_csv, out, "constant:2.5,3.0")
+    )
+    wait_for(f"{out}.running", first)
+    second = python_process(
         "import sys; from distil_jax.cli import main; sys.exit(main(sys.argv[1:]))",
         *_simulate_argv(seq_csv, out, "constant:2.7,3.2", "--force"),
     )
@@ -275,7 +250,7 @@ def test_a_save_killed_between_the_files_is_unfinished_and_redone(
     tmp_path, seq_csv, capsys, column
 ):
     path = tmp_path / "p"
-    proc = _python(_KILLED_SAVE, path, "eqx", 1)
+    proc = python_process(_KILLED_SAVE, path, "eqx", 1)
     proc.communicate(timeout=300)
     assert proc.returncode == -signal.SIGKILL
     assert policy_status(path) == "unfinished"
@@ -292,11 +267,11 @@ def test_an_overwrite_killed_between_the_files_never_mixes_two_policies(tmp_path
     path = tmp_path / "p"
     old = MLPPolicy(column, jax.random.PRNGKey(0), names=["T5", "T10"], width=4)
     save_policy(path, old)
-    proc = _python(_KILLED_SAVE, path, "eqx", 2)  # force=True over the old policy
+    proc = python_process(_KILLED_SAVE, path, "eqx", 2)  # force=True over the old policy
     proc.communicate(timeout=300)
     assert proc.returncode == -signal.SIGKILL
     assert policy_status(path) == "unfinished"  # not the new leaves under the old metadata
-    proc = _python(_KILLED_SAVE, path, "json", 2)  # killed after the commit marker: whole
+    proc = python_process(_KILLED_SAVE, path, "json", 2)  # killed after the commit marker: whole
     proc.communicate(timeout=300)
     assert proc.returncode == -signal.SIGKILL
     assert policy_status(path) == "saved"

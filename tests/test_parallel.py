@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 import pytest
+from _processes import REPO, python_process, wait_for
 
 from distil_jax import parallel
 from distil_jax.cli import main
@@ -214,31 +215,6 @@ def test_cli_processes_bad_values_fail_before_any_launch(tmp_path, capsys):
 # ----------------------------------------------------------------------------------------------
 # The workers die with their launcher and never write after it (issue 21, item 4).
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def _python(code: str, *args, env=None) -> subprocess.Popen:
-    """A real Python process running ``code`` (the repository's package on its path)."""
-    env = dict(os.environ, PYTHONPATH=REPO, **(env or {}))
-    return subprocess.Popen(
-        [sys.executable, "-c", textwrap.dedent(code), *map(str, args)],
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-
-
-def _wait_for(path, proc, timeout=120.0):
-    deadline = time.monotonic() + timeout
-    while not os.path.exists(path):
-        if proc.poll() is not None:
-            raise AssertionError(f"process ended early: {proc.communicate()}")
-        if time.monotonic() > deadline:
-            proc.kill()
-            raise AssertionError(f"{path} did not appear")
-        time.sleep(0.05)
-
 
 def _gone(pid: int, timeout: float) -> bool:
     """Whether process ``pid`` has ended (or is a zombie) within ``timeout`` seconds."""
@@ -274,8 +250,8 @@ def test_a_worker_is_killed_by_the_kernel_with_its_launcher(tmp_path):
         time.sleep(600)
     """
     ready = tmp_path / "ready"
-    launcher = _python(LAUNCHER, tmp_path / "pid", textwrap.dedent(worker), ready)
-    _wait_for(ready, launcher)
+    launcher = python_process(LAUNCHER, tmp_path / "pid", textwrap.dedent(worker), ready)
+    wait_for(ready, launcher)
     assert ready.read_text() == str(int(signal.SIGKILL))
     worker_pid = int((tmp_path / "pid").read_text())
     launcher.kill()
@@ -285,7 +261,7 @@ def test_a_worker_is_killed_by_the_kernel_with_its_launcher(tmp_path):
 
 def test_an_orphaned_worker_writes_nothing_and_ends_itself(tmp_path):
     # Without the kernel's signal (other systems): the commit check and the watcher thread.
-    worker = _python(
+    worker = python_process(
         """
         import os, sys, time
         from distil_jax import _io, parallel
@@ -345,7 +321,7 @@ def test_cli_train_on_two_processes_dies_with_its_launcher_and_resumes(tmp_path,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
-    _wait_for(marker, launcher, timeout=900)  # worker 0 is inside its second checkpoint write
+    wait_for(marker, launcher, timeout=900)  # worker 0 is inside its second checkpoint write
     with open(f"/proc/{launcher.pid}/task/{launcher.pid}/children") as f:
         workers = [int(c) for c in f.read().split()]
     assert len(workers) == 2
