@@ -63,10 +63,44 @@ def _selection_and_findings(r: dict) -> str:
     return textwrap.fill(text, width=99, break_long_words=False, break_on_hyphens=False)
 
 
+_CHECKS = {
+    "baseline_best_without_noise": "beats every policy without noise",
+    "baseline_best_under_noise": "beats every policy's mean under noise",
+    "baseline_best_under_gain_error": "beats every policy under the gain error",
+}
+_ESTIMATED = {"mpc_ekf": "κ_mpc^EKF", "mpc_ekf_of": "κ_mpc^EKF-OF"}
+
+
+def _baseline(r: dict) -> str:
+    """Which of the paper's conclusions about κ_mpc change once the baseline sees only the
+    measurements (the output-feedback NMPCs' findings, as a table); empty without them."""
+    found = {
+        k: r["findings"][f"baseline_{k}"] for k in _ESTIMATED if f"baseline_{k}" in r["findings"]
+    }
+    if not found:
+        return ""
+    yes = {True: "yes", False: "no"}
+    head = "| the baseline … | κ_mpc (exact state) | " + " | ".join(_ESTIMATED[k] for k in found)
+    rows = [head + " |", "|---|---|" + "---|" * len(found)]
+    for name, what in _CHECKS.items():
+        checks = [f["checks"][name] for f in found.values()]
+        cells = [yes[c["estimator"]] + (" (**changes**)" if c["changes"] else "") for c in checks]
+        rows.append(f"| {what} | {yes[checks[0]['full_state']]} | " + " | ".join(cells) + " |")
+    intro = (
+        "The paper's conclusions about its baseline, checked again once the baseline sees only "
+        "noisy temperatures, as the policies do (an EKF, plain or offset-free; "
+        "[docs/estimation.md](docs/estimation.md)):"
+    )
+    intro = textwrap.fill(intro, width=99, break_long_words=False, break_on_hyphens=False)
+    return intro + "\n\n" + "\n".join(rows)
+
+
 def section(r: dict) -> str:
     """The results section (between the markers) from a study's results.json."""
     table = objective_table(r["controllers"])
-    return f"{INTRO}\n\n{table}\n\n{_selection_and_findings(r)}\n\n{FIGURES}\n"
+    baseline = _baseline(r)
+    baseline = f"{baseline}\n\n" if baseline else ""
+    return f"{INTRO}\n\n{table}\n\n{_selection_and_findings(r)}\n\n{baseline}{FIGURES}\n"
 
 
 def update(readme: pathlib.Path, results: pathlib.Path) -> str:
