@@ -419,22 +419,10 @@ def _ekf_evaluation(runs: list[dict], offset_free: bool, workers: int, wall: flo
         "workers": int(workers),
         "wall_seconds": wall,
     }
-    traces = {
-        "t": nominal["t"],
-        "z_nominal": nominal["z"],
-        "u_nominal": nominal["u"],
-        "z_first_noise": noisy[0]["z"],
-        "u_first_noise": noisy[0]["u"],
-        "z_gain_error": gain["z"],
-        "u_gain_error": gain["u"],
-        "t_estimate": nominal["t_estimate"],
-        "estimate_nominal": nominal["estimate"],
-        "truth_nominal": nominal["truth"],
-        "estimate_first_noise": noisy[0]["estimate"],
-        "truth_first_noise": noisy[0]["truth"],
-        "estimate_gain_error": gain["estimate"],
-        "truth_gain_error": gain["truth"],
-    }
+    traces = {"t": nominal["t"], "t_estimate": nominal["t_estimate"]}
+    for label, run in (("nominal", nominal), ("first_noise", noisy[0]), ("gain_error", gain)):
+        for key in ("z", "u", "estimate", "truth"):
+            traces[f"{key}_{label}"] = run[key]
     return PolicyEvaluation(metrics, traces)
 
 
