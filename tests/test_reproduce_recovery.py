@@ -3,6 +3,7 @@ time, and the one-core workers its jobs run in."""
 
 import glob
 import json
+import multiprocessing
 import os
 import shutil
 import subprocess
@@ -58,11 +59,12 @@ def test_jobs_run_in_one_core_workers_in_dependency_order():
     if len(usable_cores()) >= 2:
         assert len(done["cores"]) == 1
     assert run_jobs([Job("here", os.getpid)], 1) == {"here": os.getpid()}
-    # The first error is raised at once; the job still running is ended.
-    tic = time.perf_counter()
+    # The first error is raised at once and the job still running is ended, its worker gone
+    # (were the hour-long job awaited instead, the call would not return).
+    before = set(multiprocessing.active_children())
     with pytest.raises(ValueError, match="invalid literal"):
-        run_jobs([Job("long", time.sleep, (120,)), Job("bad", int, ("x",))], 2)
-    assert time.perf_counter() - tic < 100
+        run_jobs([Job("long", time.sleep, (3600,)), Job("bad", int, ("x",))], 2)
+    assert not set(multiprocessing.active_children()) - before
     with pytest.raises(ValueError, match="circular"):
         run_jobs([Job("a", os.getpid, needs=("b",)), Job("b", os.getpid, needs=("a",))], 1)
 
