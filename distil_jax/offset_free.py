@@ -52,7 +52,7 @@ from .policy import (
     sigmoid,
 )
 
-__all__ = ["OffsetFreePolicy", "offset_free_from_static"]
+__all__ = ["OffsetFreePolicy", "offset_free_from_static", "offset_free_start"]
 
 
 def clamp_excess(c, c_max: float, fmax=jnp.maximum, fmin=jnp.minimum):
@@ -209,6 +209,126 @@ def offset_free_from_static(
     return eqx.tree_at(
         lambda p: (p.H, p.W0, p.b0, p.W1, p.b1), policy, (H, W0, static.b0, static.W1, static.b1)
     )
+
+
+def offset_free_start(
+    static: MLPPolicy,
+    column,
+    names: Sequence[str] | None = None,
+    *,
+    cvs: str = "pair",
+    gain: float = 4.0,
+    coupling: bool = True,
+    **kwargs,
+) -> OffsetFreePolicy:
+    """κ_of for the column, started from the trained static ``static`` (docs/offset_free.md,
+    "A short training and what it reached").
+
+    ``names``: the measurements κ_of reads (default: every temperature and F, T_F, q_F).
+    ``cvs``: the integrators' starting controlled variables:
+
+    - ``"pair"``: L_T's integrator integrates gain · (T̄_{n−4} − r), V_B's −gain · (T̄5 − r),
+      each temperature towards its nominal value (the start chosen on the validation sequence);
+    - ``"local"``: the exact local method's: H Δζ ≈ Δ[x_n, x_1], the combination of the
+      measurements minimising the steady-state error of that estimate caused by the disturbances
+      over their ranges and by the held noise (its σ), linearised at the nominal steady state;
+      then g = gain · [x_n^ref − x̂_n, x̂_1 − x_1^ref].
+
+    With ``coupling``, P starts at the locally optimal compromise for one saturated input
+    (:func:`_saturation_coupling`). ``kwargs`` go to :func:`offset_free_from_static`.
+
+    **Raises** TypeError if ``column`` is not a :class:`~distil_jax.Column`; ValueError for an
+    unknown ``cvs`` or as :func:`offset_free_from_static`.
+    """
+    from .column import Column
+
+    if not isinstance(column, Column):
+        raise TypeError(f"offset_free_start needs a Column; got {type(column).__name__}.")
+    if cvs not in ("pair", "local"):
+        raise ValueError(f"cvs must be 'pair' or 'local'; got {cvs!r}.")
+    gain = _positive(gain, "gain")
+    n = column.n_stages
+    if names is None:
+        names = (*(f"T{i}" for i in range(1, n + 1)), "F", "TF", "qF")
+    if cvs == "pair":
+        controlled = [(f"T{n - 4}", gain), ("T5", -gain)]
+        policy = offset_free_from_static(static, column, names, controlled=controlled, **kwargs)
+    else:
+        policy = offset_free_from_static(static, column, names, **kwargs)
+    sens = _sensitivities(column, np.asarray(policy.selection.indices))
+    if cvs == "local":
+        G, g0 = _local_controlled_variables(column, policy, sens, gain)
+        policy = eqx.tree_at(lambda p: (p.G, p.g0), policy, (jnp.asarray(G), jnp.asarray(g0)))
+    if coupling:
+        P = _saturation_coupling(policy, sens)
+        policy = eqx.tree_at(lambda p: p.P, policy, jnp.asarray(P))
+    return policy
+
+
+def _sensitivities(column, idx):
+    """Steady-state gains by central differences at the nominal point: of the measurements
+    ``idx`` and of x = [x_n, x_1] with respect to u and d; and their nominal values."""
+    n = column.n_stages
+    u0, d0 = np.asarray(column.u_nominal), np.asarray(column.d_nominal)
+    d_hi = np.asarray(column.d_max)
+
+    def ss(u, d):
+        z = column.steady_state(jnp.asarray(u), jnp.asarray(d))
+        y = np.asarray(column.measurements(z, jnp.asarray(d)))[idx]
+        return y, np.asarray([z[n - 1], z[0]])
+
+    def gains(which, base, h):
+        cols_y, cols_x = [], []
+        for j in range(base.size):
+            e = np.zeros(base.size)
+            e[j] = h
+            # A disturbance at its upper bound (q_F's nominal 1): a backward difference.
+            one_sided = which == "d" and d0[j] + h > d_hi[j]
+            if which == "u":
+                up, dn = ss(u0 + e, d0), ss(u0 - e, d0)
+            else:
+                up, dn = ss(u0, d0 + (0 if one_sided else e)), ss(u0, d0 - e)
+            step = h if one_sided else 2 * h
+            cols_y.append((up[0] - dn[0]) / step)
+            cols_x.append((up[1] - dn[1]) / step)
+        return np.stack(cols_y, 1), np.stack(cols_x, 1)
+
+    Gy, Gx = gains("u", u0, 1e-3)
+    Gyd, Gxd = gains("d", d0, 1e-3)
+    return Gy, Gx, Gyd, Gxd, ss(u0, d0)
+
+
+def _local_controlled_variables(column, policy, sens, gain: float):
+    """G, g₀ of the exact local method (self-optimising control; see :func:`offset_free_start`)."""
+    Gy, Gx, Gyd, Gxd, (y_nom, x_nom) = sens
+    idx = np.asarray(policy.selection.indices)
+    F = Gyd - Gy @ np.linalg.solve(Gx, Gxd)  # the optimal measurement change per unit d
+    Wd = np.diag(0.5 * (np.asarray(column.d_max) - np.asarray(column.d_min)))
+    std, _ = column.noise_std_bound()
+    Y = np.concatenate([F @ Wd, np.diag(np.asarray(std)[idx])], axis=1)
+    H0 = np.linalg.solve(Y @ Y.T, Gy).T  # (n_u, k)
+    H = Gx @ np.linalg.solve(H0 @ Gy, H0)  # H Gy = Gx: H Δζ estimates Δx
+    D = gain * np.diag([-1.0, 1.0])
+    x_ref = np.array([float(column.x_top_ref), float(column.x_bottom_ref)])
+    r = np.asarray(policy.reference)
+    G = D @ H  # g = D (H (ζ − y_nom) + x_nom − x_ref), written as G (ζ − r) + g₀
+    g0 = D @ (H @ (r - y_nom) + x_nom - x_ref)
+    return G, g0
+
+
+def _saturation_coupling(policy, sens):
+    """P such that, with input i saturated and its integrator clamped, integrator j's condition
+    g_j = P_ji g_i is locally the constrained optimum of the compositions' squared errors: the
+    error orthogonal to the compositions' response to input j."""
+    Gy, Gx, *_ = sens
+    T = np.asarray(policy.G) @ Gy @ np.linalg.inv(Gx)  # g ≈ T e near nominal
+    nu = T.shape[0]
+    if nu != 2:
+        raise ValueError(f"the saturation coupling is defined for two inputs; got {nu}.")
+    P = np.zeros((2, 2))
+    for j, i in ((0, 1), (1, 0)):  # T[j] − P_ji T[i] = λ Gx[:, j]ᵀ, solved for (P_ji, λ)
+        P[j, i] = np.linalg.solve(np.stack([T[i], Gx[:, j]], axis=1), T[j])[0]
+    return P
 
 
 def _positive(x, what: str) -> float:
