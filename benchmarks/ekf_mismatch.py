@@ -8,7 +8,8 @@ start, objective from t = 15 min as in the studies:
 
 * κ_mpc^EKF-OF: the NMPC on the estimate of the offset-free EKF (four temperatures,
   :func:`distil_jax.studies.mpc_ekf_controller`), which knows nothing of g;
-* the mismatch-aware NMPC: the full-state NMPC whose model has g folded in (:class:`GainPlant`:
+* the mismatch-aware NMPC: the full-state NMPC whose model has g folded in
+  (``dj.Mismatch(gain=g).model(col)``, a :class:`distil_jax.InputGainPlant`:
   dz/dt = f(z, g ∘ u, d), stage cost at g ∘ u), i.e. given the true plant;
 * the plain full-state NMPC (the paper's κ_mpc), for scale.
 
@@ -25,65 +26,11 @@ import json
 import math
 import time
 
-import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
 import distil_jax as dj
 from distil_jax.studies import mpc_ekf_controller
-
-
-class GainPlant(dj.AbstractPlant):
-    """``plant`` receiving g ∘ u: dz/dt = f(z, g ∘ u, d), l = l(z, g ∘ u); everything else is the
-    plant's. The model of the mismatch-aware NMPC (as :class:`distil_jax.InputDisturbancePlant`
-    wraps a plant)."""
-
-    plant: dj.AbstractPlant
-    gain: tuple[float, ...] = eqx.field(static=True)
-    state_names: tuple[str, ...] = eqx.field(static=True)
-    input_names: tuple[str, ...] = eqx.field(static=True)
-    disturbance_names: tuple[str, ...] = eqx.field(static=True)
-    measurement_names: tuple[str, ...] = eqx.field(static=True)
-    u_nominal: jnp.ndarray
-    u_min: jnp.ndarray
-    u_max: jnp.ndarray
-    d_nominal: jnp.ndarray
-    d_min: jnp.ndarray
-    d_max: jnp.ndarray
-
-    def __init__(self, plant: dj.AbstractPlant, gain):
-        self.plant, self.gain = plant, tuple(float(g) for g in gain)
-        for name in ("state_names", "input_names", "disturbance_names", "measurement_names"):
-            setattr(self, name, getattr(plant, name))
-        for name in ("u_nominal", "u_min", "u_max", "d_nominal", "d_min", "d_max"):
-            setattr(self, name, getattr(plant, name))
-
-    def _applied(self, u, ops):
-        return ops.concat([g * u[i] for i, g in enumerate(self.gain)])
-
-    def dynamics(self, z, u, d, ops):
-        return self.plant.dynamics(z, self._applied(u, ops), d, ops)
-
-    def outputs(self, z, d, ops):
-        return self.plant.outputs(z, d, ops)
-
-    def cost(self, z, u, ops):
-        return self.plant.cost(z, self._applied(u, ops), ops)
-
-    def is_physical(self, z):
-        return self.plant.is_physical(z)
-
-    def noise_std_bound(self):
-        return self.plant.noise_std_bound()
-
-    def physical_disturbance_range(self):
-        return self.plant.physical_disturbance_range()
-
-    def initial_state(self):
-        return self.plant.initial_state()
-
-    def steady_state(self, u=None, d=None, **kwargs):
-        return self.plant.steady_state(u, d, **kwargs)
 
 
 def _stretch(t_end: float) -> dj.DisturbanceSequence:
@@ -117,8 +64,6 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--out", default=None, metavar="FILE.json")
     args = ap.parse_args(argv)
     col, seq = dj.Column(), _stretch(args.t_end)
-    n = col.n_stages
-    bounds = {"z_min": np.zeros(2 * n), "z_max": np.r_[np.ones(n), np.full(n, np.inf)]}
     ekf_of = mpc_ekf_controller(col, offset_free=True)
     plain = dj.NMPC(col)
     rows = []
@@ -129,7 +74,8 @@ def main(argv=None) -> list[dict]:
     if args.gain:
         grid = [tuple(float(v) for v in g.split(",")) for g in args.gain]
     for g in grid:
-        aware = dj.NMPC(GainPlant(col, g), **bounds)
+        model = dj.Mismatch(gain=g).model(col)
+        aware = dj.NMPC(model, **model.state_bounds)
         J_of, s_of = _run(col, ekf_of, seq, g)
         J_aware, s_aware = _run(col, aware, seq, g)
         J_plain = math.nan if args.no_full_state else _run(col, plain, seq, g)[0]

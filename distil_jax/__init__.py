@@ -36,7 +36,7 @@ from .disturbances import (
 from .errors import SolverFailure, UserInputError
 from .estimation import EKFState, EstimatorController, ExtendedKalmanFilter, InputDisturbancePlant
 from .measurements import MeasurementSelection, NoiseModel, select_measurements
-from .mismatch import Mismatch, MismatchDistribution
+from .mismatch import InputGainPlant, Mismatch, MismatchDistribution
 from .offset_free import OffsetFreePolicy
 from .online import JitPolicy, NumpyPolicy, to_casadi, use_synchronous_dispatch
 from .plant import AbstractPlant
@@ -72,6 +72,7 @@ __all__ = [
     "JitPolicy",
     "MLPPolicy",
     "MeasurementSelection",
+    "InputGainPlant",
     "Mismatch",
     "MismatchDistribution",
     "NMPC",

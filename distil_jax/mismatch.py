@@ -26,7 +26,7 @@ from . import _numerics  # noqa: F401  (float64)
 from ._numerics import is_concrete
 from .plant import AbstractPlant
 
-__all__ = ["Mismatch", "MismatchDistribution", "PlantMembers", "with_mismatch"]
+__all__ = ["InputGainPlant", "Mismatch", "MismatchDistribution", "PlantMembers", "with_mismatch"]
 
 
 def _check_names(plant: AbstractPlant, names) -> None:
@@ -168,6 +168,15 @@ class Mismatch(eqx.Module):
             return self.gain
         return jnp.ones((nu,) if self.members is None else (self.members, nu))
 
+    def model(self, plant: AbstractPlant) -> AbstractPlant:
+        """The model of a controller that knows this mismatch (one mismatch): the true plant
+        (:meth:`apply`) with the gain error folded in (:class:`InputGainPlant`), e.g. for the
+        mismatch-aware NMPC, ``NMPC(mismatch.model(column))``."""
+        if self.members is not None:
+            raise TypeError("model() takes one mismatch; this one has members.")
+        true = self.apply(plant)
+        return true if self.gain is None else InputGainPlant(true, self.gain)
+
     def to_json(self) -> dict:
         """``{"gain": [...] or None, "params": {name: value}}`` (concrete values), for reports."""
         as_list = lambda a: np.asarray(a, dtype=float).tolist()
@@ -175,6 +184,78 @@ class Mismatch(eqx.Module):
             "gain": None if self.gain is None else as_list(self.gain),
             "params": {k: as_list(v) for k, v in sorted(self.params.items())},
         }
+
+
+class InputGainPlant(AbstractPlant):
+    """``plant`` receiving g ∘ u: dz/dt = f(z, g ∘ u, d), l = l(z, g ∘ u); its names, bounds,
+    measurements and checks are the plant's. The model of a controller that knows an input-gain
+    error (:meth:`Mismatch.model`); :attr:`state_bounds` carries the column's state bounds to
+    an NMPC built on it.
+
+    **Raises** ValueError for a gain that is not finite and > 0 per input.
+    """
+
+    plant: AbstractPlant
+    gain: tuple[float, ...] = eqx.field(static=True)
+
+    def __init__(self, plant: AbstractPlant, gain):
+        g = np.asarray(gain, dtype=float)
+        if g.shape != (plant.n_inputs,):
+            raise ValueError(f"gain must have one factor per input ({plant.n_inputs}); got {g}.")
+        _check_gain_values(g)
+        self.plant, self.gain = plant, tuple(float(v) for v in g)
+
+    def _applied(self, u, ops):
+        return ops.concat([g * u[i] for i, g in enumerate(self.gain)])
+
+    def dynamics(self, z, u, d, ops):
+        return self.plant.dynamics(z, self._applied(u, ops), d, ops)
+
+    def outputs(self, z, d, ops):
+        return self.plant.outputs(z, d, ops)
+
+    def cost(self, z, u, ops):
+        return self.plant.cost(z, self._applied(u, ops), ops)
+
+    @property
+    def state_bounds(self) -> dict:
+        """``{"z_min": ..., "z_max": ...}`` for an NMPC: the column's 0 ≤ x ≤ 1, M ≥ 0, or
+        none (empty) for another plant."""
+        from .column import Column
+
+        if not isinstance(self.plant, Column):
+            return {}
+        n = self.plant.n_stages
+        return {"z_min": np.zeros(2 * n), "z_max": np.r_[np.ones(n), np.full(n, np.inf)]}
+
+    state_names = property(lambda self: self.plant.state_names)
+    input_names = property(lambda self: self.plant.input_names)
+    disturbance_names = property(lambda self: self.plant.disturbance_names)
+    measurement_names = property(lambda self: self.plant.measurement_names)
+    u_nominal = property(lambda self: self.plant.u_nominal)
+    u_min = property(lambda self: self.plant.u_min)
+    u_max = property(lambda self: self.plant.u_max)
+    d_nominal = property(lambda self: self.plant.d_nominal)
+    d_min = property(lambda self: self.plant.d_min)
+    d_max = property(lambda self: self.plant.d_max)
+
+    def is_physical(self, z):
+        return self.plant.is_physical(z)
+
+    def noise_std_bound(self):
+        return self.plant.noise_std_bound()
+
+    def physical_disturbance_range(self):
+        return self.plant.physical_disturbance_range()
+
+    def initial_state(self):
+        return self.plant.initial_state()
+
+    def steady_state(self, u=None, d=None, **kwargs):
+        """The plant's steady state at the applied input g ∘ u."""
+        if u is not None:
+            u = jnp.asarray(u) * jnp.asarray(self.gain)
+        return self.plant.steady_state(u, d, **kwargs)
 
 
 class PlantMembers(AbstractPlant):
