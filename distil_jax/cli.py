@@ -20,7 +20,7 @@ from .errors import SolverFailure, UserInputError
 
 __all__ = ["main"]
 
-COMMANDS = ("showcase", "simulate", "train", "region", "reproduce", "steady-state")
+COMMANDS = ("showcase", "simulate", "train", "region", "reproduce", "mismatch", "steady-state")
 
 #: The library's words for an option, and the flag a command-line user gives instead.
 _FLAGS = (

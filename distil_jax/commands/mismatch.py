@@ -1,0 +1,77 @@
+"""``distil-jax mismatch --out DIR [--quick] [--seed N] [--force]``: every controller under
+plant–model mismatch (docs/mismatch_study.md, docs/cli.md)."""
+
+from __future__ import annotations
+
+__all__ = ["register", "run"]
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "mismatch",
+        help="the mismatch study: robust and offset-free policies, NMPCs, a λ1 sweep",
+        description=(
+            "Train κ_sel and κ_reg over sampled input-gain errors, the offset-free κ_of and a λ1 "
+            "sweep, and compare every controller with the mismatch-aware NMPC on the test "
+            "sequence under gain errors and parameter mismatches, into DIR (results.json, "
+            "results.md, figures/, policies/). An interrupted run resumes; a finished one is "
+            "never overwritten without --force (earlier results are moved to DIR/previous/)."
+        ),
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("--quick", action="store_true", help="small preset for CI and a first look")
+    p.add_argument("--seed", type=int, default=0, help="seed of the trainings and the noise")
+    p.add_argument("--force", action="store_true", help="start afresh in a finished DIR")
+    p.add_argument(
+        "--source",
+        default="results/paper",
+        metavar="DIR",
+        help="a finished `distil-jax reproduce` directory: its κ_all, κ_sel, κ_reg and region "
+        "(default: results/paper)",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="jobs run at a time, each in a one-core process (default: the cores, at most 2)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import json
+
+    from .._io import check_output_dir
+    from ..errors import UserInputError, check_seed
+    from ..mismatch_study import mismatch_study
+
+    # The library checks these too, in its own words; checked here they name the flags.
+    check_seed(args.seed, "--seed")
+    if not args.out.strip():
+        raise UserInputError("--out must name the study's directory; got an empty path.")
+    if args.workers is not None and args.workers < 1:
+        raise UserInputError(f"--workers must be a positive integer; got {args.workers}.")
+    check_output_dir(args.out, what="--out")
+    results = mismatch_study(
+        args.out,
+        quick=args.quick,
+        force=args.force,
+        seed=args.seed,
+        source=args.source,
+        progress=not args.no_progress,
+        workers=args.workers,
+    )
+    print(
+        json.dumps(
+            {
+                "out": args.out,
+                "preset": results["preset"],
+                "goals": {g["goal"]: g["reached"] for g in results["goals"]},
+                "wall_seconds": results["run"]["wall_seconds"],
+            },
+            ensure_ascii=False,
+        )
+    )
+    return 0

@@ -1,0 +1,189 @@
+"""The mismatch study's trainings: the robust policies, κ_of and the λ1 sweep, each a job that
+writes its policy into the study's directory (:mod:`distil_jax.mismatch_study`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+
+import numpy as np
+
+from .._study_jobs import _checkpoint_problem, _set_aside
+from ..column import Column
+from .plan import MismatchPreset, MismatchRun
+
+
+def _distribution(preset: MismatchPreset):
+    from ..mismatch import MismatchDistribution
+
+    lo, hi = preset.gain_range
+    return MismatchDistribution(gain_low=(lo, lo), gain_high=(hi, hi))
+
+
+def _all_names(column: Column) -> tuple[str, ...]:
+    return (*(f"T{i}" for i in range(1, column.n_stages + 1)), "F", "TF", "qF")
+
+
+def training_config(name: str, run: MismatchRun):
+    """The :class:`~distil_jax.training.TrainingConfig` policy ``name`` is trained with here
+    (``sel_robust``, ``reg_robust``, ``offset_free``, or a sweep point
+    ``sweep/l1_<λ1>[_robust]`` / ``sweep/l1_<λ1>[_robust]_retrain``)."""
+    from ..reproduce import PRESETS
+    from ..reproduce import training_config as paper_config
+
+    paper = PRESETS[run.preset.training]
+    mismatch = _distribution(run.preset)
+    p = run.preset
+    if name in ("sel_robust", "reg_robust"):
+        base = paper_config(name.split("_")[0], paper)
+        sizes = {}
+        if p.robust_schedule is not None:
+            sizes["schedule"] = p.robust_schedule
+        if p.robust_retrain_schedule is not None and base.l1 > 0:
+            sizes["retrain_schedule"] = p.robust_retrain_schedule
+        return dataclasses.replace(base, preset=name, mismatch=mismatch, **sizes)
+    if name in ("offset_free", "offset_free_warmup"):
+        base = paper_config("sel", paper)
+        warmup = name == "offset_free_warmup"
+        return dataclasses.replace(
+            base,
+            preset=name,
+            names=_all_names(run.column),
+            schedule=p.of_warmup_schedule if warmup else p.of_schedule,
+            horizon=base.horizon if warmup else p.of_horizon,
+            learning_rate=p.of_learning_rate,
+            final_learning_rate=None,
+            mismatch=mismatch,
+        )
+    l1, robust, retrain = _sweep_point(name)
+    mm = mismatch if robust else None
+    if not retrain:
+        base = paper_config("reg", paper)
+        return dataclasses.replace(
+            base,
+            preset="sweep",
+            l1=l1,
+            retrain=False,
+            schedule=p.sweep_schedule or base.schedule,
+            retrain_schedule=None,
+            mismatch=mm,
+        )
+    base = paper_config("sel", paper)
+    selected = _sweep_selection(run, name[: -len("_retrain")])
+    return dataclasses.replace(
+        base,
+        preset="sweep",
+        names=selected,
+        width=paper_config("reg", paper).width,
+        schedule=p.sweep_retrain_schedule,
+        mismatch=mm,
+    )
+
+
+def _sweep_point(name: str) -> tuple[float, bool, bool]:
+    """(λ1, robust, retrain) of a sweep policy's name."""
+    if not name.startswith("sweep/l1_"):
+        raise ValueError(f"unknown policy {name!r} of the mismatch study.")
+    rest = name[len("sweep/l1_") :]
+    retrain = rest.endswith("_retrain")
+    rest = rest.removesuffix("_retrain")
+    robust = rest.endswith("_robust")
+    return float(rest.removesuffix("_robust")), robust, retrain
+
+
+def _sweep_selection(run: MismatchRun, penalised: str) -> tuple[str, ...]:
+    """The measurements the penalised sweep policy ``penalised`` kept (|H| ≥ the threshold)."""
+    from ..policy_io import load_policy
+
+    policy, meta = load_policy(run.path("policies", penalised), run.column)
+    threshold = float(meta["training_config"]["select_threshold"])
+    H = np.abs(np.asarray(policy.H))
+    return tuple(n for n, h in zip(policy.measurement_names, H, strict=True) if h >= threshold)
+
+
+def _source_policy(run: MismatchRun, name: str):
+    from ..policy_io import load_policy
+
+    return load_policy(os.path.join(run.source, "policies", name), run.column)
+
+
+def _policy_ready(run: MismatchRun, name: str) -> bool:
+    """Whether policy ``name`` is saved whole, of this run's settings; a damaged or other one is
+    set aside, and so is a checkpoint that cannot resume (the training then starts afresh)."""
+    from ..policy_io import policy_status, read_metadata
+    from ..training import TrainingConfig
+
+    rel = os.path.join("policies", name)
+    status = policy_status(run.path(rel))
+    if status == "saved":
+        meta = read_metadata(run.path(rel))
+        saved = TrainingConfig.from_json(meta["training_config"]).to_json()
+        if saved == training_config(name, run).to_json() and meta.get("seed") == run.seed:
+            return True
+        status = "other"
+    if status in ("damaged", "other"):
+        why = "does not verify" if status == "damaged" else "was trained with other settings"
+        _set_aside_policy(run, name, why)
+    ckpt = rel + ".ckpt"
+    if os.path.exists(run.path(ckpt)):
+        why = _checkpoint_problem(run.path(ckpt), training_config(name, run), run.seed)
+        if why is not None:
+            _set_aside(run, ckpt, why)
+    return False
+
+
+def _set_aside_policy(run: MismatchRun, name: str, why: str) -> None:
+    """Move policy ``name``'s files and checkpoint, those that exist, out of the way (logged)."""
+    from ..policy_io import policy_paths
+
+    rel = os.path.join("policies", name)
+    for part in (*policy_paths(rel), rel + ".ckpt"):
+        if os.path.exists(run.path(part)):
+            _set_aside(run, part, why)
+
+
+def _train(run: MismatchRun, name: str) -> float:
+    """Job: train policy ``name`` (resuming its checkpoint) and save it; returns the seconds."""
+    from ..offset_free import offset_free_start
+    from ..policy_io import load_policy, save_training_result
+    from ..region import load_region
+    from ..training import train
+
+    region = load_region(os.path.join(run.source, "region", "region.npz"), run.column)
+    path = run.path("policies", name)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    ckpt = path + ".ckpt"
+    config = training_config(name, run)
+    init = None
+    if name == "offset_free_warmup":
+        sel = _source_policy(run, "sel")[0]
+        init = offset_free_start(sel, run.column, config.names, gain=run.preset.of_gain)
+    elif name == "offset_free":
+        init = load_policy(run.path("policies", "offset_free_warmup"), run.column)[0]
+    tic = time.perf_counter()
+    result = train(
+        run.column,
+        config,
+        region.initial_states,
+        seed=run.seed,
+        noise_set=region.noise,
+        checkpoint_path=ckpt,
+        resume=os.path.exists(ckpt),
+        progress=run.progress,
+        policy=init,
+    )
+    seconds = time.perf_counter() - tic
+    extra = {"mismatch_preset": run.preset.name, "train_wall_seconds": seconds}
+    save_training_result(path, result, plant=run.column, extra=extra)
+    if os.path.exists(ckpt):
+        os.unlink(ckpt)
+    return seconds
+
+
+def _train_sweep(run: MismatchRun, name: str) -> None:
+    """Job: a sweep point: the penalised phase, then (if a measurement is kept) the retrain."""
+    if not _policy_ready(run, name):
+        _train(run, name)
+    if _sweep_selection(run, name) and not _policy_ready(run, name + "_retrain"):
+        _train(run, name + "_retrain")

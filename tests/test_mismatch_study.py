@@ -1,0 +1,151 @@
+"""The mismatch study (`distil-jax mismatch`): its quick preset end to end, resuming, refusals,
+and the mismatch-aware NMPC's model."""
+
+import json
+import os
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import distil_jax as dj
+from distil_jax.cli import main
+from distil_jax.errors import UserInputError
+from distil_jax.mismatch_study import MISMATCH_PRESETS, _prepare, mismatch_study, study_cases
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SOURCE = os.path.join(ROOT, "results", "paper")
+
+
+def _one_line_error(rc, err, match):
+    assert rc == 2
+    lines = [line for line in err.strip().splitlines() if line]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert match in lines[0], lines[0]
+
+
+def test_the_aware_model_folds_the_gain_and_the_parameters_in():
+    col = dj.Column()
+    z, u, d = col.initial_state(), col.u_nominal, col.d_nominal
+    g = jnp.asarray([1.1, 0.9])
+    model = dj.Mismatch(gain=(1.1, 0.9), params={"alpha": 1.6}).model(col)
+    assert isinstance(model, dj.InputGainPlant) and model.state_bounds["z_max"][0] == 1.0
+    true = dj.Mismatch(params={"alpha": 1.6}).apply(col)
+    np.testing.assert_allclose(model.rhs(z, u, d), true.rhs(z, g * u, d), rtol=1e-14)
+    assert not np.allclose(model.rhs(z, u, d), col.rhs(z, u, d))
+    np.testing.assert_allclose(model.stage_cost(z, u), true.stage_cost(z, g * u), rtol=1e-14)
+    assert dj.Mismatch(params={"alpha": 1.6}).model(col).alpha == pytest.approx(1.6)
+    with pytest.raises(ValueError, match="gain"):
+        dj.InputGainPlant(col, (1.1, -0.9))
+
+
+def test_cases_of_the_full_preset():
+    cases = study_cases(MISMATCH_PRESETS["full"])
+    assert cases[0].is_nominal and len(cases) == 13
+    gains = {c.gain for c in cases if c.gain is not None}
+    assert len(gains) == 8 and (1.1, 0.9) in gains  # the 3 × 3 grid without its centre
+    col = dj.Column()
+    for c in cases:
+        c.mismatch(col).check(col)  # every case is a valid mismatch of the column
+
+
+def test_bad_arguments_are_refused_before_any_work(tmp_path, capsys):
+    out = tmp_path / "m"
+    rc = main(["mismatch", "--quick", "--out", str(out), "--seed", "-1"])
+    _one_line_error(rc, capsys.readouterr().err, "--seed")
+    rc = main(["mismatch", "--quick", "--out", str(out), "--workers", "0"])
+    _one_line_error(rc, capsys.readouterr().err, "--workers must be a positive integer")
+    rc = main(["mismatch", "--quick", "--out", str(out), "--source", str(tmp_path / "none")])
+    _one_line_error(rc, capsys.readouterr().err, "is not a finished reproduce study")
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "mine.txt").write_text("keep")
+    rc = main(["mismatch", "--quick", "--out", str(tmp_path / "other"), "--source", SOURCE])
+    _one_line_error(rc, capsys.readouterr().err, "not made by the mismatch study")
+    assert not out.exists() and (tmp_path / "other" / "mine.txt").read_text() == "keep"
+
+
+@pytest.mark.slow
+def test_quick_study_end_to_end_resumes_and_keeps_results(tmp_path, capsys):
+    out = tmp_path / "mismatch"
+    res = mismatch_study(out, quick=True, source=SOURCE, progress=False, workers=1)
+    for rel in ("results.json", "results.md", "mismatch.json", "sequences/test.csv"):
+        assert (out / rel).is_file(), rel
+    for f in res["figures"]:
+        assert (out / f).stat().st_size > 10_000, f
+    assert {"figures/objective_by_case.png", "figures/sweep_pareto.png"} <= set(res["figures"])
+    assert "figures/x1_x25_gain_1.1_0.9.png" in res["figures"]
+    col = dj.Column()
+    for name in ("offset_free", "sel_robust", "reg_robust"):
+        policy, meta = dj.load_policy(out / "policies" / name, col)
+        assert meta["training_config"]["mismatch"]["gain_low"] == [0.9, 0.9]
+    assert isinstance(dj.load_policy(out / "policies" / "offset_free", col)[0], dj.OffsetFreePolicy)
+
+    ctrl = res["controllers"]
+    mpc, aware = ctrl["mpc"], ctrl["mpc_aware"]
+    assert aware["nominal"]["no_noise"] == mpc["nominal"]["no_noise"] == res["mpc_nominal"]
+    # The mismatch changes the plant, not κ_mpc's model: its objective grows under the gain
+    # error, and the aware NMPC, whose model is the true plant, does better there.
+    g = "gain_1.1_0.9"
+    assert mpc[g]["no_noise"] > mpc["nominal"]["no_noise"]
+    assert aware[g]["no_noise"] < mpc[g]["no_noise"]
+    for name, rows in ctrl.items():
+        for case, m in rows.items():
+            ratio = m["no_noise"] / aware[case]["no_noise"]
+            assert m["no_noise_to_aware"] == pytest.approx(ratio), (name, case)
+    assert set(ctrl["offset_free"]) == {c.name for c in study_cases(MISMATCH_PRESETS["quick"])}
+    assert ctrl["offset_free"][g]["n_noise"] == 2
+    assert ctrl["mpc_ekf_of"][g]["n_noise"] == 1
+    for goal in res["goals"]:
+        assert goal["reached"] == (goal["value"] <= goal["limit"]), goal
+    assert len(res["sweep"]) == 4 and all("measurements" in r for r in res["sweep"])
+    md = (out / "results.md").read_text()
+    assert "quick preset" in md and "## Goals" in md and "mismatch-aware NMPC" in md
+
+    # A saved policy runs with `distil-jax simulate --controller`.
+    rc = main(
+        [
+            "simulate",
+            "--controller",
+            str(out / "policies" / "offset_free"),
+            "--disturbances",
+            str(out / "sequences" / "test.csv"),
+            "--out",
+            str(tmp_path / "of.csv"),
+            "--t-end",
+            "2",
+            "--gain-error",
+            "1.1,0.9",
+        ]
+    )
+    assert rc == 0, capsys.readouterr().err
+    capsys.readouterr()
+
+    # A finished directory is refused without --force, before any work.
+    rc = main(["mismatch", "--quick", "--out", str(out), "--source", SOURCE])
+    _one_line_error(rc, capsys.readouterr().err, "already holds a finished mismatch study")
+
+    # Interrupted after some outputs: what exists and verifies is loaded, the rest redone.
+    os.unlink(out / "results.json")
+    os.unlink(out / "evaluations" / "sel.npz")
+    (out / "evaluations" / "nmpc" / f"mpc__{g}.npz").write_bytes(b"truncated")
+    kept = {
+        p: os.stat(out / p).st_mtime_ns
+        for p in ("policies/offset_free.eqx", "evaluations/offset_free.npz")
+    }
+    again = mismatch_study(out, quick=True, source=SOURCE, progress=False, workers=1)
+    for p, mtime in kept.items():
+        assert os.stat(out / p).st_mtime_ns == mtime, p  # loaded, not redone
+    assert again["controllers"]["sel"] == ctrl["sel"]
+    assert again["controllers"]["mpc"][g]["no_noise"] == mpc[g]["no_noise"]
+    damaged = list((out / "previous").glob("damaged-*/evaluations/nmpc/*.npz"))
+    assert len(damaged) == 1  # set aside, not deleted
+    with pytest.raises(UserInputError, match="other settings"):
+        os.unlink(out / "results.json")
+        mismatch_study(out, quick=True, seed=1, source=SOURCE, progress=False, workers=1)
+
+    # force starts afresh, moving everything there to previous/<time>/ (nothing is deleted).
+    _prepare(str(out), MISMATCH_PRESETS["quick"], 1, SOURCE, force=True)
+    moved = [p for p in (out / "previous").iterdir() if not p.name.startswith("damaged-")]
+    assert len(moved) == 1 and (moved[0] / "policies" / "offset_free.eqx").is_file()
+    state = json.loads((out / "mismatch.json").read_text())
+    assert state["seed"] == 1 and not (out / "policies").exists()
