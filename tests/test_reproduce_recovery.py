@@ -100,6 +100,11 @@ def _alive(pid: int) -> bool:
 # ----------------------------------------------------------------------------- recovery
 
 
+# The tests of a copy of the session's quick study run on its worker under pytest-xdist
+# (--dist loadgroup), as test_reproduce's do: on any other worker the study would be run again.
+ON_QUICK_STUDY_WORKER = pytest.mark.xdist_group("quick_study")
+
+
 @pytest.fixture
 def study_copy(quick_study, tmp_path):
     """An unfinished copy of the quick study (its results removed) and its StudyRun."""
@@ -119,6 +124,7 @@ def _set_aside(out, rel):
 
 
 @pytest.mark.slow
+@ON_QUICK_STUDY_WORKER
 @pytest.mark.parametrize(
     "rel, redone",
     [
@@ -143,6 +149,7 @@ def test_an_output_that_does_not_load_is_set_aside_and_redone(study_copy, rel, r
 
 
 @pytest.mark.slow
+@ON_QUICK_STUDY_WORKER
 def test_a_checkpoint_that_does_not_verify_or_is_of_other_settings_is_set_aside(study_copy):
     from distil_jax.training import checkpoint
 
@@ -162,6 +169,7 @@ def test_a_checkpoint_that_does_not_verify_or_is_of_other_settings_is_set_aside(
 
 
 @pytest.mark.slow
+@ON_QUICK_STUDY_WORKER
 def test_a_sequence_file_that_is_not_its_seeds_is_rewritten(study_copy):
     out, run = study_copy
     test_csv = out / "sequences" / "test.csv"
@@ -175,6 +183,7 @@ def test_a_sequence_file_that_is_not_its_seeds_is_rewritten(study_copy):
 
 
 @pytest.mark.slow
+@ON_QUICK_STUDY_WORKER
 def test_a_damaged_reproduce_json_is_refused_with_what_to_do(study_copy):
     out, _ = study_copy
     _truncate(out / "reproduce.json")
