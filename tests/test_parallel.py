@@ -2,7 +2,9 @@
 
 The multi-process runs are real: two worker processes on this host joined by
 ``jax.distributed`` (gloo over local TCP), started with :func:`distil_jax.parallel.launch`; so are
-the launchers killed to check that their workers die with them (issue 21, item 4).
+the launchers killed to check that their workers die with them (issue 21, item 4). The
+initial states are computed once here and handed to every worker as a file (``states``), so that
+no worker compiles the steady-state and open-loop solves that make them.
 """
 
 import json
@@ -20,7 +22,24 @@ from _processes import REPO, python_process, wait_for
 from distil_jax import parallel
 from distil_jax.cli import main
 
-# A worker: trains κ_all briefly (2-min horizon, minibatch 4) and writes what it ended with.
+
+@pytest.fixture(scope="module")
+def states(tmp_path_factory):
+    """16 open-loop states of the column in a ``.npz`` (its array ``initial_states``, as
+    ``--region`` reads it), made once for every worker of this module."""
+    import jax
+
+    import distil_jax as dj
+    from distil_jax import training
+
+    path = tmp_path_factory.mktemp("parallel") / "states.npz"
+    z = training.open_loop_states(dj.Column(), jax.random.PRNGKey(3), 16)
+    np.savez(path, initial_states=np.asarray(z))
+    return path
+
+
+# A worker: trains κ_all briefly (2-min horizon, minibatch 4) from the states in the file
+# argv[7] and writes what it ended with.
 WORKER = textwrap.dedent(
     """
     import json, sys
@@ -30,9 +49,9 @@ WORKER = textwrap.dedent(
     import distil_jax as dj
     from distil_jax import training
 
-    out, iterations, batch, ckpt, stop_at, resume = sys.argv[1:7]
+    out, iterations, batch, ckpt, stop_at, resume, states = sys.argv[1:8]
     col = dj.Column()
-    states = training.open_loop_states(col, jax.random.PRNGKey(3), 16)
+    states = jax.numpy.asarray(np.load(states)["initial_states"])
     cfg = training.preset("all", horizon=2.0).with_overrides(
         iterations=int(iterations), batch=int(batch)
     )
@@ -66,11 +85,11 @@ WORKER = textwrap.dedent(
 )
 
 
-def _run(tmp_path, *args, n=2):
+def _run(tmp_path, states, *args, n=2):
     script = tmp_path / "worker.py"
     script.write_text(WORKER)
     out = tmp_path / "rec"
-    args = [str(a) for a in args]
+    args = [str(a) for a in (*args, states)]
     if n == 1:  # a plain process, no jax.distributed
         code = subprocess.run([sys.executable, str(script), str(out), *args]).returncode
     else:
@@ -80,11 +99,11 @@ def _run(tmp_path, *args, n=2):
 
 
 @pytest.mark.slow
-def test_two_processes_train_like_one_and_resume_exactly(tmp_path):
+def test_two_processes_train_like_one_and_resume_exactly(tmp_path, states):
     for d in ("one", "two", "cut"):
         (tmp_path / d).mkdir()
-    one = _run(tmp_path / "one", 4, 4, "-", 0, 0, n=1)
-    two = _run(tmp_path / "two", 4, 4, "-", 0, 0)
+    one = _run(tmp_path / "one", states, 4, 4, "-", 0, 0, n=1)
+    two = _run(tmp_path / "two", states, 4, 4, "-", 0, 0)
     assert [r["joined"] for r in two] == [True, True] and one[0]["joined"] is False
     assert [(r["rank"], r["n"]) for r in two] == [(0, 2), (1, 2)]
     # every process ends with the same policy, to the bit
@@ -97,15 +116,15 @@ def test_two_processes_train_like_one_and_resume_exactly(tmp_path):
 
     # killed after the checkpoint at iteration 2, resumed: bit-identical to the uninterrupted run
     ckpt = tmp_path / "cut" / "run.ckpt"
-    stopped = _run(tmp_path / "cut", 4, 4, ckpt, 3, 0)
+    stopped = _run(tmp_path / "cut", states, 4, 4, ckpt, 3, 0)
     assert all(r.get("stopped") for r in stopped) and ckpt.exists()
-    resumed = _run(tmp_path / "cut", 4, 4, ckpt, 0, 1)
+    resumed = _run(tmp_path / "cut", states, 4, 4, ckpt, 0, 1)
     assert resumed[0]["params"] == two[0]["params"] == resumed[1]["params"]
     assert resumed[0]["loss"] == two[0]["loss"]
 
 
-# A worker: one step whose minibatch has a NaN initial state in process 1's share only, then
-# a clean step; writes what each step did.
+# A worker: one step whose minibatch (from 8 of the states in the file argv[2]) has a NaN
+# initial state in process 1's share only, then a clean step; writes what each step did.
 NAN_WORKER = textwrap.dedent(
     """
     import json, sys
@@ -117,7 +136,8 @@ NAN_WORKER = textwrap.dedent(
 
     col = dj.Column()
     config = tr.preset("all", horizon=0.5)
-    clean = tr.make_training_data(col, config, tr.open_loop_states(col, jax.random.PRNGKey(11), 8))
+    states = jnp.asarray(np.load(sys.argv[2])["initial_states"][:8])
+    clean = tr.make_training_data(col, config, states)
     poisoned = eqx.tree_at(
         lambda d: d.initial_states, clean, clean.initial_states.at[4:, 3].set(jnp.nan)
     )
@@ -156,10 +176,10 @@ NAN_WORKER = textwrap.dedent(
 
 
 @pytest.mark.slow
-def test_a_failed_member_in_one_share_skips_the_step_on_every_process(tmp_path):
+def test_a_failed_member_in_one_share_skips_the_step_on_every_process(tmp_path, states):
     script = tmp_path / "nan_worker.py"
     script.write_text(NAN_WORKER)
-    assert parallel.launch([str(script), str(tmp_path / "rec")], 2) == 0
+    assert parallel.launch([str(script), str(tmp_path / "rec"), str(states)], 2) == 0
     recs = [json.loads((tmp_path / f"rec.{r}.json").read_text()) for r in range(2)]
     for r in recs:
         assert r["skipped"] == [True, False]  # the bad step is skipped, the next one is not
@@ -169,8 +189,8 @@ def test_a_failed_member_in_one_share_skips_the_step_on_every_process(tmp_path):
     assert recs[0]["params"] == recs[1]["params"]
 
 
-def test_minibatch_must_split_equally_between_processes(tmp_path):
-    recs = _run(tmp_path, 2, 3, "-", 0, 0)
+def test_minibatch_must_split_equally_between_processes(tmp_path, states):
+    recs = _run(tmp_path, states, 2, 3, "-", 0, 0)
     for r in recs:
         assert "minibatch size(s) [3] are not multiples of the 2 processes" in r["error"]
 
@@ -304,7 +324,7 @@ if os.environ.get("DISTIL_JAX_PROCESS_ID") == "0":
 
 
 @pytest.mark.slow
-def test_cli_train_on_two_processes_dies_with_its_launcher_and_resumes(tmp_path, capfd):
+def test_cli_train_on_two_processes_dies_with_its_launcher_and_resumes(tmp_path, capfd, states):
     from distil_jax.policy_io import load_policy
     from distil_jax.training import checkpoint_progress
 
@@ -314,7 +334,7 @@ def test_cli_train_on_two_processes_dies_with_its_launcher_and_resumes(tmp_path,
     (hooks / "sitecustomize.py").write_text(HOLD_AT_SECOND_CHECKPOINT)
     argv = ["train", "--preset", "all", "--out", str(run / "p"), "--iterations", "3"]
     argv += ["--batch", "4", "--horizon", "2", "--checkpoint-every", "1", "--no-progress"]
-    argv += ["--processes", "2"]
+    argv += ["--processes", "2", "--region", str(states)]
     launcher = subprocess.Popen(
         [sys.executable, "-m", "distil_jax.cli", *argv],
         env=dict(os.environ, PYTHONPATH=f"{hooks}{os.pathsep}{REPO}", HOLD_MARKER=str(marker)),
