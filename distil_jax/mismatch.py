@@ -186,123 +186,11 @@ class Mismatch(eqx.Module):
         }
 
 
-class InputGainPlant(AbstractPlant):
-    """``plant`` receiving g ∘ u: dz/dt = f(z, g ∘ u, d), l = l(z, g ∘ u); its names, bounds,
-    measurements and checks are the plant's. The model of a controller that knows an input-gain
-    error (:meth:`Mismatch.model`); :attr:`state_bounds` carries the column's state bounds to
-    an NMPC built on it.
-
-    **Raises** ValueError for a gain that is not finite and > 0 per input.
-    """
+class _DerivedPlant(AbstractPlant):
+    """A plant made from ``plant``: its names, bounds and checks are ``plant``'s."""
 
     plant: AbstractPlant
-    gain: tuple[float, ...] = eqx.field(static=True)
 
-    def __init__(self, plant: AbstractPlant, gain):
-        g = np.asarray(gain, dtype=float)
-        if g.shape != (plant.n_inputs,):
-            raise ValueError(f"gain must have one factor per input ({plant.n_inputs}); got {g}.")
-        _check_gain_values(g)
-        self.plant, self.gain = plant, tuple(float(v) for v in g)
-
-    def _applied(self, u, ops):
-        return ops.concat([g * u[i] for i, g in enumerate(self.gain)])
-
-    def dynamics(self, z, u, d, ops):
-        return self.plant.dynamics(z, self._applied(u, ops), d, ops)
-
-    def outputs(self, z, d, ops):
-        return self.plant.outputs(z, d, ops)
-
-    def cost(self, z, u, ops):
-        return self.plant.cost(z, self._applied(u, ops), ops)
-
-    @property
-    def state_bounds(self) -> dict:
-        """``{"z_min": ..., "z_max": ...}`` for an NMPC: the column's 0 ≤ x ≤ 1, M ≥ 0, or
-        none (empty) for another plant."""
-        from .column import Column
-
-        if not isinstance(self.plant, Column):
-            return {}
-        n = self.plant.n_stages
-        return {"z_min": np.zeros(2 * n), "z_max": np.r_[np.ones(n), np.full(n, np.inf)]}
-
-    state_names = property(lambda self: self.plant.state_names)
-    input_names = property(lambda self: self.plant.input_names)
-    disturbance_names = property(lambda self: self.plant.disturbance_names)
-    measurement_names = property(lambda self: self.plant.measurement_names)
-    u_nominal = property(lambda self: self.plant.u_nominal)
-    u_min = property(lambda self: self.plant.u_min)
-    u_max = property(lambda self: self.plant.u_max)
-    d_nominal = property(lambda self: self.plant.d_nominal)
-    d_min = property(lambda self: self.plant.d_min)
-    d_max = property(lambda self: self.plant.d_max)
-
-    def is_physical(self, z):
-        return self.plant.is_physical(z)
-
-    def noise_std_bound(self):
-        return self.plant.noise_std_bound()
-
-    def physical_disturbance_range(self):
-        return self.plant.physical_disturbance_range()
-
-    def initial_state(self):
-        return self.plant.initial_state()
-
-    def steady_state(self, u=None, d=None, **kwargs):
-        """The plant's steady state at the applied input g ∘ u."""
-        if u is not None:
-            u = jnp.asarray(u) * jnp.asarray(self.gain)
-        return self.plant.steady_state(u, d, **kwargs)
-
-
-class PlantMembers(AbstractPlant):
-    """B versions of one plant that differ in some parameters: the true plants of a batch of
-    mismatches (:meth:`Mismatch.apply` with ``members=B``).
-
-    The batch methods (members as columns, as the closed loop's joint solve uses them)
-    evaluate member b with its own parameters (``jax.vmap`` over the members);
-    :meth:`member` gives one member's plant. Names, bounds and checks are the base plant's.
-    The one-member model functions raise TypeError: they do not say which member.
-    """
-
-    plant: AbstractPlant
-    params: dict[str, Float[Array, "B ..."]]
-
-    def __init__(self, plant: AbstractPlant, params: dict):
-        self.plant, self.params = plant, dict(params)
-
-    @property
-    def n_members(self) -> int:
-        return int(jax.tree_util.tree_leaves(self.params)[0].shape[0])
-
-    def member(self, b) -> AbstractPlant:
-        """Member ``b``'s plant."""
-        return _with_params(self.plant, {k: v[b] for k, v in self.params.items()})
-
-    def with_params(self, params: dict) -> AbstractPlant:
-        """The base plant with one member's ``params`` (under ``jax.vmap`` over members)."""
-        return _with_params(self.plant, params)
-
-    def _per_member(self, fn, args, out_axis: int, checked=None):
-        B = self._check_batch(*(args if checked is None else checked))
-        if B != self.n_members:
-            raise ValueError(f"{B} columns given for {self.n_members} members.")
-        one = lambda params, *a: fn(self.with_params(params), *a)
-        return jax.vmap(one, in_axes=(0,) + (1,) * len(args), out_axes=out_axis)(self.params, *args)
-
-    def rhs_batch(self, z, u, d):
-        return self._per_member(lambda p, z, u, d: p.rhs(z, u, d), (z, u, d), 1)
-
-    def measurements_batch(self, z, d):
-        return self._per_member(lambda p, z, d: p.measurements(z, d), (z, d), 1, (z, None, d))
-
-    def stage_cost_batch(self, z, u):
-        return self._per_member(lambda p, z, u: p.stage_cost(z, u), (z, u), 0)
-
-    # the base plant's names, bounds and checks
     state_names = property(lambda self: self.plant.state_names)
     input_names = property(lambda self: self.plant.input_names)
     disturbance_names = property(lambda self: self.plant.disturbance_names)
@@ -338,6 +226,98 @@ class PlantMembers(AbstractPlant):
 
     def initial_state(self):
         return self.plant.initial_state()
+
+
+class InputGainPlant(_DerivedPlant):
+    """``plant`` receiving g ∘ u: dz/dt = f(z, g ∘ u, d), l = l(z, g ∘ u); its names, bounds,
+    measurements and checks are the plant's. The model of a controller that knows an input-gain
+    error (:meth:`Mismatch.model`); :attr:`state_bounds` carries the column's state bounds to
+    an NMPC built on it.
+
+    **Raises** ValueError for a gain that is not finite and > 0 per input.
+    """
+
+    gain: tuple[float, ...] = eqx.field(static=True)
+
+    def __init__(self, plant: AbstractPlant, gain):
+        g = np.asarray(gain, dtype=float)
+        if g.shape != (plant.n_inputs,):
+            raise ValueError(f"gain must have one factor per input ({plant.n_inputs}); got {g}.")
+        _check_gain_values(g)
+        self.plant, self.gain = plant, tuple(float(v) for v in g)
+
+    def _applied(self, u, ops):
+        return ops.concat([g * u[i] for i, g in enumerate(self.gain)])
+
+    def dynamics(self, z, u, d, ops):
+        return self.plant.dynamics(z, self._applied(u, ops), d, ops)
+
+    def outputs(self, z, d, ops):
+        return self.plant.outputs(z, d, ops)
+
+    def cost(self, z, u, ops):
+        return self.plant.cost(z, self._applied(u, ops), ops)
+
+    @property
+    def state_bounds(self) -> dict:
+        """``{"z_min": ..., "z_max": ...}`` for an NMPC: the column's 0 ≤ x ≤ 1, M ≥ 0, or
+        none (empty) for another plant."""
+        from .column import Column
+
+        if not isinstance(self.plant, Column):
+            return {}
+        n = self.plant.n_stages
+        return {"z_min": np.zeros(2 * n), "z_max": np.r_[np.ones(n), np.full(n, np.inf)]}
+
+    def steady_state(self, u=None, d=None, **kwargs):
+        """The plant's steady state at the applied input g ∘ u."""
+        if u is not None:
+            u = jnp.asarray(u) * jnp.asarray(self.gain)
+        return self.plant.steady_state(u, d, **kwargs)
+
+
+class PlantMembers(_DerivedPlant):
+    """B versions of one plant that differ in some parameters: the true plants of a batch of
+    mismatches (:meth:`Mismatch.apply` with ``members=B``).
+
+    The batch methods (members as columns, as the closed loop's joint solve uses them)
+    evaluate member b with its own parameters (``jax.vmap`` over the members);
+    :meth:`member` gives one member's plant. Names, bounds and checks are the base plant's.
+    The one-member model functions raise TypeError: they do not say which member.
+    """
+
+    params: dict[str, Float[Array, "B ..."]]
+
+    def __init__(self, plant: AbstractPlant, params: dict):
+        self.plant, self.params = plant, dict(params)
+
+    @property
+    def n_members(self) -> int:
+        return int(jax.tree_util.tree_leaves(self.params)[0].shape[0])
+
+    def member(self, b) -> AbstractPlant:
+        """Member ``b``'s plant."""
+        return _with_params(self.plant, {k: v[b] for k, v in self.params.items()})
+
+    def with_params(self, params: dict) -> AbstractPlant:
+        """The base plant with one member's ``params`` (under ``jax.vmap`` over members)."""
+        return _with_params(self.plant, params)
+
+    def _per_member(self, fn, args, out_axis: int, checked=None):
+        B = self._check_batch(*(args if checked is None else checked))
+        if B != self.n_members:
+            raise ValueError(f"{B} columns given for {self.n_members} members.")
+        one = lambda params, *a: fn(self.with_params(params), *a)
+        return jax.vmap(one, in_axes=(0,) + (1,) * len(args), out_axes=out_axis)(self.params, *args)
+
+    def rhs_batch(self, z, u, d):
+        return self._per_member(lambda p, z, u, d: p.rhs(z, u, d), (z, u, d), 1)
+
+    def measurements_batch(self, z, d):
+        return self._per_member(lambda p, z, d: p.measurements(z, d), (z, d), 1, (z, None, d))
+
+    def stage_cost_batch(self, z, u):
+        return self._per_member(lambda p, z, u: p.stage_cost(z, u), (z, u), 0)
 
     def _one_member(self, *_):
         raise TypeError(
