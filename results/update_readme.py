@@ -1,6 +1,7 @@
-"""Write README.md's results section from results/paper/results.json: the headline table (our
+"""Write README.md's results sections: from results/paper/results.json the headline table (our
 cumulative objectives beside the paper's Table 5), κ_reg's selection, the findings' verdicts and
-two figures. Run after a full study has been copied to results/paper/:
+two figures; from results/mismatch/results.json (if there is one) the mismatch study's headline
+table and goals. Run after a full study has been copied to results/:
 ``python results/update_readme.py``."""
 
 import json
@@ -12,6 +13,7 @@ from distil_jax.report import objective_table
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 START, END = "<!-- RESULTS START -->", "<!-- RESULTS END -->"
+MISMATCH_START, MISMATCH_END = "<!-- MISMATCH START -->", "<!-- MISMATCH END -->"
 README_LIMIT = 10_000  # characters: the README is a user's page
 
 INTRO = """## Results
@@ -103,16 +105,83 @@ def section(r: dict) -> str:
     return f"{INTRO}\n\n{table}\n\n{_selection_and_findings(r)}\n\n{baseline}{FIGURES}\n"
 
 
-def update(readme: pathlib.Path, results: pathlib.Path) -> str:
-    """Rewrite ``readme``'s results section from ``results`` (a results.json); returns the text.
+_MISMATCH_ROWS = ("mpc", "mpc_ekf_of", "sel", "sel_robust", "reg", "reg_robust", "offset_free")
+_MISMATCH_LABELS = {
+    "mpc": "κ_mpc",
+    "mpc_ekf_of": "κ_mpc^EKF-OF",
+    "sel": "κ_sel",
+    "sel_robust": "κ_sel robust",
+    "reg": "κ_reg",
+    "reg_robust": "κ_reg robust",
+    "offset_free": "κ_of",
+}
+
+
+def _cell(v) -> str:
+    return "–" if v is None else f"{v:.2f}"
+
+
+def mismatch_section(r: dict) -> str:
+    """The mismatch study's headline table and goals from its results.json."""
+    gains = [c["name"] for c in r["cases"] if c["gain"] is not None]
+    params = [c["name"] for c in r["cases"] if c["params"]]
+    g = "gain_1.1_0.9"
+    rows = [
+        "| controller | nominal / κ_mpc | worst gain error / aware | [1.1, 0.9] / aware | "
+        "[1.1, 0.9] noise / aware | worst parameter / aware |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name in _MISMATCH_ROWS:
+        c = r["controllers"][name]
+        worst = lambda cases, c=c: max(
+            (c[k]["no_noise_to_aware"] for k in cases if k in c), default=None
+        )
+        cells = [
+            c["nominal"]["no_noise_to_mpc_nominal"],
+            worst(gains),
+            c.get(g, {}).get("no_noise_to_aware"),
+            c.get(g, {}).get("mean_noise_to_aware"),
+            worst(params),
+        ]
+        rows.append(f"| {_MISMATCH_LABELS[name]} | " + " | ".join(map(_cell, cells)) + " |")
+    reached = [x for x in r["goals"] if x["reached"]]
+    missed = [x["goal"].split(":")[0] for x in r["goals"] if x["reached"] is False]
+    intro = (
+        "`distil-jax mismatch --out DIR` ([docs/mismatch_study.md](docs/mismatch_study.md)) "
+        "trains κ_sel and κ_reg over sampled input-gain errors and the offset-free κ_of, and runs "
+        "every controller on the test sequence under a 3 × 3 grid of gain errors over "
+        "[0.9, 1.1]² and four parameter mismatches; committed in `results/mismatch/`. Ratios to "
+        "the *mismatch-aware* NMPC (the NMPC given the true plant) of the same case, no noise "
+        f"unless marked (noise: mean over {r['preset_settings']['n_noise']} realisations):"
+    )
+    intro = textwrap.fill(intro, width=99, break_long_words=False, break_on_hyphens=False)
+    goals = (
+        f"Goals reached: {len(reached)} of {len(r['goals'])}"
+        + (f"; missed: {'; '.join(missed)}" if missed else "")
+        + ". Every number and goal: [`results/mismatch/results.md`](results/mismatch/results.md)."
+    )
+    goals = textwrap.fill(goals, width=99, break_long_words=False, break_on_hyphens=False)
+    return "## Under plant–model mismatch\n\n" + f"{intro}\n\n" + "\n".join(rows) + f"\n\n{goals}\n"
+
+
+def _replace(text: str, start: str, end: str, body: str, readme) -> str:
+    if start not in text or end not in text:
+        raise ValueError(f"{readme} has no {start} ... {end} markers")
+    a, b = text.index(start) + len(start), text.index(end)
+    return text[:a] + "\n" + body + text[b:]
+
+
+def update(readme: pathlib.Path, results: pathlib.Path, mismatch: pathlib.Path | None = None):
+    """Rewrite ``readme``'s results sections from ``results`` (a results.json) and, if given,
+    ``mismatch`` (the mismatch study's); returns the text.
 
     Raises ``ValueError`` if the markers are missing or the README would exceed 10,000 characters.
     """
     text = readme.read_text()
-    if START not in text or END not in text:
-        raise ValueError(f"{readme} has no {START} ... {END} markers")
-    a, b = text.index(START) + len(START), text.index(END)
-    new = text[:a] + "\n" + section(json.loads(results.read_text())) + text[b:]
+    new = _replace(text, START, END, section(json.loads(results.read_text())), readme)
+    if mismatch is not None:
+        body = mismatch_section(json.loads(mismatch.read_text()))
+        new = _replace(new, MISMATCH_START, MISMATCH_END, body, readme)
     if len(new) > README_LIMIT:
         raise ValueError(f"{readme} would be {len(new)} characters (> {README_LIMIT})")
     readme.write_text(new)
@@ -121,7 +190,10 @@ def update(readme: pathlib.Path, results: pathlib.Path) -> str:
 
 def main() -> None:
     readme = pathlib.Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT / "README.md"
-    update(readme, ROOT / "results" / "paper" / "results.json")
+    mismatch = ROOT / "results" / "mismatch" / "results.json"
+    update(
+        readme, ROOT / "results" / "paper" / "results.json", mismatch if mismatch.exists() else None
+    )
 
 
 if __name__ == "__main__":

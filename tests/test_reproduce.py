@@ -227,6 +227,13 @@ def test_update_readme_writes_the_headline_results_only(tmp_path):
     section = text[text.index(update_readme.START) : text.index(update_readme.END)]
     assert "| κ_sel | " in section and "results/paper/results.md" in section
     assert r["run"]["machine"] not in section and "wall time" not in section
+    mismatch = pathlib.Path(root, "results", "mismatch", "results.json")
+    text = update_readme.update(readme, pathlib.Path(results), mismatch)
+    part = text[text.index(update_readme.MISMATCH_START) : text.index(update_readme.MISMATCH_END)]
+    m = json.loads(mismatch.read_text())
+    of = m["controllers"]["offset_free"]["nominal"]["no_noise_to_mpc_nominal"]
+    assert f"| κ_of | {of:.2f} |" in part and "results/mismatch/results.md" in part
+    assert len(text) <= 10_000 and "wall time" not in part
     readme.write_text("no markers")
     with pytest.raises(ValueError, match="markers"):
         update_readme.update(readme, pathlib.Path(results))
