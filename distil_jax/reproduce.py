@@ -142,10 +142,15 @@ _REG_L1_WHY = (
 # ----------------------------------------------------------------------------- the directory
 
 
-def _read_state(out: str, force: bool) -> dict | None:
-    """``out/reproduce.json`` if there is one; refuses a damaged one, and a non-empty directory
-    without it (each unless ``force``)."""
-    state_path = os.path.join(out, "reproduce.json")
+def _read_state(
+    out: str,
+    force: bool,
+    state_file: str = "reproduce.json",
+    made_by: str = "`distil-jax reproduce` or reproduce()",
+) -> dict | None:
+    """``out/<state_file>`` if there is one; refuses a damaged one, and a non-empty directory
+    without it (each unless ``force``; ``made_by`` names the study in the message)."""
+    state_path = os.path.join(out, state_file)
     if os.path.exists(state_path):
         try:
             with open(state_path) as f:
@@ -165,8 +170,8 @@ def _read_state(out: str, force: bool) -> dict | None:
             ) from None
     if os.path.isdir(out) and os.listdir(out) and not force:
         raise UserInputError(
-            f"{out} is a non-empty directory not made by `distil-jax reproduce` or reproduce(); "
-            "choose another directory (or force=True to move its contents to previous/)."
+            f"{out} is a non-empty directory not made by {made_by}; choose another "
+            "directory (or force=True to move its contents to previous/)."
         )
     return None
 

@@ -3,6 +3,8 @@ plant–model mismatch (docs/mismatch_study.md, docs/cli.md)."""
 
 from __future__ import annotations
 
+from .reproduce import add_study_options, check_study_args
+
 __all__ = ["register", "run"]
 
 
@@ -20,8 +22,6 @@ def register(sub) -> None:
     )
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--quick", action="store_true", help="small preset for CI and a first look")
-    p.add_argument("--seed", type=int, default=0, help="seed of the trainings and the noise")
-    p.add_argument("--force", action="store_true", help="start afresh in a finished DIR")
     p.add_argument(
         "--source",
         default="results/paper",
@@ -29,31 +29,16 @@ def register(sub) -> None:
         help="a finished `distil-jax reproduce` directory: its κ_all, κ_sel, κ_reg and region "
         "(default: results/paper)",
     )
-    p.add_argument(
-        "--workers",
-        type=int,
-        default=None,
-        metavar="N",
-        help="jobs run at a time, each in a one-core process (default: the cores, at most 2)",
-    )
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_study_options(p, seed_help="seed of the trainings and the noise")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     import json
 
-    from .._io import check_output_dir
-    from ..errors import UserInputError, check_seed
     from ..mismatch_study import mismatch_study
 
-    # The library checks these too, in its own words; checked here they name the flags.
-    check_seed(args.seed, "--seed")
-    if not args.out.strip():
-        raise UserInputError("--out must name the study's directory; got an empty path.")
-    if args.workers is not None and args.workers < 1:
-        raise UserInputError(f"--workers must be a positive integer; got {args.workers}.")
-    check_output_dir(args.out, what="--out")
+    check_study_args(args)
     results = mismatch_study(
         args.out,
         quick=args.quick,

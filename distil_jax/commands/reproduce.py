@@ -21,7 +21,13 @@ def register(sub) -> None:
         action="store_true",
         help="small preset for CI and a first look (short sequences, few iterations)",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of region sampling and training")
+    add_study_options(p, seed_help="seed of region sampling and training")
+    p.set_defaults(func=run)
+
+
+def add_study_options(p, *, seed_help: str) -> None:
+    """``--seed``, ``--force``, ``--workers``, ``--no-progress``: the options every study has."""
+    p.add_argument("--seed", type=int, default=0, help=seed_help)
     p.add_argument("--force", action="store_true", help="start afresh in a finished DIR")
     p.add_argument(
         "--workers",
@@ -31,23 +37,27 @@ def register(sub) -> None:
         help="jobs run at a time, each in a one-core process (default: the cores, at most 2)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.set_defaults(func=run)
 
 
-def run(args) -> int:
-    import json
-
+def check_study_args(args) -> None:
+    """The study options' checks, in the command line's words (the library checks them too)."""
     from .._io import check_output_dir
     from ..errors import UserInputError, check_seed
-    from ..reproduce import reproduce
 
-    # The library checks these too, in its own words; checked here they name the flags.
     check_seed(args.seed, "--seed")
     if not args.out.strip():
         raise UserInputError("--out must name the study's directory; got an empty path.")
     if args.workers is not None and args.workers < 1:
         raise UserInputError(f"--workers must be a positive integer; got {args.workers}.")
     check_output_dir(args.out, what="--out")
+
+
+def run(args) -> int:
+    import json
+
+    from ..reproduce import reproduce
+
+    check_study_args(args)
     results = reproduce(
         args.out,
         quick=args.quick,

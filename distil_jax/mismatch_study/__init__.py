@@ -143,30 +143,11 @@ def _prepare(out: str, preset: MismatchPreset, seed: int, source: str, force: bo
     **Raises** UserInputError for a directory not made by this study, a finished one (unless
     ``force``), an unfinished one of other settings or with a damaged ``mismatch.json``.
     """
-    from ..reproduce import _move_aside
+    from ..reproduce import _move_aside, _read_state
 
     state_path = os.path.join(out, "mismatch.json")
     want = {"preset": preset.to_json(), "seed": seed, "source": source}
-    state = None
-    if os.path.exists(state_path):
-        try:
-            with open(state_path) as f:
-                state = json.load(f)
-            if not isinstance(state, dict) or not isinstance(state.get("preset"), dict):
-                raise ValueError("no preset recorded")
-        except (OSError, ValueError) as err:
-            if not force:
-                raise UserInputError(
-                    f"{state_path} is damaged ({err}): it records the run's settings, so the "
-                    "run cannot resume; use force=True to start afresh (the earlier contents "
-                    "are moved to previous/)."
-                ) from None
-            state = None
-    elif os.path.isdir(out) and os.listdir(out) and not force:
-        raise UserInputError(
-            f"{out} is a non-empty directory not made by the mismatch study; choose another "
-            "directory (or force=True to move its contents to previous/)."
-        )
+    state = _read_state(out, force, "mismatch.json", "the mismatch study")
     finished = os.path.exists(os.path.join(out, "results.json"))
     if force and os.path.isdir(out) and os.listdir(out):
         _move_aside(out)
