@@ -277,6 +277,7 @@ def test_ctrl_c_during_a_solve_stops_the_run(col):
     import os
     import signal
     import threading
+    import time
 
     ctrl = NMPC(col)
     ctrl.reset()
@@ -284,11 +285,32 @@ def test_ctrl_c_during_a_solve_stops_the_run(col):
     ctrl(0.0, z, None, d)  # warm: the next solves take ~20-50 ms each
     timer = threading.Timer(0.05, os.kill, (os.getpid(), signal.SIGINT))
     timer.start()
+    deadline = time.perf_counter() + 60.0  # a loaded machine may start the timer late
     try:
         with pytest.raises(KeyboardInterrupt):
-            for k in range(1, 400):  # ends only by the interrupt
+            k = 0
+            while time.perf_counter() < deadline:  # ends by the interrupt
+                k += 1
                 ctrl(0.5 * k, z, None, d)
     finally:
         timer.cancel()
     assert all(r.success for r in ctrl.stats), [r.status for r in ctrl.stats]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_ctrl_c_that_casadi_turns_into_a_runtime_error_still_stops_the_run():
+    import signal
+
+    from distil_jax.nmpc.controller import _interrupts_reach_the_caller
+
+    def evaluation_interrupted():  # what CasADi does with an interrupt in a function evaluation
+        try:
+            signal.raise_signal(signal.SIGINT)
+        except KeyboardInterrupt:
+            raise RuntimeError("Error in Function::call for 'nlp_f'") from None
+
+    with pytest.raises(KeyboardInterrupt), _interrupts_reach_the_caller():
+        evaluation_interrupted()
+    with pytest.raises(RuntimeError, match="nlp_f"), _interrupts_reach_the_caller():
+        raise RuntimeError("Error in Function::call for 'nlp_f'")  # no interrupt: left as is
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler

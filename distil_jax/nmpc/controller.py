@@ -67,9 +67,10 @@ def _interrupts_reach_the_caller():
     """Ctrl-C during an IPOPT solve stops the run instead of failing one solve.
 
     CasADi turns the KeyboardInterrupt raised in its signal check into an IPOPT exception
-    (status ``NonIpopt_Exception_Thrown``), which would count as a failed solve and let the run
-    go on. Under Python's default SIGINT handler (main thread only) the signal is recorded and
-    re-raised once the solve returns; any other handler is left alone.
+    (status ``NonIpopt_Exception_Thrown``) or, raised inside a function evaluation, into a
+    RuntimeError; either would count as a failed solve and let the run go on. Under Python's
+    default SIGINT handler (main thread only) the signal is recorded and re-raised once the
+    solve returns; any other handler is left alone.
     """
     if (
         threading.current_thread() is not threading.main_thread()
@@ -86,6 +87,12 @@ def _interrupts_reach_the_caller():
     signal.signal(signal.SIGINT, handler)
     try:
         yield
+    except RuntimeError:
+        # Caught inside a function evaluation, the interrupt comes out as CasADi's RuntimeError
+        # (an evaluation error) instead of a failed solve: it is still the user's Ctrl-C.
+        if seen:
+            raise KeyboardInterrupt from None
+        raise
     finally:
         signal.signal(signal.SIGINT, signal.default_int_handler)
     if seen:
