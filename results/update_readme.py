@@ -145,7 +145,6 @@ def mismatch_section(r: dict) -> str:
         ]
         rows.append(f"| {_MISMATCH_LABELS[name]} | " + " | ".join(map(_cell, cells)) + " |")
     reached = [x for x in r["goals"] if x["reached"]]
-    missed = [x["goal"].split(":")[0] for x in r["goals"] if x["reached"] is False]
     intro = (
         "`distil-jax mismatch --out DIR` ([docs/mismatch_study.md](docs/mismatch_study.md)) "
         "trains κ_sel and κ_reg over sampled input-gain errors and the offset-free κ_of, and runs "
@@ -156,9 +155,8 @@ def mismatch_section(r: dict) -> str:
     )
     intro = textwrap.fill(intro, width=99, break_long_words=False, break_on_hyphens=False)
     goals = (
-        f"Goals reached: {len(reached)} of {len(r['goals'])}"
-        + (f"; missed: {'; '.join(missed)}" if missed else "")
-        + ". Every number and goal: [`results/mismatch/results.md`](results/mismatch/results.md)."
+        f"Goals reached: {len(reached)} of {len(r['goals'])}. Each goal, reached or missed, and "
+        "every number: [`results/mismatch/results.md`](results/mismatch/results.md)."
     )
     goals = textwrap.fill(goals, width=99, break_long_words=False, break_on_hyphens=False)
     return "## Under plant–model mismatch\n\n" + f"{intro}\n\n" + "\n".join(rows) + f"\n\n{goals}\n"
