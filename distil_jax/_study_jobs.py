@@ -352,22 +352,28 @@ def load_evaluation(path: str):
     return PolicyEvaluation(metrics, traces)
 
 
-def _evaluation_ready(run: StudyRun, job: EvaluationJob, retrained: set) -> bool:
-    """Whether ``job``'s saved evaluation loads and its policy is not retrained in this run;
-    one that does not load, or is of an earlier policy, is set aside."""
-    path = evaluation_path(run, job.name)
+def output_ready(run, path: str, load: Callable[[str], Any], stale: str | None = None) -> bool:
+    """Whether the output at ``path`` exists, loads with ``load`` and is not ``stale`` (the
+    reason it is out of date, or None); one that does not load or is stale is set aside."""
     if not os.path.exists(path):
         return False
     rel = os.path.relpath(path, run.out)
     try:
-        load_evaluation(path)
+        load(path)
     except _LOAD_ERRORS as err:
         _set_aside(run, rel, f"does not load ({type(err).__name__})")
         return False
-    if job.policy in retrained:
-        _set_aside(run, rel, f"is of an earlier {job.policy} policy")
+    if stale is not None:
+        _set_aside(run, rel, stale)
         return False
     return True
+
+
+def _evaluation_ready(run: StudyRun, job: EvaluationJob, retrained: set) -> bool:
+    """Whether ``job``'s saved evaluation loads and its policy is not retrained in this run;
+    one that does not load, or is of an earlier policy, is set aside."""
+    stale = f"is of an earlier {job.policy} policy" if job.policy in retrained else None
+    return output_ready(run, evaluation_path(run, job.name), load_evaluation, stale)
 
 
 def _evaluate(run: StudyRun, job: EvaluationJob) -> None:

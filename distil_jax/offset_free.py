@@ -52,7 +52,7 @@ from .policy import (
     sigmoid,
 )
 
-__all__ = ["OffsetFreePolicy", "offset_free_from_static", "offset_free_start"]
+__all__ = ["OffsetFreePolicy", "default_names", "offset_free_from_static", "offset_free_start"]
 
 
 def clamp_excess(c, c_max: float, fmax=jnp.maximum, fmin=jnp.minimum):
@@ -211,6 +211,11 @@ def offset_free_from_static(
     )
 
 
+def default_names(column) -> tuple[str, ...]:
+    """κ_of's measurements on the column: every tray temperature and F, T_F, q_F."""
+    return (*(f"T{i}" for i in range(1, column.n_stages + 1)), "F", "TF", "qF")
+
+
 def offset_free_start(
     static: MLPPolicy,
     column,
@@ -248,8 +253,7 @@ def offset_free_start(
         raise ValueError(f"cvs must be 'pair' or 'local'; got {cvs!r}.")
     gain = _positive(gain, "gain")
     n = column.n_stages
-    if names is None:
-        names = (*(f"T{i}" for i in range(1, n + 1)), "F", "TF", "qF")
+    names = default_names(column) if names is None else names
     if cvs == "pair":
         controlled = [(f"T{n - 4}", gain), ("T5", -gain)]
         policy = offset_free_from_static(static, column, names, controlled=controlled, **kwargs)

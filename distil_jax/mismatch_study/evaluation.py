@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from .._io import atomic_file
-from .._study_jobs import _LOAD_ERRORS, _set_aside
+from .._study_jobs import output_ready
 from .plan import (
     _TRACED,
     SOURCE_POLICIES,
@@ -31,13 +31,6 @@ def _sequence(run: MismatchRun):
     return read_disturbances(run.path("sequences", "test.csv"))
 
 
-def _save_times(sequence, dt: float = 0.5) -> np.ndarray:
-    t_end = float(sequence.t_end)
-    ts = dt * np.arange(int(np.ceil(t_end / dt - 1e-9)) + 1, dtype=float)
-    ts[-1] = t_end
-    return ts
-
-
 def _noise(run: MismatchRun, n: int):
     from ..measurements import NoiseModel
     from ..studies import noise_realisations
@@ -53,6 +46,7 @@ def _evaluate_policy(run: MismatchRun, name: str, trained: str | None = None) ->
 
     from ..closed_loop import simulate_batch
     from ..policy_io import load_policy
+    from ..studies import _save_times
 
     if name in SOURCE_POLICIES:
         policy, _ = _source_policy(run, name)
@@ -63,7 +57,7 @@ def _evaluate_policy(run: MismatchRun, name: str, trained: str | None = None) ->
     cases = cases or study_cases(run.preset)
     n_noise = 0 if sweep else run.preset.n_noise
     seq = _sequence(run)
-    ts = jnp.asarray(_save_times(seq))
+    ts = jnp.asarray(_save_times(seq, 0.5))
     noise = np.concatenate([np.zeros((1, run.column.n_measurements)), _noise(run, n_noise)])
     z0 = jnp.broadcast_to(run.column.initial_state(), (noise.shape[0], run.column.n_states))
     metrics: dict[str, Any] = {"cases": {}, "measurements": list(policy.measurement_names)}
@@ -162,19 +156,9 @@ def _load_evaluation(path: str) -> tuple[dict, dict]:
 
 
 def _evaluation_ready(run: MismatchRun, key: str, redone: set) -> bool:
-    path = _evaluation_path(run, key)
-    if not os.path.exists(path):
-        return False
-    rel = os.path.relpath(path, run.out)
-    try:
-        _load_evaluation(path)
-    except _LOAD_ERRORS as err:
-        _set_aside(run, rel, f"does not load ({type(err).__name__})")
-        return False
-    if key in redone:
-        _set_aside(run, rel, "is of an earlier policy")
-        return False
-    return True
+    """Whether evaluation ``key`` loads and is not of a policy retrained in this run."""
+    stale = "is of an earlier policy" if key in redone else None
+    return output_ready(run, _evaluation_path(run, key), _load_evaluation, stale)
 
 
 def _evaluate_sweep_or_policy(run: MismatchRun, name: str) -> dict:

@@ -12,14 +12,12 @@ import numpy as np
 
 from ..column import Column
 
-GAIN = (1.1, 0.9)
 _GRID = tuple((a, b) for a in (0.9, 1.0, 1.1) for b in (0.9, 1.0, 1.1))
 SOURCE_POLICIES = ("all", "sel", "reg")
 TRAINED_POLICIES = ("sel_robust", "reg_robust", "offset_free")
 #: The trainings before the sweep's, in the order they start (the longest first); κ_of's
 #: warm-up is saved as a policy of its own, the start of ``offset_free``.
 _TRAININGS = ("reg_robust", "offset_free_warmup", "sel_robust", "offset_free")
-NMPC_CONTROLLERS = ("mpc", "mpc_aware", "mpc_ekf", "mpc_ekf_of")
 
 
 @dataclasses.dataclass(frozen=True)

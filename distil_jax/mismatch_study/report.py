@@ -8,17 +8,14 @@ case, the λ1 sweep, the goals with reached/missed computed from the numbers);
 
 from __future__ import annotations
 
-import datetime
 import json
 import os
-import platform
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
 from .._io import atomic_write
-from .._version import __version__
 
 __all__ = ["LABELS", "collect", "draw_figures", "results_markdown", "write_results"]
 
@@ -189,7 +186,7 @@ def collect(run, evals: Mapping, elapsed: float, figures: list[str]) -> dict:
     failures = sum(
         int(m.get("nmpc_failures", 0)) for k, (m, _) in evals.items() if k.startswith("nmpc/")
     )
-    import jax
+    from ..reproduce import _run_record
 
     return {
         "preset": run.preset.name,
@@ -209,14 +206,7 @@ def collect(run, evals: Mapping, elapsed: float, figures: list[str]) -> dict:
         "sweep": _sweep(run, evals, ref),
         "nmpc_failures": failures,
         "figures": figures,
-        "run": {
-            "wall_seconds": elapsed,
-            "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.system()}",
-            "version": __version__,
-            "jax": jax.__version__,
-            "python": platform.python_version(),
-            "finished": datetime.datetime.now().isoformat(timespec="seconds"),
-        },
+        "run": _run_record(elapsed),
     }
 
 

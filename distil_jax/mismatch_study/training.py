@@ -7,10 +7,8 @@ import dataclasses
 import os
 import time
 
-import numpy as np
-
 from .._study_jobs import _checkpoint_problem, _set_aside
-from ..column import Column
+from ..offset_free import default_names
 from .plan import MismatchPreset, MismatchRun
 
 
@@ -19,10 +17,6 @@ def _distribution(preset: MismatchPreset):
 
     lo, hi = preset.gain_range
     return MismatchDistribution(gain_low=(lo, lo), gain_high=(hi, hi))
-
-
-def _all_names(column: Column) -> tuple[str, ...]:
-    return (*(f"T{i}" for i in range(1, column.n_stages + 1)), "F", "TF", "qF")
 
 
 def training_config(name: str, run: MismatchRun):
@@ -49,7 +43,7 @@ def training_config(name: str, run: MismatchRun):
         return dataclasses.replace(
             base,
             preset=name,
-            names=_all_names(run.column),
+            names=default_names(run.column),
             schedule=p.of_warmup_schedule if warmup else p.of_schedule,
             horizon=base.horizon if warmup else p.of_horizon,
             learning_rate=p.of_learning_rate,
@@ -93,13 +87,17 @@ def _sweep_point(name: str) -> tuple[float, bool, bool]:
 
 
 def _sweep_selection(run: MismatchRun, penalised: str) -> tuple[str, ...]:
-    """The measurements the penalised sweep policy ``penalised`` kept (|H| ≥ the threshold)."""
+    """The measurements the penalised sweep policy ``penalised`` kept (κ_reg's selection rule;
+    empty if none is kept)."""
     from ..policy_io import load_policy
+    from ..training.selection import selected_inputs
 
     policy, meta = load_policy(run.path("policies", penalised), run.column)
-    threshold = float(meta["training_config"]["select_threshold"])
-    H = np.abs(np.asarray(policy.H))
-    return tuple(n for n, h in zip(policy.measurement_names, H, strict=True) if h >= threshold)
+    try:
+        keep = selected_inputs(policy, float(meta["training_config"]["select_threshold"]))
+    except ValueError:  # the elastic net drove every gain below the threshold
+        return ()
+    return tuple(policy.measurement_names[i] for i in keep)
 
 
 def _source_policy(run: MismatchRun, name: str):
