@@ -141,19 +141,32 @@ def _pool(workers: int) -> Iterator[tuple[cf.ProcessPoolExecutor, Callable[[], N
     def end_workers() -> None:
         # ProcessPoolExecutor (before Python 3.14) cannot end running jobs: its shutdown waits
         # for them. Its workers are this process's multiprocessing children started since.
+        # A worker is gone once it is reaped, not when it is signalled: each is joined again
+        # after SIGKILL, which it cannot refuse.
         ours = [p for p in multiprocessing.active_children() if p not in before]
         for p in ours:
             p.terminate()
+        deadline = time.monotonic() + 10
         for p in ours:
-            p.join(10)
+            p.join(max(0.0, deadline - time.monotonic()))
             if p.is_alive():
                 p.kill()
+        for p in ours:
+            _reap(p)
         pool.shutdown(wait=False, cancel_futures=True)
 
     try:
         yield pool, end_workers
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _reap(p: multiprocessing.process.BaseProcess, timeout: float = 30.0) -> None:
+    """Wait for the ended worker ``p`` to be reaped. The pool's own thread may reap it at the
+    same time, in which case ``p.join`` can return before ``p`` records its exit code."""
+    deadline = time.monotonic() + timeout
+    while p.is_alive() and time.monotonic() < deadline:
+        p.join(0.05)
 
 
 def _init_worker(parent: int, cores: list[int], counter) -> None:
