@@ -1,6 +1,7 @@
-"""The mismatch study (`distil-jax mismatch`): its quick preset end to end, resuming, refusals,
-and the mismatch-aware NMPC's model."""
+"""The mismatch study (`distil-jax mismatch`): its quick preset's plan, a shorter quick study
+end to end, resuming, refusals, and the mismatch-aware NMPC's model."""
 
+import dataclasses
 import json
 import os
 
@@ -9,9 +10,19 @@ import numpy as np
 import pytest
 
 import distil_jax as dj
+from distil_jax._workers import _check_jobs
 from distil_jax.cli import main
 from distil_jax.errors import UserInputError
-from distil_jax.mismatch_study import MISMATCH_PRESETS, _prepare, mismatch_study, study_cases
+from distil_jax.mismatch_study import (
+    MISMATCH_PRESETS,
+    MismatchRun,
+    _jobs,
+    _prepare,
+    mismatch_study,
+    study_cases,
+    training_config,
+)
+from distil_jax.mismatch_study.plan import _TRACED, _TRAININGS, _nmpc_runs, _sweep_names
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SOURCE = os.path.join(ROOT, "results", "paper")
@@ -49,6 +60,30 @@ def test_cases_of_the_full_preset():
         c.mismatch(col).check(col)  # every case is a valid mismatch of the column
 
 
+def test_the_quick_presets_plan_is_well_formed(tmp_path):
+    # What `distil-jax mismatch --quick` would run, without running it: every job once, each
+    # after jobs that exist, every case a valid mismatch, every training's settings valid.
+    col, quick = dj.Column(), MISMATCH_PRESETS["quick"]
+    run = MismatchRun(str(tmp_path / "m"), SOURCE, col, quick, 0, False)
+    jobs = _jobs(run)
+    _check_jobs(jobs)  # unique names, no unknown needs
+    cases = study_cases(quick)
+    names = {c.name for c in cases}
+    assert cases[0].is_nominal and len(names) == len(cases) == 3  # + g = [1.1, 0.9], α × 1.05
+    assert set(_TRACED) <= names and set(quick.ekf_noise_cases) <= names
+    for c in cases:
+        c.mismatch(col).check(col)
+    nmpc = [j for j in jobs if j.name.startswith("evaluate nmpc/")]
+    assert len(nmpc) == len(_nmpc_runs(run)) and {c for _, c, _ in _nmpc_runs(run)} == names
+    trainings = [*_TRAININGS, *_sweep_names(quick)]
+    trained = {j.name for j in jobs if j.name.startswith("train ")}
+    assert trained == {f"train {n}" for n in trainings}
+    for name in trainings:
+        config = training_config(name, run)
+        assert config.schedule and config.horizon > 0, name
+    assert not os.path.exists(run.out)  # planning writes nothing
+
+
 def test_bad_arguments_are_refused_before_any_work(tmp_path, capsys):
     out = tmp_path / "m"
     rc = main(["mismatch", "--quick", "--out", str(out), "--seed", "-1"])
@@ -65,7 +100,11 @@ def test_bad_arguments_are_refused_before_any_work(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_quick_study_end_to_end_resumes_and_keeps_results(tmp_path, capsys):
+def test_quick_study_end_to_end_resumes_and_keeps_results(tmp_path, capsys, monkeypatch):
+    # The quick preset on a test sequence of one disturbance change (16.6 instead of 29.2 min):
+    # the same jobs (its plan is checked above), each NMPC run ~40 % shorter.
+    short = dataclasses.replace(MISMATCH_PRESETS["quick"], n_changes=1)
+    monkeypatch.setitem(MISMATCH_PRESETS, "quick", short)
     out = tmp_path / "mismatch"
     res = mismatch_study(out, quick=True, source=SOURCE, progress=False, workers=1)
     for rel in ("results.json", "results.md", "mismatch.json", "sequences/test.csv"):
@@ -97,7 +136,8 @@ def test_quick_study_end_to_end_resumes_and_keeps_results(tmp_path, capsys):
     assert ctrl["mpc_ekf_of"][g]["n_noise"] == 1
     for goal in res["goals"]:
         assert goal["reached"] == (goal["value"] <= goal["limit"]), goal
-    assert len(res["sweep"]) == 4 and all("measurements" in r for r in res["sweep"])
+    assert len(res["sweep"]) == 2 * len(short.sweep_l1)
+    assert all("measurements" in r for r in res["sweep"])
     md = (out / "results.md").read_text()
     assert "quick preset" in md and "## Goals" in md and "mismatch-aware NMPC" in md
 

@@ -1,4 +1,5 @@
-"""``distil-jax reproduce --quick`` end to end: every file, sane results, resume, no overwrite."""
+"""``distil-jax reproduce --quick`` end to end: every file, sane results, resume, no overwrite;
+the refusals and the full preset's settings without a study."""
 
 import json
 import math
@@ -12,9 +13,12 @@ import pytest
 
 from distil_jax.reproduce import POLICY_NAMES, PRESETS
 
-# One worker under pytest-xdist (--dist loadgroup) runs every user of the session's quick study,
-# so that it is computed once.
-pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("quick_study")]
+
+def on_the_quick_study(test):
+    """A user of the session's quick study: slow, and on the one pytest-xdist worker (--dist
+    loadgroup) that runs every user of it, so that it is computed once."""
+    return pytest.mark.slow(pytest.mark.xdist_group("quick_study")(test))
+
 
 ESTIMATED = ("mpc_ekf", "mpc_ekf_of")  # the output-feedback NMPCs
 CONTROLLERS = ("mpc", *ESTIMATED, *POLICY_NAMES)
@@ -30,6 +34,7 @@ def _cli(*args):
     )
 
 
+@on_the_quick_study
 def test_every_output_exists(quick_study):
     out, summary = quick_study
     assert summary["preset"] == "quick"
@@ -72,6 +77,7 @@ def test_every_output_exists(quick_study):
     assert expected <= {os.path.basename(f) for f in results["figures"]}
 
 
+@on_the_quick_study
 def test_results_are_sane(quick_study):
     out, _ = quick_study
     results = json.loads((out / "results.json").read_text())
@@ -106,6 +112,7 @@ def test_results_are_sane(quick_study):
     assert "QUICK PRESET" in md and "κ_mpc" in md and "0.0076" in md  # beside the paper's values
 
 
+@on_the_quick_study
 def test_saved_policies_simulate(quick_study, tmp_path):
     out, _ = quick_study
     csv = tmp_path / "sel.csv"
@@ -130,6 +137,7 @@ def test_saved_policies_simulate(quick_study, tmp_path):
     assert csv.read_text().splitlines()[0].startswith("t,x1,")
 
 
+@on_the_quick_study
 def test_rerun_refuses_then_resumes_and_force_keeps_old(quick_study, tmp_path, capsys):
     from distil_jax.cli import main
     from distil_jax.reproduce import PRESETS, _prepare_dir, reproduce
