@@ -9,6 +9,7 @@ Run from the repository root, one training at a time (pin it to a core on a shar
         [--optimizer rmsprop|adam] [--lr 1e-3] [--decay none|last|cosine|exp] [--final-lr 1e-4] \\
         [--warmup 0] [--width 150] [--output-bias nominal|zero] [--horizon 20] \\
         [--curriculum 5:500] [--validate-every 0] [--seed 0] [--save PATH] [--test]
+    python benchmarks/tune_training.py train --preset reg --measurements T8,T9,T10,T11,T14,T16,F ...
 
 Every number it prints is a ratio of the cumulative objective (no noise, from t = 15 min, from the
 equimolar start; docs/model.md, Objective) to κ_mpc's on the **validation sequence**: a
@@ -31,6 +32,10 @@ Adam and other step-size schedules can be tried without a training-config field 
   package), ``cosine`` or ``exp`` (cosine / geometric to ``--final-lr`` over the whole run), or
   ``none``. ``--warmup N``: a linear warm-up from 0 over the first N iterations.
 - ``--width``, ``--output-bias``: the policy's hidden width and output-bias initialisation.
+- ``--measurements NAME,...``: the policy reads these measurements only, trained without the
+  penalty: with ``--preset reg``, κ_reg's retrain on a fixed selection (from a fresh
+  initialisation, not the package's start from the penalised run's gains H; docs/training.md,
+  κ_reg's procedure). ``evaluate`` needs it too for such a policy.
 - ``--horizon``: t_f (minutes); ``--curriculum T:N``: the first N iterations on a T-minute horizon.
 - ``--validate-every N``: validate every N iterations and keep the best validated policy (the
   printed ``best`` line; the ``final`` line is the last iterate's).
@@ -180,8 +185,14 @@ def batch_at(schedule, i: int) -> int:
 def run_training(args, judge: Judge) -> None:
     col = judge.col
     config = training_config(args.preset, STUDY_PRESETS["full"])
+    if args.measurements:
+        # κ_reg's retrain alone: the policy on a fixed subset, without the penalty.
+        names = tuple(args.measurements.split(","))
+        config = dataclasses.replace(config, names=names, l1=0.0, retrain_schedule=None)
     if config.n_phases != 1:
-        raise SystemExit("train screens one-phase presets (all, all_nonoise, sel).")
+        raise SystemExit(
+            "train screens one-phase presets (all, all_nonoise, sel), or reg with --measurements."
+        )
     schedule = parse_schedule(args.schedule, config.schedule)
     width = args.width or config.width
     config = dataclasses.replace(config, schedule=schedule, width=width)
@@ -225,7 +236,8 @@ def run_training(args, judge: Judge) -> None:
     if final < best[0]:
         best = (final, n, state.policy)
     line = (
-        f"RESULT preset={args.preset} schedule={schedule} opt={args.optimizer} lr={args.lr:g} "
+        f"RESULT preset={args.preset} measurements={args.measurements} schedule={schedule} "
+        f"opt={args.optimizer} lr={args.lr:g} "
         f"decay={args.decay} final_lr={args.final_lr:g} warmup={args.warmup} width={width} "
         f"bias={args.output_bias} horizon={spec.horizon:g} curriculum={args.curriculum} "
         f"seed={args.seed} | train {train_seconds:.0f} s wall, {cpu_seconds:.0f} s CPU "
@@ -246,8 +258,9 @@ def run_training(args, judge: Judge) -> None:
 def run_evaluate(args, judge: Judge) -> None:
     """Ratios of policies saved by ``train --save`` (``--load PATH.final.eqx`` ...)."""
     config = training_config(args.preset, STUDY_PRESETS["full"])
+    names = tuple(args.measurements.split(",")) if args.measurements else config.names
     like = MLPPolicy(
-        judge.col, jax.random.PRNGKey(0), names=config.names, width=args.width or config.width
+        judge.col, jax.random.PRNGKey(0), names=names, width=args.width or config.width
     )
     for path in args.load:
         policy = eqx.tree_deserialise_leaves(path, like)
@@ -279,6 +292,7 @@ def main(argv=None) -> None:
     p.add_argument("--final-lr", type=float, default=1e-4)
     p.add_argument("--warmup", type=int, default=0)
     p.add_argument("--width", type=int, default=None)
+    p.add_argument("--measurements", default=None, help="NAME,NAME,...: train on these only")
     p.add_argument("--output-bias", choices=("nominal", "zero"), default="nominal")
     p.add_argument("--horizon", type=float, default=None)
     p.add_argument("--curriculum", default=None, help="T:N, the first N iterations at t_f = T")
