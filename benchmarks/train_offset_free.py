@@ -4,13 +4,17 @@ validation sequence (never the test sequence) against κ_sel.
     python -m benchmarks.train_offset_free evaluate                 # the untrained κ_of, by gain
     python -m benchmarks.train_offset_free train --out DIR [--iterations N --batch B ...]
     python -m benchmarks.train_offset_free evaluate --policy DIR/offset_free
+    python -m benchmarks.train_offset_free compare DIR1/offset_free DIR2/offset_free ...
 
 κ_of starts from the study's trained κ_sel network (results/paper/policies/sel) with two
 integrators on T̄21 (→ L_T) and T̄5 (→ V_B), their controlled variables read from all the
 temperatures. Every score is the cumulative objective (from t = 15 min) on
 ``dj.generate_sequence(dj.VALIDATION_SEED, col)`` (the study's settings) from the equimolar
 state: without noise and the mean over ``--n-noise`` held noise realisations, at the nominal
-plant and under the input-gain error [1.1, 0.9]. docs/offset_free.md reports the numbers.
+plant and under the input-gain error [1.1, 0.9]. ``compare`` scores saved policies over a
+wider set of mismatches (:data:`COMPARE_CASES`) as ratios to κ_mpc's objective on the same
+sequence (:data:`MPC_VALIDATION`, the study's NMPC without noise). docs/offset_free.md reports
+the numbers.
 """
 
 from __future__ import annotations
@@ -32,13 +36,30 @@ SEL = "results/paper/policies/sel"
 REGION = "results/paper/region/region.npz"
 NAMES = [f"T{i}" for i in range(1, 26)] + ["F", "TF", "qF"]
 GAIN = (1.1, 0.9)
+#: κ_mpc's cumulative objective on the validation sequence (docs/training.md, Tuning on the
+#: validation sequence; ``python benchmarks/tune_training.py mpc``).
+MPC_VALIDATION = 0.009316
+#: ``compare``'s cases: gain errors of the [0.9, 1.1]² grid's corners and an edge, and parameter
+#: mismatches (the column's α = 1.75 and holdups M0 = 0.5 kmol scaled).
+COMPARE_CASES = {
+    "nominal": None,
+    "g=[1.1,1.1]": dj.Mismatch(gain=(1.1, 1.1)),
+    "g=[1.1,0.9]": dj.Mismatch(gain=(1.1, 0.9)),
+    "g=[0.9,0.9]": dj.Mismatch(gain=(0.9, 0.9)),
+    "g=[0.9,1.1]": dj.Mismatch(gain=(0.9, 1.1)),
+    "g=[1.1,1.0]": dj.Mismatch(gain=(1.1, 1.0)),
+    "alpha x0.95": dj.Mismatch(params={"alpha": 1.75 * 0.95}),
+    "alpha x1.05": dj.Mismatch(params={"alpha": 1.75 * 1.05}),
+    "M0 x0.8": dj.Mismatch(params={"M0": 0.5 * 0.8}),
+}
 
 
-def initial_kappa_of(col, gain: float, init: str = "local", coupling: bool = True):
+def initial_kappa_of(col, gain: float, init: str = "local", coupling: bool = True, **kwargs):
     """κ_sel's network with two integrators (:func:`distil_jax.offset_free.offset_free_start`:
-    ``init`` "pair", T̄21 → L_T and T̄5 → V_B, or "local", the exact local method's)."""
+    ``init`` "pair", T̄21 → L_T and T̄5 → V_B, or "local", the exact local method's);
+    ``kwargs`` (``c_max``, ``integral_range``) go to it."""
     sel, _ = dj.load_policy(SEL, col)
-    return offset_free_start(sel, col, NAMES, cvs=init, gain=gain, coupling=coupling)
+    return offset_free_start(sel, col, NAMES, cvs=init, gain=gain, coupling=coupling, **kwargs)
 
 
 def scores(col, policy, sequence, n_noise: int) -> dict:
@@ -75,6 +96,22 @@ def _evaluate(args, col, sequence) -> None:
         )
 
 
+def _compare(args, col, sequence) -> None:
+    ts = jnp.asarray(np.append(np.arange(0.0, float(sequence.t_end), 0.5), sequence.t_end))
+    etas = noise_realisations(dj.NoiseModel(col), dj.VALIDATION_SEED, args.n_noise)
+    z0 = jnp.broadcast_to(col.initial_state(), (args.n_noise, col.n_states))
+    for path in args.policies:
+        policy = dj.load_policy(path, col)[0]
+        row = {}
+        for name, mismatch in COMPARE_CASES.items():
+            sol = dj.simulate(col, policy, col.initial_state(), sequence, ts, mismatch=mismatch)
+            row[name] = float(sol.cumulative_objective) / MPC_VALIDATION
+        for name, gain in (("nominal", None), ("g=[1.1,0.9]", jnp.asarray(GAIN))):
+            sol = dj.simulate_batch(col, policy, z0, sequence, ts, noise=etas, gain_error=gain)
+            row[f"noise {name}"] = float(np.mean(sol.cumulative_objective)) / MPC_VALIDATION
+        print(path, json.dumps({k: round(v, 3) for k, v in row.items()}), flush=True)
+
+
 def _train(args, col) -> None:
     region = dj.load_region(REGION, col)
     mismatch = dj.MismatchDistribution(gain_low=(0.9, 0.9), gain_high=(1.1, 1.1))
@@ -83,12 +120,14 @@ def _train(args, col) -> None:
         schedule=((args.iterations, args.batch),),
         horizon=args.horizon,
         learning_rate=args.learning_rate,
+        final_learning_rate=args.final_learning_rate,
         mismatch=mismatch,
     )
     if args.start:
         init = dj.load_policy(args.start, col)[0]
     else:
-        init = initial_kappa_of(col, args.gain, args.init, not args.no_coupling)
+        box = {"c_max": args.c_max, "integral_range": args.integral_range}
+        init = initial_kappa_of(col, args.gain, args.init, not args.no_coupling, **box)
     result = dj.train(
         col,
         config,
@@ -107,12 +146,15 @@ def _train(args, col) -> None:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("what", choices=["evaluate", "train"])
+    p.add_argument("what", choices=["evaluate", "train", "compare"])
+    p.add_argument("policies", nargs="*", help="compare: saved policies")
     p.add_argument("--policy", help="evaluate this saved policy (else the untrained κ_of)")
     p.add_argument("--gains", type=float, nargs="+", default=[1.0, 2.0, 4.0])
     p.add_argument("--gain", type=float, default=10.0, help="the initial integral gain")
     p.add_argument("--init", choices=["local", "pair"], default="local")
     p.add_argument("--no-coupling", action="store_true")
+    p.add_argument("--c-max", type=float, default=1.0, help="the integrators' clamp box")
+    p.add_argument("--integral-range", type=float, default=4.0, help="K starts as this / c_max")
     p.add_argument("--start", help="train on from this saved κ_of")
     p.add_argument("--n-noise", type=int, default=20)
     p.add_argument("--out", default="/tmp/kappa_of")
@@ -120,6 +162,9 @@ def main(argv=None) -> None:
     p.add_argument("--batch", type=int, default=4)
     p.add_argument("--horizon", type=float, default=20.0)
     p.add_argument("--learning-rate", type=float, default=1e-3)
+    p.add_argument(
+        "--final-learning-rate", type=float, default=None, help="decay to it geometrically"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true")
     args = p.parse_args(argv)
@@ -127,6 +172,10 @@ def main(argv=None) -> None:
     if args.what == "train":
         os.makedirs(args.out, exist_ok=True)
         _train(args, col)
+    elif args.what == "compare":
+        if not args.policies:
+            p.error("compare needs one or more saved policies")
+        _compare(args, col, dj.generate_sequence(dj.VALIDATION_SEED, col))
     else:
         _evaluate(args, col, dj.generate_sequence(dj.VALIDATION_SEED, col))
 
