@@ -38,8 +38,8 @@ def states(tmp_path_factory):
     return path
 
 
-# A worker: trains κ_all briefly (2-min horizon, minibatch 4) from the states in the file
-# argv[7] and writes what it ended with.
+# A worker: trains κ_all briefly (2-min horizon) from the states in the file argv[4] and writes
+# what it ended with. The CLI test below resumes a killed `train --processes 2` of these settings.
 WORKER = textwrap.dedent(
     """
     import json, sys
@@ -49,28 +49,17 @@ WORKER = textwrap.dedent(
     import distil_jax as dj
     from distil_jax import training
 
-    out, iterations, batch, ckpt, stop_at, resume, states = sys.argv[1:8]
+    out, iterations, batch, states = sys.argv[1:5]
     col = dj.Column()
     states = jax.numpy.asarray(np.load(states)["initial_states"])
     cfg = training.preset("all", horizon=2.0).with_overrides(
         iterations=int(iterations), batch=int(batch)
     )
-
-    def stop(phase, i, loss):
-        if i + 1 == int(stop_at):
-            raise KeyboardInterrupt
-
     rank = jax.process_index()
     try:
-        res = training.train(
-            col, cfg, states, seed=1, progress=False,
-            checkpoint_path=None if ckpt == "-" else ckpt, checkpoint_every=2,
-            resume=resume == "1", callback=stop if int(stop_at) else None,
-        )
+        res = training.train(col, cfg, states, seed=1, progress=False)
     except ValueError as err:
         record = {"error": str(err)}
-    except KeyboardInterrupt:
-        record = {"stopped": True}
     else:
         leaves = jax.tree_util.tree_leaves(res.policy)
         record = {
@@ -83,6 +72,7 @@ WORKER = textwrap.dedent(
         json.dump(record, f)
     """
 )
+ITERATIONS, BATCH = 4, 4
 
 
 def _run(tmp_path, states, *args, n=2):
@@ -98,12 +88,22 @@ def _run(tmp_path, states, *args, n=2):
     return [json.loads((tmp_path / f"rec.{r}.json").read_text()) for r in range(n)]
 
 
+# The tests of the uninterrupted two-process run share it: on one pytest-xdist worker
+# (--dist loadgroup), so that it is run once.
+ON_THE_TWO_PROCESS_RUN = pytest.mark.xdist_group("two_process_run")
+
+
+@pytest.fixture(scope="module")
+def two_processes(tmp_path_factory, states):
+    """The records of the two processes of an uninterrupted data-parallel training."""
+    return _run(tmp_path_factory.mktemp("two"), states, ITERATIONS, BATCH)
+
+
 @pytest.mark.slow
-def test_two_processes_train_like_one_and_resume_exactly(tmp_path, states):
-    for d in ("one", "two", "cut"):
-        (tmp_path / d).mkdir()
-    one = _run(tmp_path / "one", states, 4, 4, "-", 0, 0, n=1)
-    two = _run(tmp_path / "two", states, 4, 4, "-", 0, 0)
+@ON_THE_TWO_PROCESS_RUN
+def test_two_processes_train_like_one(tmp_path, states, two_processes):
+    one = _run(tmp_path, states, ITERATIONS, BATCH, n=1)
+    two = two_processes
     assert [r["joined"] for r in two] == [True, True] and one[0]["joined"] is False
     assert [(r["rank"], r["n"]) for r in two] == [(0, 2), (1, 2)]
     # every process ends with the same policy, to the bit
@@ -113,14 +113,6 @@ def test_two_processes_train_like_one_and_resume_exactly(tmp_path, states):
     np.testing.assert_allclose(two[0]["loss"], one[0]["loss"], rtol=1e-5)
     np.testing.assert_allclose(two[0]["params"], one[0]["params"], rtol=1e-5, atol=1e-6)
     assert two[0]["params"] != one[0]["params"]  # (not the same computation)
-
-    # killed after the checkpoint at iteration 2, resumed: bit-identical to the uninterrupted run
-    ckpt = tmp_path / "cut" / "run.ckpt"
-    stopped = _run(tmp_path / "cut", states, 4, 4, ckpt, 3, 0)
-    assert all(r.get("stopped") for r in stopped) and ckpt.exists()
-    resumed = _run(tmp_path / "cut", states, 4, 4, ckpt, 0, 1)
-    assert resumed[0]["params"] == two[0]["params"] == resumed[1]["params"]
-    assert resumed[0]["loss"] == two[0]["loss"]
 
 
 # A worker: one step whose minibatch (from 8 of the states in the file argv[2]) has a NaN
@@ -190,7 +182,7 @@ def test_a_failed_member_in_one_share_skips_the_step_on_every_process(tmp_path, 
 
 
 def test_minibatch_must_split_equally_between_processes(tmp_path, states):
-    recs = _run(tmp_path, states, 2, 3, "-", 0, 0)
+    recs = _run(tmp_path, states, 2, 3)
     for r in recs:
         assert "minibatch size(s) [3] are not multiples of the 2 processes" in r["error"]
 
@@ -324,7 +316,12 @@ if os.environ.get("DISTIL_JAX_PROCESS_ID") == "0":
 
 
 @pytest.mark.slow
-def test_cli_train_on_two_processes_dies_with_its_launcher_and_resumes(tmp_path, capfd, states):
+@ON_THE_TWO_PROCESS_RUN
+def test_cli_train_on_two_processes_dies_with_its_launcher_and_resumes_exactly(
+    tmp_path, capfd, states, two_processes
+):
+    import jax
+
     from distil_jax.policy_io import load_policy
     from distil_jax.training import checkpoint_progress
 
@@ -332,9 +329,10 @@ def test_cli_train_on_two_processes_dies_with_its_launcher_and_resumes(tmp_path,
     hooks.mkdir()
     run.mkdir()
     (hooks / "sitecustomize.py").write_text(HOLD_AT_SECOND_CHECKPOINT)
-    argv = ["train", "--preset", "all", "--out", str(run / "p"), "--iterations", "3"]
-    argv += ["--batch", "4", "--horizon", "2", "--checkpoint-every", "1", "--no-progress"]
-    argv += ["--processes", "2", "--region", str(states)]
+    # The settings of the two-process run (WORKER): the resumed run must end with its policy.
+    argv = ["train", "--preset", "all", "--out", str(run / "p"), "--iterations", str(ITERATIONS)]
+    argv += ["--batch", str(BATCH), "--horizon", "2", "--seed", "1", "--checkpoint-every", "1"]
+    argv += ["--no-progress", "--processes", "2", "--region", str(states)]
     launcher = subprocess.Popen(
         [sys.executable, "-m", "distil_jax.cli", *argv],
         env=dict(os.environ, PYTHONPATH=f"{hooks}{os.pathsep}{REPO}", HOLD_MARKER=str(marker)),
@@ -353,17 +351,21 @@ def test_cli_train_on_two_processes_dies_with_its_launcher_and_resumes(tmp_path,
         "p.ckpt",
         "p.lock",  # left by the killed launcher; the system released its lock
     ]
-    assert checkpoint_progress(str(run / "p.ckpt")) == (1, 3)
+    assert checkpoint_progress(str(run / "p.ckpt")) == (1, ITERATIONS)
     capfd.readouterr()
 
     assert main([*argv, "--resume"]) == 0
     lines = [ln for ln in capfd.readouterr().out.splitlines() if ln.startswith("{")]
     assert len(lines) == 1  # one summary: process 0's
     summary = json.loads(lines[0])
-    assert summary["iterations"] == 3 and summary["n_skipped"] == 0
+    assert summary["iterations"] == ITERATIONS and summary["n_skipped"] == 0
     meta = json.loads((run / "p.json").read_text())
     assert meta["extra"]["processes"] == 2
-    load_policy(str(run / "p"))
+    # Resumed from the first checkpoint: the uninterrupted run's policy, to the bit.
+    policy, _ = load_policy(str(run / "p"))
+    leaves = jax.tree_util.tree_leaves(policy)
+    params = np.concatenate([np.ravel(np.asarray(a)) for a in leaves]).tolist()
+    assert params == two_processes[0]["params"]
     assert sorted(p.name for p in run.iterdir() if not p.name.startswith(".")) == [
         "p.ckpt",
         "p.eqx",
