@@ -503,6 +503,31 @@ def test_learning_rate_decay_over_the_last_stage():
         TrainingConfig(final_learning_rate=0.0)
 
 
+def test_the_retrain_has_its_own_step_size_and_old_configs_read_the_same():
+    from distil_jax.training import TrainingConfig, learning_rate_at
+
+    base = TrainingConfig(l1=1e-3, schedule=((4, 1),), retrain_schedule=((6, 1), (4, 2)))
+    assert (
+        base.to_json().keys().isdisjoint({"retrain_learning_rate", "retrain_final_learning_rate"})
+    )
+    assert TrainingConfig.from_json(base.to_json()) == base
+    assert {learning_rate_at(base, i, phase=1) for i in range(10)} == {1e-3}  # the first phase's
+    cfg = TrainingConfig(
+        l1=1e-3,
+        schedule=((4, 1),),
+        retrain_schedule=((6, 1), (4, 2)),
+        retrain_learning_rate=1e-2,
+        retrain_final_learning_rate=1e-4,
+    )
+    assert {learning_rate_at(cfg, i) for i in range(4)} == {1e-3}  # the penalised phase unchanged
+    lrs = [learning_rate_at(cfg, i, phase=1) for i in range(10)]
+    assert lrs[:6] == [1e-2] * 6
+    np.testing.assert_allclose(lrs[9], 1e-4)
+    assert TrainingConfig.from_json(cfg.to_json()) == cfg
+    with pytest.raises(ValueError, match="retrain learning rate must be finite and > 0"):
+        TrainingConfig(retrain_learning_rate=-1.0)
+
+
 def test_a_given_policy_is_what_the_result_config_describes(column, states):
     # preset "sel" says T5/T10/T16/T21 at width 150; the policy given reads T1 at width 4.
     pol = MLPPolicy(column, jax.random.PRNGKey(3), names=["T1"], width=4)

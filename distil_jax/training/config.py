@@ -80,7 +80,8 @@ class TrainingConfig:
     - ``l1``, ``l2_mix``: the elastic net's λ1, λ2 (paper eq. elastic-reg; ``l1 = 0``: none).
       A penalised run with ``retrain`` is κ_reg's procedure: the measurements with
       |H| ≥ ``select_threshold`` are kept and the policy on them retrained without the penalty,
-      on ``retrain_schedule`` (None = ``schedule``).
+      on ``retrain_schedule`` (None = ``schedule``) at ``retrain_learning_rate`` decaying to
+      ``retrain_final_learning_rate`` (each None: the penalised phase's).
     - ``schedule``: ((iterations, n_s), ...) run in order, the paper's ((2000, 1), (750, 2)).
     - ``horizon``: t_f in minutes. ``learning_rate``: RMSProp's step size;
       ``final_learning_rate``: if given, the step size decays geometrically to it over the last
@@ -112,6 +113,8 @@ class TrainingConfig:
     replace: bool = True
     solver: SolverOptions = dataclasses.field(default_factory=SolverOptions)
     mismatch: MismatchDistribution | None = None
+    retrain_learning_rate: float | None = None
+    retrain_final_learning_rate: float | None = None
 
     def __post_init__(self):
         self._check()
@@ -139,11 +142,13 @@ class TrainingConfig:
             )
         if not 0 < self.learning_rate < math.inf:
             raise ValueError(f"the learning rate must be finite and > 0; got {self.learning_rate}.")
-        if self.final_learning_rate is not None and not 0 < self.final_learning_rate < math.inf:
-            raise ValueError(
-                "the final learning rate must be finite and > 0, or None; got "
-                f"{self.final_learning_rate}."
-            )
+        for what, lr in (
+            ("final learning rate", self.final_learning_rate),
+            ("retrain learning rate", self.retrain_learning_rate),
+            ("retrain final learning rate", self.retrain_final_learning_rate),
+        ):
+            if lr is not None and not (isinstance(lr, int | float) and 0 < lr < math.inf):
+                raise ValueError(f"the {what} must be finite and > 0, or None; got {lr!r}.")
         if self.disturbances not in ("levels", "nominal"):
             raise ValueError(
                 f"disturbances must be 'levels' or 'nominal'; got {self.disturbances!r}."
@@ -172,7 +177,15 @@ class TrainingConfig:
         if index == 0:
             return Phase(0, self.schedule, self.l1, self.l2_mix, *self._learning_rates)
         schedule = self.schedule if self.retrain_schedule is None else self.retrain_schedule
-        return Phase(1, schedule, 0.0, self.l2_mix, *self._learning_rates)
+        lr0, lr1 = self.retrain_learning_rate, self.retrain_final_learning_rate
+        return Phase(
+            1,
+            schedule,
+            0.0,
+            self.l2_mix,
+            self.learning_rate if lr0 is None else lr0,
+            self.final_learning_rate if lr1 is None else lr1,
+        )
 
     @property
     def _learning_rates(self) -> tuple[float, float | None]:
@@ -211,13 +224,17 @@ class TrainingConfig:
     # ------------------------------------------------------------------ files
     def to_json(self) -> dict:
         """The config as JSON-ready data (``solver``: its fields, solver and adjoint by name;
-        ``mismatch`` only if set, so nominal configs read as before it existed)."""
+        ``mismatch`` and the retrain's step sizes only if set, so configs without them read
+        as before those fields existed)."""
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["names"] = None if self.names is None else list(self.names)
         d["schedule"] = [list(s) for s in self.schedule]
         if self.retrain_schedule is not None:
             d["retrain_schedule"] = [list(s) for s in self.retrain_schedule]
         d["solver"] = _solver_to_json(self.solver)
+        for key in ("retrain_learning_rate", "retrain_final_learning_rate"):
+            if d[key] is None:  # files written before these fields existed read the same
+                del d[key]
         if self.mismatch is None:
             del d["mismatch"]
         else:
