@@ -36,6 +36,7 @@ Adam and other step-size schedules can be tried without a training-config field 
   penalty: with ``--preset reg``, κ_reg's retrain on a fixed selection (from a fresh
   initialisation, not the package's start from the penalised run's gains H; docs/training.md,
   κ_reg's procedure). ``evaluate`` needs it too for such a policy.
+- ``--no-noise``: train without measurement noise η (a diagnostic for the noisy presets).
 - ``--horizon``: t_f (minutes); ``--curriculum T:N``: the first N iterations on a T-minute horizon.
 - ``--validate-every N``: validate every N iterations and keep the best validated policy (the
   printed ``best`` line; the ``final`` line is the last iterate's).
@@ -189,6 +190,8 @@ def run_training(args, judge: Judge) -> None:
         # κ_reg's retrain alone: the policy on a fixed subset, without the penalty.
         names = tuple(args.measurements.split(","))
         config = dataclasses.replace(config, names=names, l1=0.0, retrain_schedule=None)
+    if args.no_noise:
+        config = dataclasses.replace(config, noise=False)
     if config.n_phases != 1:
         raise SystemExit(
             "train screens one-phase presets (all, all_nonoise, sel), or reg with --measurements."
@@ -239,7 +242,8 @@ def run_training(args, judge: Judge) -> None:
         f"RESULT preset={args.preset} measurements={args.measurements} schedule={schedule} "
         f"opt={args.optimizer} lr={args.lr:g} "
         f"decay={args.decay} final_lr={args.final_lr:g} warmup={args.warmup} width={width} "
-        f"bias={args.output_bias} horizon={spec.horizon:g} curriculum={args.curriculum} "
+        f"bias={args.output_bias} noise={config.noise} horizon={spec.horizon:g} "
+        f"curriculum={args.curriculum} "
         f"seed={args.seed} | train {train_seconds:.0f} s wall, {cpu_seconds:.0f} s CPU "
         f"({1e3 * cpu_seconds / n:.1f} ms/it CPU) "
         f"skipped {int(state.n_skipped)} | validation final {final:.4f} best {best[0]:.4f} "
@@ -293,6 +297,7 @@ def main(argv=None) -> None:
     p.add_argument("--warmup", type=int, default=0)
     p.add_argument("--width", type=int, default=None)
     p.add_argument("--measurements", default=None, help="NAME,NAME,...: train on these only")
+    p.add_argument("--no-noise", action="store_true", help="train without measurement noise")
     p.add_argument("--output-bias", choices=("nominal", "zero"), default="nominal")
     p.add_argument("--horizon", type=float, default=None)
     p.add_argument("--curriculum", default=None, help="T:N, the first N iterations at t_f = T")
