@@ -186,49 +186,62 @@ def _move_aside(out: str) -> None:
     log(f"earlier contents of {out} moved to {backup}")
 
 
-def _new_state(preset: ReproducePreset, seed: int) -> dict:
-    return {
-        "preset": preset.to_json(),
-        "seed": seed,
-        "version": __version__,
-        "started": datetime.datetime.now().isoformat(timespec="seconds"),
-        "elapsed_seconds": 0.0,
-    }
-
-
 def _prepare_dir(out: str, preset: ReproducePreset, seed: int, force: bool) -> dict:
-    """Create/validate ``out``; with ``force``, move earlier contents aside. Returns the state.
+    """Create/validate ``out`` for :func:`reproduce` (:func:`prepare_study_dir`)."""
+    check_output_dir(out, what="out")
+    want = {"preset": preset.to_json(), "seed": seed}
+    return prepare_study_dir(out, want, force, state_file="reproduce.json", study="study")
 
-    **Raises** ``UserInputError`` for a directory not made by :func:`reproduce`, one holding a
-    finished study, an unfinished run with other settings or a damaged ``reproduce.json``
+
+def prepare_study_dir(
+    out: str,
+    want: dict,
+    force: bool,
+    *,
+    state_file: str,
+    study: str,
+    made_by: str = "`distil-jax reproduce` or reproduce()",
+) -> dict:
+    """Create/validate a study's directory ``out``; with ``force``, move earlier contents aside.
+
+    ``want``: the settings a resume must match (recorded in ``out/<state_file>``, with the
+    version, start time and elapsed seconds); ``study`` and ``made_by`` name the study in
+    messages. Returns the state, new or resumed.
+
+    **Raises** ``UserInputError`` for a directory not made by the study, one holding a finished
+    study (``results.json``), an unfinished run with other settings or a damaged state file
     (each unless ``force``).
     """
-    check_output_dir(out, what="out")
     finished = os.path.exists(os.path.join(out, "results.json"))
-    state = _read_state(out, force)
-    same = (
-        state is not None and state.get("preset") == preset.to_json() and state.get("seed") == seed
-    )
+    state = _read_state(out, force, state_file, made_by)
     if force and os.path.isdir(out) and os.listdir(out):
         _move_aside(out)
         state = None
     elif finished:
         raise UserInputError(
-            f"{out} already holds a finished study (results.json); use force=True to run again "
-            "(the earlier results are kept under previous/)."
+            f"{out} already holds a finished {study} (results.json); use force=True to run "
+            "again (the earlier results are kept under previous/)."
         )
-    elif state is not None and not same:
+    elif state is not None and {k: state.get(k) for k in want} != want:
+        recorded = ", ".join(
+            f"{k} {state[k].get('name') if isinstance(state.get(k), dict) else state.get(k)}"
+            for k in want
+        )
         raise UserInputError(
-            f"{out} holds an unfinished run with other settings (preset "
-            f"{state['preset'].get('name')}, seed {state.get('seed')}); resume it with those "
-            "settings or use force=True."
+            f"{out} holds an unfinished {study} with other settings ({recorded}); resume it "
+            "with those settings or use force=True."
         )
     os.makedirs(out, exist_ok=True)
     if state is None:
-        state = _new_state(preset, seed)
-        atomic_write(os.path.join(out, "reproduce.json"), json.dumps(state, indent=2))
-    elif same:
-        log(f"resuming the unfinished run in {out}")
+        state = {
+            **want,
+            "version": __version__,
+            "started": datetime.datetime.now().isoformat(timespec="seconds"),
+            "elapsed_seconds": 0.0,
+        }
+        atomic_write(os.path.join(out, state_file), json.dumps(state, indent=2))
+    else:
+        log(f"resuming the unfinished {study} in {out}")
     return state
 
 

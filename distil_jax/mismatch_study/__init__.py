@@ -46,7 +46,6 @@ paper study's and were chosen on the validation sequence (docs/training.md).
 
 from __future__ import annotations
 
-import datetime
 import json
 import os
 import time
@@ -55,7 +54,6 @@ import numpy as np
 
 from .._io import atomic_write, check_output_dir, output_lock
 from .._study_jobs import _LOAD_ERRORS, _set_aside
-from .._version import __version__
 from .._workers import Job, run_jobs
 from ..column import Column
 from ..errors import UserInputError, check_seed
@@ -138,43 +136,19 @@ def _jobs(run: MismatchRun) -> list[Job]:
 
 
 def _prepare(out: str, preset: MismatchPreset, seed: int, source: str, force: bool) -> dict:
-    """Create/validate ``out``; returns its state (``mismatch.json``).
+    """Create/validate ``out``; returns its state (``mismatch.json``;
+    :func:`distil_jax.reproduce.prepare_study_dir`, whose errors it raises)."""
+    from ..reproduce import prepare_study_dir
 
-    **Raises** UserInputError for a directory not made by this study, a finished one (unless
-    ``force``), an unfinished one of other settings or with a damaged ``mismatch.json``.
-    """
-    from ..reproduce import _move_aside, _read_state
-
-    state_path = os.path.join(out, "mismatch.json")
     want = {"preset": preset.to_json(), "seed": seed, "source": source}
-    state = _read_state(out, force, "mismatch.json", "the mismatch study")
-    finished = os.path.exists(os.path.join(out, "results.json"))
-    if force and os.path.isdir(out) and os.listdir(out):
-        _move_aside(out)
-        state = None
-    elif finished:
-        raise UserInputError(
-            f"{out} already holds a finished mismatch study (results.json); use force=True to "
-            "run again (the earlier results are kept under previous/)."
-        )
-    elif state is not None and {k: state.get(k) for k in want} != want:
-        raise UserInputError(
-            f"{out} holds an unfinished mismatch study with other settings (preset "
-            f"{state['preset'].get('name')}, seed {state.get('seed')}, source "
-            f"{state.get('source')}); resume it with those settings or use force=True."
-        )
-    os.makedirs(out, exist_ok=True)
-    if state is None:
-        state = {
-            **want,
-            "version": __version__,
-            "started": datetime.datetime.now().isoformat(timespec="seconds"),
-            "elapsed_seconds": 0.0,
-        }
-        atomic_write(state_path, json.dumps(state, indent=2))
-    else:
-        log(f"resuming the unfinished mismatch study in {out}")
-    return state
+    return prepare_study_dir(
+        out,
+        want,
+        force,
+        state_file="mismatch.json",
+        study="mismatch study",
+        made_by="the mismatch study",
+    )
 
 
 def _check_source(source: str, column: Column) -> None:
