@@ -226,40 +226,49 @@ def _checkpoint_problem(path: str, config, seed: int) -> str | None:
     return None
 
 
-def _train_policy(run: StudyRun, name: str) -> float:
-    """Job: train policy ``name`` (resuming its checkpoint) and save it; returns the seconds."""
+def train_and_save(
+    column, config, region, path: str, *, seed: int, progress, extra: dict, policy=None
+) -> float:
+    """Train ``config`` on ``region``'s initial states and noise (from ``policy`` if given),
+    resuming ``path``.ckpt, and save the result at ``path`` with ``extra`` and the training's
+    wall seconds; the checkpoint is then removed. Returns the seconds."""
     from .policy_io import save_training_result
-    from .region import load_region
     from .training import train
 
-    region = load_region(run.path(REGION), run.column)
-    path = run.path("policies", name)
     ckpt = path + ".ckpt"
     tic = time.perf_counter()
     result = train(
-        run.column,
-        training_config(name, run.preset),
+        column,
+        config,
         region.initial_states,
-        seed=run.seed,
+        seed=seed,
         noise_set=region.noise,
         checkpoint_path=ckpt,
         resume=os.path.exists(ckpt),
-        progress=run.progress,
+        progress=progress,
+        policy=policy,
     )
     seconds = time.perf_counter() - tic
-    save_training_result(
-        path,
-        result,
-        column=run.column,
-        extra={
-            "region": REGION,
-            "reproduce_preset": run.preset.name,
-            "train_wall_seconds": seconds,
-        },
-    )
+    extra = {**extra, "train_wall_seconds": seconds}
+    save_training_result(path, result, plant=column, extra=extra)
     if os.path.exists(ckpt):
         os.unlink(ckpt)  # the saved policy supersedes it
     return seconds
+
+
+def _train_policy(run: StudyRun, name: str) -> float:
+    """Job: train policy ``name`` (resuming its checkpoint) and save it; returns the seconds."""
+    from .region import load_region
+
+    return train_and_save(
+        run.column,
+        training_config(name, run.preset),
+        load_region(run.path(REGION), run.column),
+        run.path("policies", name),
+        seed=run.seed,
+        progress=run.progress,
+        extra={"region": REGION, "reproduce_preset": run.preset.name},
+    )
 
 
 def load_policies(run: StudyRun) -> tuple[dict, dict]:

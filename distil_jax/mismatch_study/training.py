@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import time
 
 from .._study_jobs import _checkpoint_problem, _set_aside
 from ..offset_free import default_names
@@ -143,15 +142,13 @@ def _set_aside_policy(run: MismatchRun, name: str, why: str) -> None:
 
 def _train(run: MismatchRun, name: str) -> float:
     """Job: train policy ``name`` (resuming its checkpoint) and save it; returns the seconds."""
+    from .._study_jobs import train_and_save
     from ..offset_free import offset_free_start
-    from ..policy_io import load_policy, save_training_result
+    from ..policy_io import load_policy
     from ..region import load_region
-    from ..training import train
 
-    region = load_region(os.path.join(run.source, "region", "region.npz"), run.column)
     path = run.path("policies", name)
     os.makedirs(os.path.dirname(path), exist_ok=True)
-    ckpt = path + ".ckpt"
     config = training_config(name, run)
     init = None
     if name == "offset_free_warmup":
@@ -159,24 +156,16 @@ def _train(run: MismatchRun, name: str) -> float:
         init = offset_free_start(sel, run.column, config.names, gain=run.preset.of_gain)
     elif name == "offset_free":
         init = load_policy(run.path("policies", "offset_free_warmup"), run.column)[0]
-    tic = time.perf_counter()
-    result = train(
+    return train_and_save(
         run.column,
         config,
-        region.initial_states,
+        load_region(os.path.join(run.source, "region", "region.npz"), run.column),
+        path,
         seed=run.seed,
-        noise_set=region.noise,
-        checkpoint_path=ckpt,
-        resume=os.path.exists(ckpt),
         progress=run.progress,
+        extra={"mismatch_preset": run.preset.name},
         policy=init,
     )
-    seconds = time.perf_counter() - tic
-    extra = {"mismatch_preset": run.preset.name, "train_wall_seconds": seconds}
-    save_training_result(path, result, plant=run.column, extra=extra)
-    if os.path.exists(ckpt):
-        os.unlink(ckpt)
-    return seconds
 
 
 def _train_sweep(run: MismatchRun, name: str) -> None:
