@@ -271,6 +271,23 @@ def test_cli_simulate_with_mpc_and_unknown_controller(tmp_path, capsys):
     assert "neither 'mpc'" in capsys.readouterr().err
 
 
+@pytest.fixture
+def default_sigint():
+    """Python's default SIGINT handler, the signal unblocked in this thread, for the test; what
+    was there before is put back. The NMPC's interrupt handling acts under that handler only,
+    and another test or library in the same pytest worker may have left a different handler or
+    mask behind (CI saw both Ctrl-C tests fail on one worker in a run where they pass alone)."""
+    import signal
+
+    handler = signal.getsignal(signal.SIGINT)
+    mask = signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, handler if handler is not None else signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+
+
+@pytest.mark.usefixtures("default_sigint")
 def test_ctrl_c_during_a_solve_stops_the_run(col):
     """CasADi turns a SIGINT inside IPOPT into a failed solve; the NMPC re-raises it instead
     (a Ctrl-C must not become a held input and a silently altered result)."""
@@ -298,6 +315,7 @@ def test_ctrl_c_during_a_solve_stops_the_run(col):
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
+@pytest.mark.usefixtures("default_sigint")
 def test_ctrl_c_that_casadi_turns_into_a_runtime_error_still_stops_the_run():
     import signal
 
