@@ -187,6 +187,8 @@ def training_config(name: str, preset: ReproducePreset):
         if preset.reg_schedule is not None:
             overrides["schedule"] = preset.reg_schedule
             overrides["retrain_schedule"] = preset.reg_retrain_schedule or preset.schedule
+        if preset.reg_retrain_learning_rate is not None:
+            overrides["retrain_learning_rate"] = preset.reg_retrain_learning_rate
     return training_preset(name, **overrides)
 
 

@@ -29,17 +29,17 @@ study (``results.json``) is refused unless ``force=True``; then its contents are
 ``out/previous/<timestamp>/`` and the study starts afresh.
 
 **Presets** (:data:`PRESETS`; docs/training.md, The study's preset). ``full`` is the study:
-100-change sequences, a 1000-point region, 3000 + 1000 iterations with minibatches of 4 then 8
-at RMSProp's step size 1e-2 (``learning_rate``), decaying to 1e-4 over the last stage, 100 noise
-and 20 extreme-noise realisations. κ_reg is penalised with λ1 = 0.001 (``reg_l1``) rather than
-the paper's 0.01, with which no measurement is selected, for 2000 + 750 iterations
-(``reg_schedule``) at the step size 1e-3 (``reg_learning_rate``: λ1 is set against RMSProp's noise
-floor, which grows with the step size); its unpenalised retrain on the selected measurements runs
-``reg_retrain_schedule`` (10000 + 2000) at the same step size. results.md states the deviation.
-The choices were made on the validation sequence (docs/training.md, Tuning on the validation
-sequence). ``quick`` (CI and a
-first look, labelled in every output) uses 8-change sequences, a 300-point region and 40 + 10
-iterations.
+100-change sequences, a 1000-point region, 100 noise and 20 extreme-noise realisations. κ_all,
+κ_all^no-noise and κ_sel train 3000 + 1000 iterations with minibatches of 4 then 8 at RMSProp's
+step size 1e-2 (``learning_rate``), decaying to 1e-4 (``final_learning_rate``) over the last
+stage. κ_reg is penalised with λ1 = 0.001 (``reg_l1``) rather than the paper's 0.01, with
+which no measurement is selected, for 2000 + 750 iterations (``reg_schedule``) at the step size
+1e-3 (``reg_learning_rate``: λ1 is set against RMSProp's noise floor, which grows with the step
+size); its unpenalised retrain on the selected measurements runs ``reg_retrain_schedule``
+(3000 + 1000) at 1e-2 (``reg_retrain_learning_rate``), decaying to 1e-4. results.md states the
+deviation. The choices were made on the validation sequence (docs/training.md, Tuning on the
+validation sequence). ``quick`` (CI and a first look, labelled in every output) uses 8-change
+sequences, a 300-point region and 40 + 10 iterations for every policy.
 """
 
 from __future__ import annotations
@@ -104,7 +104,9 @@ class ReproducePreset:
     reg_schedule: tuple[tuple[int, int], ...] | None = ((2000, 4), (750, 8))
     # κ_reg's step size (both phases) and its retrain; None = ``learning_rate``, ``schedule``.
     reg_learning_rate: float | None = 1e-3
-    reg_retrain_schedule: tuple[tuple[int, int], ...] | None = ((10000, 4), (2000, 8))
+    reg_retrain_schedule: tuple[tuple[int, int], ...] | None = ((3000, 4), (1000, 8))
+    # κ_reg's retrain step size, decaying to ``final_learning_rate``; None = ``reg_learning_rate``.
+    reg_retrain_learning_rate: float | None = 1e-2
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
@@ -128,6 +130,7 @@ PRESETS = {
         reg_schedule=None,
         reg_learning_rate=None,
         reg_retrain_schedule=None,
+        reg_retrain_learning_rate=None,
     ),
 }
 

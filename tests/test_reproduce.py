@@ -199,7 +199,7 @@ def test_bad_out_is_refused(tmp_path, capsys):
     assert rc == 2 and "not a directory" in capsys.readouterr().err
 
 
-def test_the_full_study_trains_reg_with_a_short_penalty_and_a_full_retrain():
+def test_the_full_studys_policies_take_their_own_settings():
     from distil_jax.reproduce import PRESETS, training_config
 
     full = PRESETS["full"]
@@ -207,6 +207,11 @@ def test_the_full_study_trains_reg_with_a_short_penalty_and_a_full_retrain():
     assert reg.l1 == full.reg_l1 and reg.schedule == full.reg_schedule
     assert reg.phase_schedule(1) == full.reg_retrain_schedule
     assert reg.learning_rate == full.reg_learning_rate != full.learning_rate
+    # The retrain at its own step size, decaying to the study's final one.
+    retrain = reg.phase(1)
+    assert full.reg_retrain_learning_rate not in (None, full.reg_learning_rate)
+    assert retrain.learning_rate == full.reg_retrain_learning_rate
+    assert retrain.final_learning_rate == full.final_learning_rate
     for name in ("all", "all_nonoise", "sel"):
         cfg = training_config(name, full)
         assert cfg.schedule == full.schedule and cfg.l1 == 0
