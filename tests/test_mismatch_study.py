@@ -179,6 +179,33 @@ def test_quick_study_end_to_end_resumes_and_keeps_results(tmp_path, capsys, monk
     assert again["controllers"]["mpc"][g]["no_noise"] == mpc[g]["no_noise"]
     damaged = list((out / "previous").glob("damaged-*/evaluations/nmpc/*.npz"))
     assert len(damaged) == 1  # set aside, not deleted
+
+    # The source study changed (here its κ_sel): what was made from it is redone, the rest is
+    # kept: the NMPC runs and what took only its region.
+    import shutil
+
+    from distil_jax.mismatch_study import _check_checkpoints
+    from distil_jax.mismatch_study.training import source_digests
+
+    source2 = tmp_path / "source2"
+    for part in ("policies", "region"):
+        shutil.copytree(os.path.join(SOURCE, part), source2 / part)
+    for ext in (".eqx", ".json"):
+        shutil.copy(out / "policies" / f"sel_robust{ext}", source2 / "policies" / f"sel{ext}")
+    run2 = MismatchRun(str(out), str(source2), col, MISMATCH_PRESETS["quick"], 0, False)
+    redo = {j.name for j in _jobs(run2)}
+    assert {"train offset_free_warmup", "train offset_free", "evaluate sel"} <= redo
+    assert {"evaluate offset_free", "evaluate sel_robust"} & redo == {"evaluate offset_free"}
+    assert not any(n.startswith("evaluate nmpc/") or n == "evaluate all" for n in redo)
+    assert "train sel_robust" not in redo and (out / "policies" / "sel_robust.eqx").is_file()
+    assert not (out / "policies" / "offset_free.eqx").exists()  # set aside under previous/
+    (out / "policies" / "reg_robust.ckpt").write_bytes(b"a checkpoint")
+    state = json.loads((out / "mismatch.json").read_text())
+    _check_checkpoints(run2, state)  # a checkpoint does not say its source: set aside
+    assert not (out / "policies" / "reg_robust.ckpt").exists()
+    recorded = json.loads((out / "mismatch.json").read_text())["source_digests"]
+    assert recorded == source_digests(str(source2)) != source_digests(SOURCE)
+
     with pytest.raises(UserInputError, match="other settings"):
         os.unlink(out / "results.json")
         mismatch_study(out, quick=True, seed=1, source=SOURCE, progress=False, workers=1)
@@ -186,6 +213,6 @@ def test_quick_study_end_to_end_resumes_and_keeps_results(tmp_path, capsys, monk
     # force starts afresh, moving everything there to previous/<time>/ (nothing is deleted).
     _prepare(str(out), MISMATCH_PRESETS["quick"], 1, SOURCE, force=True)
     moved = [p for p in (out / "previous").iterdir() if not p.name.startswith("damaged-")]
-    assert len(moved) == 1 and (moved[0] / "policies" / "offset_free.eqx").is_file()
+    assert len(moved) == 1 and (moved[0] / "policies" / "sel_robust.eqx").is_file()
     state = json.loads((out / "mismatch.json").read_text())
     assert state["seed"] == 1 and not (out / "policies").exists()

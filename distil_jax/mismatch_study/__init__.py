@@ -84,6 +84,7 @@ from .training import (
     _sweep_selection,
     _train,
     _train_sweep,
+    source_digests,
     training_config,
 )
 
@@ -149,6 +150,23 @@ def _prepare(out: str, preset: MismatchPreset, seed: int, source: str, force: bo
         study="mismatch study",
         made_by="the mismatch study",
     )
+
+
+def _check_checkpoints(run: MismatchRun, state: dict) -> None:
+    """Set aside every training checkpoint when the source study is not the one the last run
+    read (:func:`~distil_jax.mismatch_study.training.source_digests`), and record it: a
+    checkpoint does not say what it was started from. Saved policies and evaluations carry
+    their own record."""
+    digests = source_digests(run.source)
+    if state.get("source_digests") == digests:
+        return
+    for root, _, files in os.walk(run.path("policies")):
+        for f in sorted(files):
+            if f.endswith(".ckpt"):
+                rel = os.path.relpath(os.path.join(root, f), run.out)
+                _set_aside(run, rel, f"may be of another source study than {run.source}")
+    state["source_digests"] = digests
+    atomic_write(run.path("mismatch.json"), json.dumps(state, indent=2))
 
 
 def _check_source(source: str, column: Column) -> None:
@@ -238,6 +256,7 @@ def mismatch_study(
         state = _prepare(out, preset, seed, source, force)
         run = MismatchRun(out, source, column, preset, seed, progress and workers == 1)
         tic = time.perf_counter()
+        _check_checkpoints(run, state)
         _write_sequence(run)
         run_jobs(_jobs(run), workers, log=log)
         from .report import write_results

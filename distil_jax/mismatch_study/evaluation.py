@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from .._io import atomic_file
-from .._study_jobs import output_ready
+from .._study_jobs import _LOAD_ERRORS, output_ready
 from .plan import (
     _TRACED,
     SOURCE_POLICIES,
@@ -60,7 +60,11 @@ def _evaluate_policy(run: MismatchRun, name: str, trained: str | None = None) ->
     ts = jnp.asarray(_save_times(seq, 0.5))
     noise = np.concatenate([np.zeros((1, run.column.n_measurements)), _noise(run, n_noise)])
     z0 = jnp.broadcast_to(run.column.initial_state(), (noise.shape[0], run.column.n_states))
-    metrics: dict[str, Any] = {"cases": {}, "measurements": list(policy.measurement_names)}
+    metrics: dict[str, Any] = {
+        "cases": {},
+        "measurements": list(policy.measurement_names),
+        "policy_sha256": _policy_digest(_evaluated_policy(run, name)),
+    }
     traces = {"t": np.asarray(ts)}
     for case in cases:
         sol = simulate_batch(
@@ -155,10 +159,37 @@ def _load_evaluation(path: str) -> tuple[dict, dict]:
     return metrics, traces
 
 
+def _evaluated_policy(run: MismatchRun, key: str) -> str | None:
+    """The saved policy evaluation ``key`` runs (None for an NMPC's)."""
+    if key.startswith("nmpc/"):
+        return None
+    if key in SOURCE_POLICIES:
+        return os.path.join(run.source, "policies", key)
+    if key.startswith("sweep/"):
+        return run.path("policies", key + "_retrain") if _sweep_selection(run, key) else None
+    return run.path("policies", key)
+
+
+def _policy_digest(path: str | None) -> str | None:
+    from ..policy_io import read_metadata
+
+    return None if path is None else read_metadata(path)["leaves_sha256"]
+
+
 def _evaluation_ready(run: MismatchRun, key: str, redone: set) -> bool:
-    """Whether evaluation ``key`` loads and is not of a policy retrained in this run."""
+    """Whether evaluation ``key`` loads and is of the policy saved now (its weights' digest),
+    not of one retrained in this run or replaced since (a source policy, too)."""
+    path = _evaluation_path(run, key)
     stale = "is of an earlier policy" if key in redone else None
-    return output_ready(run, _evaluation_path(run, key), _load_evaluation, stale)
+    if stale is None and os.path.exists(path) and not key.startswith("nmpc/"):
+        try:
+            metrics, _ = _load_evaluation(path)
+        except _LOAD_ERRORS:
+            pass  # set aside by output_ready
+        else:
+            if metrics.get("policy_sha256") != _policy_digest(_evaluated_policy(run, key)):
+                stale = "is of another policy than the one saved now"
+    return output_ready(run, path, _load_evaluation, stale)
 
 
 def _evaluate_sweep_or_policy(run: MismatchRun, name: str) -> dict:
@@ -166,7 +197,8 @@ def _evaluate_sweep_or_policy(run: MismatchRun, name: str) -> dict:
     if name.startswith("sweep/"):
         selected = _sweep_selection(run, name)
         if not selected:
-            return _save_evaluation(run, name, {"cases": {}, "measurements": []}, {})
+            metrics = {"cases": {}, "measurements": [], "policy_sha256": None}
+            return _save_evaluation(run, name, metrics, {})
         return _evaluate_policy(run, name, name + "_retrain")
     return _evaluate_policy(run, name)
 

@@ -8,7 +8,7 @@ import os
 
 from .._study_jobs import _checkpoint_problem, _set_aside
 from ..offset_free import default_names
-from .plan import MismatchPreset, MismatchRun
+from .plan import SOURCE_POLICIES, MismatchPreset, MismatchRun
 
 
 def _distribution(preset: MismatchPreset):
@@ -60,6 +60,8 @@ def training_config(name: str, run: MismatchRun):
             retrain=False,
             schedule=p.sweep_schedule or base.schedule,
             retrain_schedule=None,
+            retrain_learning_rate=None,
+            retrain_final_learning_rate=None,
             mismatch=mm,
         )
     base = paper_config("sel", paper)
@@ -99,6 +101,37 @@ def _sweep_selection(run: MismatchRun, penalised: str) -> tuple[str, ...]:
     return tuple(policy.measurement_names[i] for i in keep)
 
 
+def source_digests(source: str) -> dict[str, str]:
+    """What the study takes from its ``source`` study, by content: the SHA-256 of its region's
+    initial states and noise (``region``; what the trainings read, not the file, which also
+    holds the region run's timings) and the weights' SHA-256 of each source policy (by name)."""
+    import hashlib
+
+    import numpy as np
+
+    from ..policy_io import read_metadata
+
+    h = hashlib.sha256()
+    with np.load(os.path.join(source, "region", "region.npz"), allow_pickle=False) as f:
+        for key in ("initial_states", "noise"):
+            a = np.ascontiguousarray(f[key])
+            h.update(f"{key}{a.dtype.str}{a.shape}".encode())
+            h.update(a.tobytes())
+    out = {"region": h.hexdigest()}
+    for name in SOURCE_POLICIES:
+        out[name] = read_metadata(os.path.join(source, "policies", name))["leaves_sha256"]
+    return out
+
+
+def source_inputs(run: MismatchRun, name: str) -> dict[str, str]:
+    """The parts of the source study (:func:`source_digests`) the training of policy ``name``
+    reads: every training its region's initial states and noise, κ_of's warm-up also κ_sel
+    (its start)."""
+    digests = source_digests(run.source)
+    keys = ("region", "sel") if name == "offset_free_warmup" else ("region",)
+    return {k: digests[k] for k in keys}
+
+
 def _source_policy(run: MismatchRun, name: str):
     from ..policy_io import load_policy
 
@@ -116,11 +149,19 @@ def _policy_ready(run: MismatchRun, name: str) -> bool:
     if status == "saved":
         meta = read_metadata(run.path(rel))
         saved = TrainingConfig.from_json(meta["training_config"]).to_json()
-        if saved == training_config(name, run).to_json() and meta.get("seed") == run.seed:
+        made_from = meta.get("extra", {}).get("source")
+        if saved != training_config(name, run).to_json() or meta.get("seed") != run.seed:
+            status = "other"
+        elif made_from != source_inputs(run, name):
+            status = "other source"
+        else:
             return True
-        status = "other"
-    if status in ("damaged", "other"):
-        why = "does not verify" if status == "damaged" else "was trained with other settings"
+    if status in ("damaged", "other", "other source"):
+        why = {
+            "damaged": "does not verify",
+            "other": "was trained with other settings",
+            "other source": f"was trained from another source study than {run.source}",
+        }[status]
         _set_aside_policy(run, name, why)
     ckpt = rel + ".ckpt"
     if os.path.exists(run.path(ckpt)):
@@ -163,7 +204,7 @@ def _train(run: MismatchRun, name: str) -> float:
         path,
         seed=run.seed,
         progress=run.progress,
-        extra={"mismatch_preset": run.preset.name},
+        extra={"mismatch_preset": run.preset.name, "source": source_inputs(run, name)},
         policy=init,
     )
 
