@@ -1,13 +1,14 @@
 """κ_reg by the package's own procedure (``dj.train``), with the study's retrain or with the
 retrain at its own step size; prints the validation ratio (a script, not a test).
 
-    python benchmarks/reg_retrain.py --retrain study [--seed 0] [--save PATH] [--test]
-    python benchmarks/reg_retrain.py --retrain fast  [--seed 0] [--save PATH] [--test]
+    python benchmarks/reg_retrain.py --retrain earlier [--seed 0] [--save PATH] [--test]
+    python benchmarks/reg_retrain.py --retrain fast    [--seed 0] [--save PATH] [--test]
 
-``study``: ``distil_jax.reproduce.training_config("reg", PRESETS["full"])`` as it is (the
-retrain on 10000 + 2000 iterations at 1e-3 decaying to 1e-4). ``fast``: the same penalised
-phase and selection, then the retrain on 3000 + 1000 iterations (n_s = 4, 8) at 1e-2 decaying
-to 1e-4 (``TrainingConfig.retrain_learning_rate``), κ_sel's settings. Both train on the
+Both run ``distil_jax.reproduce.training_config("reg", PRESETS["full"])``'s penalised phase and
+selection. ``fast``: then its retrain, 3000 + 1000 iterations (n_s = 4, 8) at 1e-2 decaying to
+1e-4 (``TrainingConfig.retrain_learning_rate``; the study's since it was adopted).
+``earlier``: the retrain the study used before, 10000 + 2000 iterations at the penalised phase's
+1e-3 decaying to 1e-4. Both train on the
 committed region (``results/paper/region/region.npz``). The ratio is the cumulative objective
 (no noise, from the equimolar start, from t = 15 min) over κ_mpc's on the validation sequence
 (0.009316; docs/training.md, Tuning on the validation sequence); ``--test`` also prints it on the
@@ -23,37 +24,42 @@ import json
 import time
 
 import jax.numpy as jnp
-import numpy as np
 
 import distil_jax as dj
 from distil_jax.policy_io import save_training_result
 from distil_jax.reproduce import PRESETS, training_config
+from distil_jax.studies import _save_times
 
 MPC_VALIDATION = 0.009316
-FAST = {
-    "retrain_schedule": ((3000, 4), (1000, 8)),
-    "retrain_learning_rate": 1e-2,
-    "retrain_final_learning_rate": 1e-4,
+RETRAINS = {
+    "fast": {
+        "retrain_schedule": ((3000, 4), (1000, 8)),
+        "retrain_learning_rate": 1e-2,
+        "retrain_final_learning_rate": 1e-4,
+    },
+    "earlier": {
+        "retrain_schedule": ((10000, 4), (2000, 8)),
+        "retrain_learning_rate": None,
+        "retrain_final_learning_rate": None,
+    },
 }
 
 
 def ratio(col, policy, sequence, reference: float) -> float:
-    ts = jnp.asarray(np.append(np.arange(0.0, float(sequence.t_end), 0.5), sequence.t_end))
+    ts = jnp.asarray(_save_times(sequence, 0.5))
     sol = dj.simulate(col, policy, col.initial_state(), sequence, ts)
     return float(sol.cumulative_objective) / reference
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--retrain", choices=("study", "fast"), required=True)
+    p.add_argument("--retrain", choices=tuple(RETRAINS), required=True)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save", default=None, help="save the trained policy at this path")
     p.add_argument("--test", action="store_true", help="also the test ratio (reporting only)")
     args = p.parse_args(argv)
     col = dj.Column()
-    config = training_config("reg", PRESETS["full"])
-    if args.retrain == "fast":
-        config = dataclasses.replace(config, **FAST)
+    config = dataclasses.replace(training_config("reg", PRESETS["full"]), **RETRAINS[args.retrain])
     region = dj.load_region("results/paper/region/region.npz", col)
     tic = time.process_time()
     result = dj.train(

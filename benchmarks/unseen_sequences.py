@@ -69,15 +69,6 @@ def policy_objectives(study: str, seed: int) -> dict[str, float]:
     return out
 
 
-def _pin(core: multiprocessing.Queue) -> None:
-    cpu = core.get()
-    if hasattr(os, "sched_setaffinity"):
-        try:
-            os.sched_setaffinity(0, {cpu})
-        except OSError:
-            pass
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--study", action="append", help="default: results/paper")
@@ -97,13 +88,15 @@ def main(argv=None) -> int:
         if not os.path.isdir(os.path.join(study, "policies")):
             p.error(f"--study {study} has no policies/: give a finished reproduce directory.")
 
+    from distil_jax.studies import _one_core_worker
+
     ctx = multiprocessing.get_context("spawn")
     cores = ctx.Queue()
     available = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [0]
     for i in range(args.workers):
         cores.put(available[i % len(available)])
     with concurrent.futures.ProcessPoolExecutor(
-        args.workers, mp_context=ctx, initializer=_pin, initargs=(cores,)
+        args.workers, mp_context=ctx, initializer=_one_core_worker, initargs=(cores,)
     ) as pool:
         mpc = {s: (J, wall) for s, J, wall in pool.map(mpc_objective, seeds)}
     for study in studies:

@@ -199,7 +199,7 @@ def test_bad_out_is_refused(tmp_path, capsys):
     assert rc == 2 and "not a directory" in capsys.readouterr().err
 
 
-def test_the_full_studys_policies_take_their_own_settings():
+def test_the_full_study_trains_reg_with_a_short_penalty_and_a_faster_retrain():
     from distil_jax.reproduce import PRESETS, training_config
 
     full = PRESETS["full"]
