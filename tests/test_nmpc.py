@@ -145,6 +145,24 @@ def test_closed_loop_from_equimolar_reaches_specs_within_30_min(nmpc, col):
     assert s["wall_time_p95"] >= s["wall_time_median"] > 0
 
 
+def test_dual_warm_start_gives_the_same_inputs_in_fewer_iterations(col, z_ss):
+    # From the steady state, all three disturbances step to their range ends: 20 solves, each
+    # warm-started from the previous one. Starting IPOPT from the shifted multipliers as well
+    # must not change the solutions (beyond IPOPT's tolerance) and must save iterations.
+    runs = {}
+    for dual in (False, True):
+        ctrl = NMPC(col, dual_warm_start=dual)
+        res = simulate_sampled(col, ctrl, D_STEP, z_ss, 10.0)
+        assert ctrl.n_failures == 0
+        runs[dual] = (np.asarray(res.u), [r.iterations for r in ctrl.stats])
+    (u_primal, it_primal), (u_dual, it_dual) = runs[False], runs[True]
+    np.testing.assert_allclose(u_dual, u_primal, rtol=0, atol=1e-7)
+    assert it_dual[0] == it_primal[0]  # the first solve has nothing to shift: the same start
+    assert sum(it_dual[1:]) < sum(it_primal[1:])
+    # Without warm_start there is nothing to shift, and so no dual warm start either.
+    assert not NMPC(col, warm_start=False).dual_warm_start
+
+
 def test_prediction_is_implicit_euler_of_the_shared_model(nmpc, col, z_ss):
     nmpc.reset()
     nmpc(0.0, z_ss, None, D_STEP)

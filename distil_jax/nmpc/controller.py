@@ -31,7 +31,11 @@ Speed (``benchmarks/bench_online.py`` times it): the NLP is built once in SX and
 ``expand=True``, IPOPT's exact Hessian and MUMPS; each solve is warm-started from the previous
 solution shifted by one interval (the last interval repeated). Small ``bound_push``/
 ``bound_frac`` keep IPOPT from moving that warm start away from the bounds (x_25 ≈ 0.99 sits
-close to x ≤ 1).
+close to x ≤ 1). The warm start shifts the multipliers too (``lam_x``, ``lam_g``), and the solves
+after the first then start from them (IPOPT's ``warm_start_init_point``): that skips IPOPT's
+least-squares estimate of the constraint multipliers (one factorisation of the KKT matrix) and,
+in operation, about one iteration in ten, for the same solutions (the applied inputs agree with a
+primal-only warm start to IPOPT's tolerance; ``tests/test_nmpc.py``).
 
 Failures never stop a run: when IPOPT does not report success (iteration limit, restoration
 failure, …) or raises, the previously applied input is held (the nominal input, clipped to the
@@ -233,8 +237,10 @@ class NMPC:
     default 0), ``max_iter`` (IPOPT iteration limit per solve), ``tol`` (IPOPT ``tol``),
     ``mu_init`` (initial barrier parameter; small because every solve but the first is
     warm-started), ``objective_scale`` (IPOPT ``obj_scaling_factor``), ``warm_start`` (shifted
-    primal warm start, default True) and ``ipopt_options`` (extra IPOPT options, e.g.
-    ``{"print_level": 5}``; they override the defaults).
+    warm start from the previous solution, default True), ``dual_warm_start`` (shift the
+    multipliers too and start IPOPT from them, default True; only with ``warm_start``) and
+    ``ipopt_options`` (extra IPOPT options, e.g. ``{"print_level": 5}``; they override the
+    defaults).
 
     After (or during) a run: :attr:`stats` is the list of :class:`NMPCSolveRecord`,
     :attr:`n_failures` the number of failed solves, :meth:`summary` a dict of timing/iteration
@@ -262,6 +268,7 @@ class NMPC:
         mu_init: float = 1e-4,
         objective_scale: float = 1e4,
         warm_start: bool = True,
+        dual_warm_start: bool = True,
         ipopt_options: dict[str, Any] | None = None,
     ):
         plant = Column() if plant is None else plant
@@ -284,6 +291,7 @@ class NMPC:
             raise ValueError("input bounds u_min/u_max must be finite.")
         self.z_min, self.z_max = _state_bounds(plant, z_min, z_max, x_min, x_max, M_min)
         self.warm_start = bool(warm_start)
+        self.dual_warm_start = self.warm_start and bool(dual_warm_start)
         self._u_nominal = np.clip(np.asarray(plant.u_nominal, float), self.u_min, self.u_max)
         self.ipopt_options = _ipopt_options(max_iter, tol, mu_init, objective_scale, ipopt_options)
         self._build()
@@ -314,24 +322,30 @@ class NMPC:
         # Interleave [u_0, z_1, u_1, z_2, …]: a banded KKT matrix in time order.
         w = ca.vec(ca.vertcat(U, Z))
         nlp = {"x": w, "p": ca.vertcat(z0, d), "f": J, "g": ca.vertcat(*g)}
-        opts = {
-            "expand": True,
-            "print_time": False,
-            "error_on_fail": False,
-            "ipopt": self.ipopt_options,
-        }
-        try:
-            self._solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
-        except RuntimeError as err:  # IPOPT checks its options when the solver is created
-            raise ValueError(
-                f"IPOPT rejected the NMPC set-up; check ipopt_options {self.ipopt_options}: "
-                f"{str(err).splitlines()[-1]}"
-            ) from None
+        self._solver = self._nlpsol("nmpc", nlp, self.ipopt_options)
+        # The solves after the first start from the shifted multipliers as well: a second
+        # IPOPT instance of the same NLP with warm_start_init_point (the first solve, and a
+        # solve with nothing to shift, keeps IPOPT's own initialisation).
+        self._warm_solver = (
+            self._nlpsol("nmpc_warm", nlp, {**self.ipopt_options, "warm_start_init_point": "yes"})
+            if self.dual_warm_start
+            else self._solver
+        )
         block_lo = np.concatenate([self.u_min, self.z_min])
         block_hi = np.concatenate([self.u_max, self.z_max])
         self._lbw = np.tile(block_lo, N)
         self._ubw = np.tile(block_hi, N)
         self._ng = nz * N
+
+    def _nlpsol(self, name: str, nlp: dict, ipopt_options: dict[str, Any]) -> ca.Function:
+        opts = {"expand": True, "print_time": False, "error_on_fail": False, "ipopt": ipopt_options}
+        try:
+            return ca.nlpsol(name, "ipopt", nlp, opts)
+        except RuntimeError as err:  # IPOPT checks its options when the solver is created
+            raise ValueError(
+                f"IPOPT rejected the NMPC set-up; check ipopt_options {ipopt_options}: "
+                f"{str(err).splitlines()[-1]}"
+            ) from None
 
     def _pack(self, U: np.ndarray, Z: np.ndarray) -> np.ndarray:
         """(N, n_u) inputs and (N, n_z) states z_1..z_N → the interleaved decision vector."""
@@ -346,6 +360,8 @@ class NMPC:
     def reset(self) -> None:
         """Forget the warm start, the held input and the solve records (call before a run)."""
         self._guess: tuple[np.ndarray, np.ndarray] | None = None
+        # The multipliers (lam_x, lam_g) of the last successful solve, shifted with _guess.
+        self._duals: tuple[np.ndarray, np.ndarray] | None = None
         self._u_prev = self._u_nominal.copy()
         self.stats: list[NMPCSolveRecord] = []
         self.prediction: NMPCPrediction | None = None
@@ -355,19 +371,26 @@ class NMPC:
         """Solves since :meth:`reset` that did not succeed (their input was the held one)."""
         return sum(not r.success for r in self.stats)
 
-    def _initial_guess(self, z: np.ndarray) -> np.ndarray:
+    def _initial_guess(self, z: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """The decision vector to start from and, for a dual warm start, the multipliers
+        (``{"lam_x0": …, "lam_g0": …}``, else ``{}``)."""
         N = self.n_intervals
+        duals: dict[str, np.ndarray] = {}
         if self._guess is None or not self.warm_start:
             U = np.tile(self._u_prev, (N, 1))
             Z = np.tile(z, (N, 1))
         else:
-            U_prev, Z_prev = self._guess
-            # Shift by one interval and repeat the last one.
-            U = np.concatenate([U_prev[1:], U_prev[-1:]], axis=0)
-            Z = np.concatenate([Z_prev[1:], Z_prev[-1:]], axis=0)
+            U, Z = (_shift(a) for a in self._guess)
             self._guess = (U, Z)  # a failed solve next time shifts again from here
+            if self._duals is not None:
+                nb, nz = self.plant.n_inputs + self.plant.n_states, self.plant.n_states
+                lam_x, lam_g = self._duals
+                lam_x = _shift(lam_x.reshape(N, nb)).reshape(-1)
+                lam_g = _shift(lam_g.reshape(N, nz)).reshape(-1)
+                self._duals = (lam_x, lam_g)
+                duals = {"lam_x0": lam_x, "lam_g0": lam_g}
         w0 = self._pack(U, Z)
-        return np.clip(w0, self._lbw, self._ubw)
+        return np.clip(w0, self._lbw, self._ubw), duals
 
     def _check_call(self, z, d) -> tuple[np.ndarray, np.ndarray]:
         plant = self.plant
@@ -388,13 +411,16 @@ class NMPC:
             raise ValueError("NMPC got a non-finite state or disturbance.")
         return z, d
 
-    def _solve(self, w0: np.ndarray, p: np.ndarray):
-        """One IPOPT solve: (status, success, iterations, objective, w or None, wall seconds)."""
+    def _solve(self, w0: np.ndarray, p: np.ndarray, duals: dict[str, np.ndarray]):
+        """One IPOPT solve from ``w0`` (and the multipliers ``duals``, if any): (status,
+        success, iterations, objective, w or None, (lam_x, lam_g) or None, wall seconds)."""
+        solver = self._warm_solver if duals else self._solver
         start = time.perf_counter()
+        lam = None
         try:
             with _interrupts_reach_the_caller():
-                sol = self._solver(x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=0.0, ubg=0.0)
-            st = self._solver.stats()
+                sol = solver(x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=0.0, ubg=0.0, **duals)
+            st = solver.stats()
             status = str(st.get("return_status", "unknown"))
             success = bool(st.get("success", False))
             iterations = int(st.get("iter_count", -1))
@@ -402,7 +428,12 @@ class NMPC:
                 iterations = -1
             objective = float(sol["f"])
             w = np.asarray(sol["x"], dtype=float).reshape(-1)
+            lam = (
+                np.asarray(sol["lam_x"], dtype=float).reshape(-1),
+                np.asarray(sol["lam_g"], dtype=float).reshape(-1),
+            )
             success = success and bool(np.all(np.isfinite(w)))
+            success = success and all(bool(np.all(np.isfinite(a))) for a in lam)
         except RuntimeError as err:  # CasADi raises RuntimeError for evaluation errors
             status, success, iterations, objective, w = (
                 f"exception: {err}",
@@ -419,16 +450,18 @@ class NMPC:
                 f"IPOPT rejected the NMPC set-up ({status}); check ipopt_options "
                 f"{self.ipopt_options}."
             )
-        return status, success, iterations, objective, w, wall
+        return status, success, iterations, objective, w, lam, wall
 
     def __call__(self, t: float, z, y=None, d=None) -> np.ndarray:
         """One receding-horizon step: solve from state ``z`` with disturbance ``d``, return u_0."""
         z, d = self._check_call(z, d)
-        w0 = self._initial_guess(z)
-        status, success, iterations, objective, w, wall = self._solve(w0, np.concatenate([z, d]))
+        w0, duals = self._initial_guess(z)
+        p = np.concatenate([z, d])
+        status, success, iterations, objective, w, lam, wall = self._solve(w0, p, duals)
         if success:
             U, Z = self._unpack(w)
             self._guess = (U, Z)
+            self._duals = lam if self.dual_warm_start else None
             u = np.clip(U[0], self.u_min, self.u_max)
             self.prediction = NMPCPrediction(
                 t=self.sample_time * np.arange(self.n_intervals + 1),
@@ -480,6 +513,11 @@ class NMPC:
             f"horizon={self.horizon}, N_H={self.n_intervals + 1}, u_min={self.u_min.tolist()}, "
             f"u_max={self.u_max.tolist()})"
         )
+
+
+def _shift(a: np.ndarray) -> np.ndarray:
+    """Rows (intervals) moved one up, the last repeated: the receding-horizon warm start."""
+    return np.concatenate([a[1:], a[-1:]], axis=0)
 
 
 def _names(names: tuple[str, ...]) -> str:
