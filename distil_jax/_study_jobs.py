@@ -66,6 +66,9 @@ class StudyRun:
     def path(self, *parts: str) -> str:
         return os.path.join(self.out, *parts)
 
+    def log(self, msg: str) -> None:
+        log(msg)
+
 
 def log(msg: str) -> None:
     print(f"[reproduce {time.strftime('%H:%M:%S')}] {msg}", flush=True)
@@ -77,14 +80,14 @@ def stamp() -> str:
 
 def _set_aside(run: StudyRun, rel: str, why: str) -> None:
     """Move the output ``out/rel`` that cannot be reused to ``out/previous/damaged-<timestamp>/``
-    (logged; it is redone)."""
+    (logged with the study's name by ``run.log``; it is redone)."""
     target = run.path("previous", f"damaged-{stamp()}", rel)
     n = 1
     while os.path.exists(target):
         target, n = run.path("previous", f"damaged-{stamp()}-{n}", rel), n + 1
     os.makedirs(os.path.dirname(target), exist_ok=True)
     os.replace(run.path(rel), target)
-    log(f"{rel} {why}: moved to {os.path.relpath(target, run.out)}; it is redone")
+    run.log(f"{rel} {why}: moved to {os.path.relpath(target, run.out)}; it is redone")
 
 
 # ----------------------------------------------------------------------------- the sequences

@@ -201,8 +201,11 @@ def test_quick_study_end_to_end_resumes_and_keeps_results(tmp_path, capsys, monk
     assert not (out / "policies" / "offset_free.eqx").exists()  # set aside under previous/
     (out / "policies" / "reg_robust.ckpt").write_bytes(b"a checkpoint")
     state = json.loads((out / "mismatch.json").read_text())
+    capsys.readouterr()
     _check_checkpoints(run2, state)  # a checkpoint does not say its source: set aside
     assert not (out / "policies" / "reg_robust.ckpt").exists()
+    said = capsys.readouterr().out
+    assert said.startswith("[mismatch ") and "policies/reg_robust.ckpt" in said, said
     recorded = json.loads((out / "mismatch.json").read_text())["source_digests"]
     assert recorded == source_digests(str(source2)) != source_digests(SOURCE)
 

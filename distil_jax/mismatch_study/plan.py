@@ -137,6 +137,9 @@ class MismatchRun:
     def path(self, *parts: str) -> str:
         return os.path.join(self.out, *parts)
 
+    def log(self, msg: str) -> None:
+        log(msg)
+
 
 def log(msg: str) -> None:
     print(f"[mismatch {time.strftime('%H:%M:%S')}] {msg}", flush=True)
