@@ -84,6 +84,24 @@ def test_the_quick_presets_plan_is_well_formed(tmp_path):
     assert not os.path.exists(run.out)  # planning writes nothing
 
 
+def test_sel_robust_trains_over_its_own_gain_box(tmp_path):
+    # κ_sel robust's box (chosen on the validation sequence) is narrower than the one κ_reg
+    # robust, κ_of and the robust sweep train over; without it, every one takes gain_range.
+    col = dj.Column()
+
+    def box(preset, name):
+        run = MismatchRun(str(tmp_path / "m"), SOURCE, col, preset, 0, False)
+        m = training_config(name, run).mismatch
+        return (*m.gain_low, *m.gain_high)
+
+    full = MISMATCH_PRESETS["full"]
+    assert box(full, "sel_robust") == (0.925, 0.925, 1.075, 1.075)
+    for name in ("reg_robust", "offset_free", "offset_free_warmup", "sweep/l1_0.001_robust"):
+        assert box(full, name) == (0.9, 0.9, 1.1, 1.1), name
+    same = dataclasses.replace(full, sel_robust_gain_range=None)
+    assert box(same, "sel_robust") == (0.9, 0.9, 1.1, 1.1)
+
+
 def test_bad_arguments_are_refused_before_any_work(tmp_path, capsys):
     out = tmp_path / "m"
     rc = main(["mismatch", "--quick", "--out", str(out), "--seed", "-1"])
@@ -114,9 +132,9 @@ def test_quick_study_end_to_end_resumes_and_keeps_results(tmp_path, capsys, monk
     assert {"figures/objective_by_case.png", "figures/sweep_pareto.png"} <= set(res["figures"])
     assert "figures/x1_x25_gain_1.1_0.9.png" in res["figures"]
     col = dj.Column()
-    for name in ("offset_free", "sel_robust", "reg_robust"):
+    for name, low in (("offset_free", 0.9), ("sel_robust", 0.925), ("reg_robust", 0.9)):
         policy, meta = dj.load_policy(out / "policies" / name, col)
-        assert meta["training_config"]["mismatch"]["gain_low"] == [0.9, 0.9]
+        assert meta["training_config"]["mismatch"]["gain_low"] == [low, low]
     assert isinstance(dj.load_policy(out / "policies" / "offset_free", col)[0], dj.OffsetFreePolicy)
 
     ctrl = res["controllers"]

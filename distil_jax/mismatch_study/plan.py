@@ -24,7 +24,8 @@ _TRAININGS = ("reg_robust", "offset_free_warmup", "sel_robust", "offset_free")
 class MismatchPreset:
     """Sizes of one mismatch study (module doc). ``training``: the ``reproduce`` preset whose
     κ_sel and κ_reg settings the robust policies take; ``gain_range``: each input's gain of the
-    training distribution; ``of_*``: κ_of's training; ``param_cases``: ``(name, factor)``."""
+    training distribution; ``sel_robust_gain_range``: κ_sel robust's instead (None:
+    ``gain_range``); ``of_*``: κ_of's training; ``param_cases``: ``(name, factor)``."""
 
     name: str
     n_changes: int = 100
@@ -40,6 +41,10 @@ class MismatchPreset:
     ekf_noise_cases: tuple[str, ...] = ("nominal", "gain_1.1_0.9")
     training: str = "full"
     gain_range: tuple[float, float] = (0.9, 1.1)
+    # Chosen on the validation sequence (docs/mismatch_study.md): over [0.9, 1.1]² κ_sel robust's
+    # nominal ratio rises more than κ_sel's + 0.1; over [0.925, 1.075]² it stays within it and
+    # still halves κ_sel's objective under [1.1, 0.9].
+    sel_robust_gain_range: tuple[float, float] | None = (0.925, 1.075)
     # κ_of: a warm-up at the training preset's horizon, then ``of_schedule`` at ``of_horizon``.
     of_warmup_schedule: tuple[tuple[int, int], ...] = ((2000, 4),)
     of_schedule: tuple[tuple[int, int], ...] = ((1600, 4),)

@@ -11,10 +11,14 @@ from ..offset_free import default_names
 from .plan import SOURCE_POLICIES, MismatchPreset, MismatchRun
 
 
-def _distribution(preset: MismatchPreset):
+def _distribution(preset: MismatchPreset, name: str | None = None):
+    """The gain errors policy ``name`` trains over: each input's gain uniform in the preset's
+    range (κ_sel robust's own range, where the preset gives one)."""
     from ..mismatch import MismatchDistribution
 
     lo, hi = preset.gain_range
+    if name == "sel_robust" and preset.sel_robust_gain_range is not None:
+        lo, hi = preset.sel_robust_gain_range
     return MismatchDistribution(gain_low=(lo, lo), gain_high=(hi, hi))
 
 
@@ -35,7 +39,7 @@ def training_config(name: str, run: MismatchRun):
             sizes["schedule"] = p.robust_schedule
         if p.robust_retrain_schedule is not None and base.l1 > 0:
             sizes["retrain_schedule"] = p.robust_retrain_schedule
-        return dataclasses.replace(base, preset=name, mismatch=mismatch, **sizes)
+        return dataclasses.replace(base, preset=name, mismatch=_distribution(p, name), **sizes)
     if name in ("offset_free", "offset_free_warmup"):
         base = paper_config("sel", paper)
         warmup = name == "offset_free_warmup"
