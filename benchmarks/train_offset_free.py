@@ -112,9 +112,31 @@ def _compare(args, col, sequence) -> None:
         print(path, json.dumps({k: round(v, 3) for k, v in row.items()}), flush=True)
 
 
+def parameter_ranges(col, specs: list[str]) -> dict[str, tuple[float, float]]:
+    """``["alpha=0.95:1.05", ...]`` (factors of the column's value) → ``{"alpha": (lo, hi)}``
+    for :class:`distil_jax.MismatchDistribution` (a stage vector must be uniform: one value
+    is drawn for every stage)."""
+    out = {}
+    for spec in specs:
+        name, sep, rng = spec.partition("=")
+        lo, sep2, hi = rng.partition(":")
+        if not (sep and sep2) or not hasattr(col, name):
+            raise SystemExit(f"--param needs NAME=LO:HI with a Column parameter; got {spec!r}.")
+        value = np.asarray(getattr(col, name), float)
+        if value.ndim and np.ptp(value) > 0:
+            raise SystemExit(f"--param {name}: the column's value is not uniform over stages.")
+        nominal = float(value.reshape(-1)[0])
+        out[name] = (float(lo) * nominal, float(hi) * nominal)
+    return out
+
+
 def _train(args, col) -> None:
     region = dj.load_region(REGION, col)
-    mismatch = dj.MismatchDistribution(gain_low=(0.9, 0.9), gain_high=(1.1, 1.1))
+    mismatch = dj.MismatchDistribution(
+        gain_low=(args.gain_range[0],) * 2,
+        gain_high=(args.gain_range[1],) * 2,
+        params=parameter_ranges(col, args.param),
+    )
     config = dj.preset(
         "sel",
         schedule=((args.iterations, args.batch),),
@@ -166,6 +188,20 @@ def main(argv=None) -> None:
         "--final-learning-rate", type=float, default=None, help="decay to it geometrically"
     )
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=LO:HI",
+        help="train: also draw this Column parameter from [LO, HI] × its value (repeatable)",
+    )
+    p.add_argument(
+        "--gain-range",
+        type=lambda t: tuple(float(v) for v in t.split(":")),
+        default=(0.9, 1.1),
+        metavar="LO:HI",
+        help="train: each input's gain drawn from [LO, HI] (default 0.9:1.1)",
+    )
     p.add_argument("--resume", action="store_true")
     args = p.parse_args(argv)
     col = dj.Column()
