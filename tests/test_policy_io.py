@@ -259,7 +259,11 @@ def test_a_policy_with_a_zero_output_bias_loads_for_any_column(tmp_path):
 # and its objectives before the plant interface and stateful policies were added (computed then:
 # batch_objective over 5 min from the steady and the equimolar state, nominal d and
 # d·(1.05, 0.95, 0.9), no noise; and simulate over the test sequence's first 60 min, its
-# cumulative objective).
+# cumulative objective). Recorded on another machine: a CPU with other vector widths rounds
+# differently, and the adaptive solve (rtol 1e-6) can then accept other steps (measured on an
+# AVX-512 host: 1.7e-8 relative), so the objectives are compared to the solver's rtol; a wrong
+# weight, bias or output box would change them by orders of magnitude more.
+RECORDED_RTOL = 1e-6
 PAPER_OBJECTIVES = {
     "sel": (1.0151358687292595e-05, 0.32097284474282184, 0.0008504542878433302),
 }
@@ -281,9 +285,11 @@ def test_a_first_format_policy_loads_and_gives_its_objectives(column, name):
     ds = jnp.stack([column.d_nominal, column.d_nominal * jnp.array([1.05, 0.95, 0.9])])
     J, ok = batch_objective(column, policy, z0s, jnp.zeros((2, 30)), ds, 5.0)
     assert np.all(ok)
-    np.testing.assert_allclose(J, PAPER_OBJECTIVES[name][:2], rtol=1e-10)
+    np.testing.assert_allclose(J, PAPER_OBJECTIVES[name][:2], rtol=RECORDED_RTOL)
     if name == "sel":  # one long run as well
         seq = read_disturbances(here.parent / "results" / "paper" / "sequences" / "test.csv")
         ts = jnp.asarray(sample_times(0.0, 60.0, 0.5))
         sol = simulate(column, policy, column.equimolar_state(), seq, ts)
-        np.testing.assert_allclose(sol.cumulative_objective, PAPER_OBJECTIVES[name][2], rtol=1e-10)
+        np.testing.assert_allclose(
+            sol.cumulative_objective, PAPER_OBJECTIVES[name][2], rtol=RECORDED_RTOL
+        )
