@@ -563,3 +563,44 @@ def test_progress_goes_to_the_meter_given(column, states):
     assert [n for n, _ in rec.updates] == [1, 1] and set(rec.updates[0][1]) == {"loss", "skipped"}
     with pytest.raises(TypeError, match="progress must be True, False or an AbstractProgress"):
         tr.train(column, cfg, states, seed=0, progress="yes")
+
+
+def test_the_log_mean_objective_is_mean_log_j_and_is_recorded(column, states):
+    from distil_jax.training import TrainingConfig
+    from distil_jax.training.data import sample_batch
+
+    cfg = TrainingConfig(schedule=((4, 2),), objective="log_mean")
+    saved = json.loads(json.dumps(cfg.to_json()))
+    assert saved["objective"] == "log_mean" and TrainingConfig.from_json(saved) == cfg
+    assert "objective" not in TrainingConfig().to_json()  # older files read as "mean"
+    assert tr.LossSpec.of(cfg).objective == "log_mean"
+    with pytest.raises(ValueError, match="objective must be one of"):
+        TrainingConfig(objective="median")
+
+    from distil_jax.closed_loop import SolverOptions
+
+    # vmap: each member solved on its own, so a member's J is the same alone and in the batch
+    mean, log = (
+        tr.LossSpec(0.5, solver=SolverOptions(batching="vmap"), objective=o) for o in tr.OBJECTIVES
+    )
+    data, state = _step_args(column, cfg, states)
+    batch = sample_batch(jax.random.PRNGKey(3), data, 2)
+    mean_value, (J, _) = tr.loss(state.policy, column, batch, mean)
+    log_value, (J_log, _) = tr.loss(state.policy, column, batch, log)
+    np.testing.assert_array_equal(J, J_log)  # the same closed loops, reduced another way
+    assert float(mean_value) == pytest.approx(float(np.mean(J)), rel=1e-12)
+    assert float(log_value) == pytest.approx(float(np.mean(np.log(J))), rel=1e-12)
+    # Its gradient weights each member by 1 / J_i: ∇ mean log J = mean(∇J_i / J_i).
+    params, static = eqx.partition(state.policy, eqx.is_inexact_array)
+
+    def member(p, i):
+        one = tuple(a[i : i + 1] for a in batch)
+        return tr.loss(eqx.combine(p, static), column, one, mean)[0]
+
+    grads = [eqx.filter_grad(member)(params, i) for i in range(2)]
+    expected = jax.tree_util.tree_map(lambda a, b: (a / J[0] + b / J[1]) / 2, *grads)
+    got = eqx.filter_grad(lambda p: tr.loss(eqx.combine(p, static), column, batch, log)[0])(params)
+    for a, b in zip(
+        jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(expected), strict=True
+    ):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-14)

@@ -13,6 +13,7 @@ objective plus, for κ_reg, the elastic net. The package, by concern:
 
 from .checkpoint import CHECKPOINT_MAGIC as CHECKPOINT_MAGIC
 from .checkpoint import checkpoint_progress as checkpoint_progress
+from .config import OBJECTIVES as OBJECTIVES
 from .config import PRESETS as PRESETS
 from .config import Phase as Phase
 from .config import TrainingConfig as TrainingConfig
@@ -39,6 +40,7 @@ from .step import make_step as make_step
 from .step import train_step as train_step
 
 __all__ = [
+    "OBJECTIVES",
     "PRESETS",
     "CHECKPOINT_MAGIC",
     "LossSpec",

@@ -18,6 +18,7 @@ from ..errors import UserInputError
 from ..mismatch import MismatchDistribution
 
 __all__ = [
+    "OBJECTIVES",
     "PRESETS",
     "Phase",
     "TrainingConfig",
@@ -92,6 +93,10 @@ class TrainingConfig:
       (:class:`~distil_jax.closed_loop.SolverOptions`; its tolerances are the run's).
     - ``mismatch``: a :class:`~distil_jax.MismatchDistribution` (None: the nominal plant):
       every iteration each member's plant–model mismatch is drawn from it (docs/mismatch.md).
+    - ``objective``: how the minibatch's cumulative objectives J_i make the loss: ``"mean"``
+      (the paper's φ, mean J_i) or ``"log_mean"`` (mean log J_i: each member's *relative*
+      change counts the same, so members whose J is small — an easy disturbance or mismatch —
+      are not outweighed by those with a large, partly unavoidable J; docs/training.md).
 
     **Raises:** ValueError for a setting out of range.
     """
@@ -115,6 +120,7 @@ class TrainingConfig:
     mismatch: MismatchDistribution | None = None
     retrain_learning_rate: float | None = None
     retrain_final_learning_rate: float | None = None
+    objective: str = "mean"
 
     def __post_init__(self):
         self._check()
@@ -133,6 +139,7 @@ class TrainingConfig:
             raise ValueError(f"the training horizon must be a finite number; got {self.horizon!r}.")
         if self.horizon <= 0:
             raise ValueError(f"the training horizon must be > 0 minutes; got {self.horizon}.")
+        check_objective(self.objective)
         _check_schedule("training schedule", self.schedule)
         if self.retrain_schedule is not None:
             _check_schedule("retrain schedule", self.retrain_schedule)
@@ -235,6 +242,8 @@ class TrainingConfig:
         for key in ("retrain_learning_rate", "retrain_final_learning_rate"):
             if d[key] is None:  # files written before these fields existed read the same
                 del d[key]
+        if self.objective == "mean":  # files written before the field existed read the same
+            del d["objective"]
         if self.mismatch is None:
             del d["mismatch"]
         else:
@@ -280,6 +289,16 @@ class TrainingConfig:
 
         kw.setdefault("retrain_schedule", rescale(self.retrain_schedule))
         return dataclasses.replace(self, schedule=rescale(self.schedule), **kw)
+
+
+OBJECTIVES = ("mean", "log_mean")
+
+
+def check_objective(objective) -> str:
+    """``objective`` if it is one of :data:`OBJECTIVES`; else ValueError."""
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective must be one of {OBJECTIVES}; got {objective!r}.")
+    return objective
 
 
 def _check_schedule(what: str, schedule) -> None:

@@ -35,7 +35,7 @@ from ..closed_loop import SolverOptions, batch_objective
 from ..errors import SolverFailure
 from ..plant import AbstractPlant
 from ..policy import AbstractPolicy
-from .config import Phase, TrainingConfig
+from .config import Phase, TrainingConfig, check_objective
 from .data import TrainingData, sample_batch
 
 __all__ = [
@@ -59,25 +59,41 @@ _NEVER = int(np.iinfo(np.int32).max)
 
 class LossSpec(eqx.Module):
     """What the loss of a step is: J over ``horizon`` minutes (static), solved with ``solver``,
-    plus the elastic net λ1 = ``l1``, λ2 = ``l2_mix`` (traced, so penalised and plain runs share
-    one compilation)."""
+    averaged over the minibatch as ``objective`` says (static; :class:`TrainingConfig`), plus the
+    elastic net λ1 = ``l1``, λ2 = ``l2_mix`` (traced, so penalised and plain runs share one
+    compilation)."""
 
     horizon: float = eqx.field(static=True)
     l1: Float[Array, ""]
     l2_mix: Float[Array, ""]
     solver: SolverOptions
+    objective: str = eqx.field(static=True)
 
-    def __init__(self, horizon: float, l1=0.0, l2_mix=0.99, solver: SolverOptions | None = None):
+    def __init__(
+        self,
+        horizon: float,
+        l1=0.0,
+        l2_mix=0.99,
+        solver: SolverOptions | None = None,
+        objective: str = "mean",
+    ):
         self.horizon = float(horizon)
         self.l1 = jnp.asarray(l1, jnp.float64)
         self.l2_mix = jnp.asarray(l2_mix, jnp.float64)
         self.solver = SolverOptions() if solver is None else solver
+        self.objective = check_objective(objective)
 
     @classmethod
     def of(cls, config: TrainingConfig, phase: Phase | None = None) -> LossSpec:
         """The loss of ``phase`` (default: the first) of a run of ``config``."""
         phase = config.phase(0) if phase is None else phase
-        return cls(config.horizon, phase.l1, phase.l2_mix, config.solver)
+        return cls(config.horizon, phase.l1, phase.l2_mix, config.solver, config.objective)
+
+
+def reduce_objective(J: Float[Array, " B"], objective: str) -> Float[Array, ""]:
+    """The minibatch's objective term: mean J (``"mean"``) or mean log J (``"log_mean"``,
+    :class:`TrainingConfig`)."""
+    return jnp.mean(jnp.log(J)) if objective == "log_mean" else jnp.mean(J)
 
 
 class TrainState(eqx.Module):
@@ -146,7 +162,8 @@ def loss(
     J, ok = batch_objective(
         plant, policy, z0s, noises, ds, spec.horizon, mismatch=mismatch, options=spec.solver
     )
-    return jnp.mean(J) + elastic_net(policy, spec.l1, spec.l2_mix), (J, ok)
+    value = reduce_objective(J, spec.objective)
+    return value + elastic_net(policy, spec.l1, spec.l2_mix), (J, ok)
 
 
 _value_and_grad = eqx.filter_value_and_grad(loss, has_aux=True)
