@@ -5,6 +5,9 @@ validation sequence (never the test sequence) against κ_sel.
     python -m benchmarks.train_offset_free train --out DIR [--iterations N --batch B ...]
     python -m benchmarks.train_offset_free evaluate --policy DIR/offset_free
     python -m benchmarks.train_offset_free compare DIR1/offset_free DIR2/offset_free ...
+    python -m benchmarks.train_offset_free aware --out FILE.json [--workers 2]
+    python -m benchmarks.train_offset_free compare DIR1/offset_free ... --aware FILE.json
+    python -m benchmarks.train_offset_free split DIR1/offset_free ...   # J's two terms, by gain
 
 κ_of starts from the study's trained κ_sel network (results/paper/policies/sel) with two
 integrators on T̄21 (→ L_T) and T̄5 (→ V_B), their controlled variables read from all the
@@ -13,8 +16,12 @@ temperatures. Every score is the cumulative objective (from t = 15 min) on
 state: without noise and the mean over ``--n-noise`` held noise realisations, at the nominal
 plant and under the input-gain error [1.1, 0.9]. ``compare`` scores saved policies over a
 wider set of mismatches (:data:`COMPARE_CASES`) as ratios to κ_mpc's objective on the same
-sequence (:data:`MPC_VALIDATION`, the study's NMPC without noise). docs/offset_free.md reports
-the numbers.
+sequence (:data:`MPC_VALIDATION`, the study's NMPC without noise). ``aware`` runs the
+mismatch-aware NMPC (the NMPC given the true plant, as the mismatch study's) in each mismatch
+case of ``compare`` on the same sequence and writes its objectives; ``compare --aware FILE``
+then adds the issue's goal ratios (each mismatch case to the aware NMPC of that case, the nominal
+ones to κ_mpc) and marks which goals a policy meets on the validation sequence.
+docs/offset_free.md reports the numbers.
 """
 
 from __future__ import annotations
@@ -54,12 +61,15 @@ COMPARE_CASES = {
 }
 
 
-def initial_kappa_of(col, gain: float, init: str = "local", coupling: bool = True, **kwargs):
+def initial_kappa_of(
+    col, gain: float, init: str = "local", coupling: bool = True, extra_names=(), **kwargs
+):
     """κ_sel's network with two integrators (:func:`distil_jax.offset_free.offset_free_start`:
-    ``init`` "pair", T̄21 → L_T and T̄5 → V_B, or "local", the exact local method's);
-    ``kwargs`` (``c_max``, ``integral_range``) go to it."""
+    ``init`` "pair", T̄21 → L_T and T̄5 → V_B, or "local", the exact local method's), reading
+    NAMES and ``extra_names``; ``kwargs`` (``c_max``, ``integral_range``) go to it."""
     sel, _ = dj.load_policy(SEL, col)
-    return offset_free_start(sel, col, NAMES, cvs=init, gain=gain, coupling=coupling, **kwargs)
+    names = NAMES + [n for n in extra_names if n not in NAMES]
+    return offset_free_start(sel, col, names, cvs=init, gain=gain, coupling=coupling, **kwargs)
 
 
 def scores(col, policy, sequence, n_noise: int) -> dict:
@@ -96,7 +106,69 @@ def _evaluate(args, col, sequence) -> None:
         )
 
 
+#: The issue's goals for κ_of as (the compare row's key, its reference, the limit): "mpc" is
+#: κ_mpc's nominal objective, "aware" the mismatch-aware NMPC's in the same mismatch case.
+GOALS = {
+    "nominal": ("mpc", 1.15),
+    **{k: ("aware", 1.3) for k in COMPARE_CASES if k != "nominal"},
+    "noise nominal": ("mpc", 1.3),
+    "noise g=[1.1,0.9]": ("aware", 1.5),
+}
+
+
+def _aware_case(name: str) -> tuple[str, float]:
+    """Job: the mismatch-aware NMPC's cumulative objective in one COMPARE_CASES case on the
+    validation sequence (sampled every 30 s from the equimolar state, as the study's)."""
+    from distil_jax.closed_loop import simulate_sampled
+    from distil_jax.nmpc import NMPC
+
+    col, mismatch = dj.Column(), COMPARE_CASES[name]
+    model = mismatch.model(col)
+    nmpc = NMPC(model, sample_time=0.5, **getattr(model, "state_bounds", {}))
+    sequence = dj.generate_sequence(dj.VALIDATION_SEED, col)
+    res = simulate_sampled(col, nmpc, sequence, col.initial_state(), dt=0.5, mismatch=mismatch)
+    return name, float(res.cumulative_objective)
+
+
+def _aware(args) -> None:
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    if os.path.exists(args.out) and not args.force:
+        raise SystemExit(f"{args.out} exists; pass --force to overwrite it.")
+    names = [k for k in COMPARE_CASES if k != "nominal"]
+    ctx = mp.get_context("spawn")
+    with cf.ProcessPoolExecutor(args.workers, mp_context=ctx) as pool:
+        out = dict(pool.map(_aware_case, names))
+    out = {"sequence_seed": dj.VALIDATION_SEED, "mpc": MPC_VALIDATION, "aware": out}
+    tmp = args.out + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(out, f, indent=1)
+    os.replace(tmp, args.out)
+    print(json.dumps(out))
+
+
+def goal_ratios(row: dict, aware: dict) -> dict:
+    """The compare ``row`` (ratios to κ_mpc's nominal objective) as the goals' ratios:
+    {key: (ratio, limit)}, each mismatch case to the aware NMPC of that case."""
+    out = {}
+    for key, (ref, limit) in GOALS.items():
+        case = key.removeprefix("noise ")
+        ratio = row[key] if ref == "mpc" else row[key] * MPC_VALIDATION / aware[case]
+        out[key] = (ratio, limit)
+    return out
+
+
 def _compare(args, col, sequence) -> None:
+    aware = None
+    if args.aware:
+        with open(args.aware) as f:
+            saved = json.load(f)
+        if saved.get("mpc") != MPC_VALIDATION or set(saved["aware"]) != set(COMPARE_CASES) - {
+            "nominal"
+        }:
+            raise SystemExit(f"{args.aware} is not this script's aware file; rerun `aware`.")
+        aware = saved["aware"]
     ts = jnp.asarray(np.append(np.arange(0.0, float(sequence.t_end), 0.5), sequence.t_end))
     etas = noise_realisations(dj.NoiseModel(col), dj.VALIDATION_SEED, args.n_noise)
     z0 = jnp.broadcast_to(col.initial_state(), (args.n_noise, col.n_states))
@@ -110,6 +182,39 @@ def _compare(args, col, sequence) -> None:
             sol = dj.simulate_batch(col, policy, z0, sequence, ts, noise=etas, gain_error=gain)
             row[f"noise {name}"] = float(np.mean(sol.cumulative_objective)) / MPC_VALIDATION
         print(path, json.dumps({k: round(v, 3) for k, v in row.items()}), flush=True)
+        if aware is not None:
+            goals = goal_ratios(row, aware)
+            met = sum(r <= lim for r, lim in goals.values())
+            cells = {k: f"{r:.3f}{' ok' if r <= lim else ''}" for k, (r, lim) in goals.items()}
+            print(f"  goals met {met}/{len(goals)}:", json.dumps(cells), flush=True)
+
+
+def _split(args, col, sequence) -> None:
+    """The objective of each policy in each gain case of COMPARE_CASES split into its
+    composition and input terms (sums over the 0.5-min grid from t = 15 min), and the mean
+    applied input's deviation from the nominal input."""
+    ts = jnp.asarray(np.append(np.arange(0.0, float(sequence.t_end), 0.5), sequence.t_end))
+    u_nominal = np.asarray(col.u_nominal)
+    for path in args.policies:
+        policy = dj.load_policy(path, col)[0]
+        for name, mismatch in COMPARE_CASES.items():
+            if mismatch is not None and mismatch.params:
+                continue
+            sol = dj.simulate(col, policy, col.initial_state(), sequence, ts, mismatch=mismatch)
+            z, u, t = np.asarray(sol.zs), np.asarray(sol.us), np.asarray(sol.ts)
+            later = t >= 15.0
+            x1, xn = z[later, 0], z[later, col.n_stages - 1]
+            du = u[later] - u_nominal  # the applied inputs
+            e1, en = x1 - float(col.x_bottom_ref), xn - float(col.x_top_ref)
+            row = {
+                "J": float(sol.cumulative_objective),
+                "composition": float((e1**2 + en**2).sum() * 0.5),
+                "input": float(float(col.input_weight) * (du**2).sum() * 0.5),
+                "mean_du": np.round(du.mean(axis=0), 3).tolist(),
+                "mean_x1": round(float(x1.mean()), 4),
+                "mean_xn": round(float(xn.mean()), 4),
+            }
+            print(path, name, json.dumps(row), flush=True)
 
 
 def parameter_ranges(col, specs: list[str]) -> dict[str, tuple[float, float]]:
@@ -144,12 +249,15 @@ def _train(args, col) -> None:
         learning_rate=args.learning_rate,
         final_learning_rate=args.final_learning_rate,
         mismatch=mismatch,
+        objective=args.objective,
     )
     if args.start:
         init = dj.load_policy(args.start, col)[0]
     else:
         box = {"c_max": args.c_max, "integral_range": args.integral_range}
-        init = initial_kappa_of(col, args.gain, args.init, not args.no_coupling, **box)
+        init = initial_kappa_of(
+            col, args.gain, args.init, not args.no_coupling, args.extra_names, **box
+        )
     result = dj.train(
         col,
         config,
@@ -168,7 +276,7 @@ def _train(args, col) -> None:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("what", choices=["evaluate", "train", "compare"])
+    p.add_argument("what", choices=["evaluate", "train", "compare", "aware", "split"])
     p.add_argument("policies", nargs="*", help="compare: saved policies")
     p.add_argument("--policy", help="evaluate this saved policy (else the untrained κ_of)")
     p.add_argument("--gains", type=float, nargs="+", default=[1.0, 2.0, 4.0])
@@ -203,11 +311,35 @@ def main(argv=None) -> None:
         help="train: each input's gain drawn from [LO, HI] (default 0.9:1.1)",
     )
     p.add_argument("--resume", action="store_true")
+    p.add_argument(
+        "--objective",
+        choices=["mean", "log_mean"],
+        default="mean",
+        help="train: the minibatch's loss, mean J or mean log J (TrainingConfig.objective)",
+    )
+    p.add_argument(
+        "--extra-names",
+        type=lambda t: [n for n in t.split(",") if n],
+        default=[],
+        metavar="M1,M25",
+        help="train: measurements κ_of reads besides T1…T25, F, TF, qF (from scratch only)",
+    )
+    p.add_argument("--aware", help="compare: the file `aware` wrote (adds the goal ratios)")
+    p.add_argument("--workers", type=int, default=2, help="aware: processes")
+    p.add_argument("--force", action="store_true", help="aware: overwrite --out")
     args = p.parse_args(argv)
     col = dj.Column()
-    if args.what == "train":
+    if args.what == "aware":
+        if args.out == p.get_default("out"):
+            p.error("aware needs --out FILE.json")
+        _aware(args)
+    elif args.what == "train":
         os.makedirs(args.out, exist_ok=True)
         _train(args, col)
+    elif args.what == "split":
+        if not args.policies:
+            p.error("split needs one or more saved policies")
+        _split(args, col, dj.generate_sequence(dj.VALIDATION_SEED, col))
     elif args.what == "compare":
         if not args.policies:
             p.error("compare needs one or more saved policies")

@@ -220,3 +220,18 @@ def test_runner_renders_and_writes(tmp_path, monkeypatch):
     again = tmp_path / "again.md"
     assert runner.main(["--from-json", str(out.with_suffix(".json")), "--out", str(again)]) == 0
     assert again.read_text() == out.read_text()
+
+
+def test_offset_free_goal_ratios_take_each_case_to_its_reference():
+    from benchmarks import train_offset_free as tof
+
+    row = {key: 2.0 for key in tof.GOALS}  # every objective 2 × κ_mpc's nominal one
+    aware = {case: 0.5 * tof.MPC_VALIDATION for case in tof.COMPARE_CASES if case != "nominal"}
+    goals = tof.goal_ratios(row, aware)
+    assert set(goals) == set(tof.GOALS)
+    # The nominal cases against κ_mpc, every mismatch (with or without noise) against the aware
+    # NMPC of that case, each with the limit.
+    assert goals["nominal"] == (2.0, 1.15) and goals["noise nominal"] == (2.0, 1.3)
+    assert goals["g=[1.1,1.1]"] == pytest.approx((4.0, 1.3))
+    assert goals["alpha x1.05"] == pytest.approx((4.0, 1.3))
+    assert goals["noise g=[1.1,0.9]"] == pytest.approx((4.0, 1.5))
