@@ -123,8 +123,7 @@ def _aware_case(name: str) -> tuple[str, float]:
     from distil_jax.nmpc import NMPC
 
     col, mismatch = dj.Column(), COMPARE_CASES[name]
-    model = mismatch.model(col)
-    nmpc = NMPC(model, sample_time=0.5, **getattr(model, "state_bounds", {}))
+    nmpc = NMPC.mismatch_aware(col, mismatch, sample_time=0.5)
     sequence = dj.generate_sequence(dj.VALIDATION_SEED, col)
     res = simulate_sampled(col, nmpc, sequence, col.initial_state(), dt=0.5, mismatch=mismatch)
     return name, float(res.cumulative_objective)
@@ -194,22 +193,26 @@ def _split(args, col, sequence) -> None:
     composition and input terms (sums over the 0.5-min grid from t = 15 min), and the mean
     applied input's deviation from the nominal input."""
     ts = jnp.asarray(np.append(np.arange(0.0, float(sequence.t_end), 0.5), sequence.t_end))
-    u_nominal = np.asarray(col.u_nominal)
+    u_nominal = jnp.asarray(col.u_nominal)[:, None]
     for path in args.policies:
         policy = dj.load_policy(path, col)[0]
         for name, mismatch in COMPARE_CASES.items():
             if mismatch is not None and mismatch.params:
                 continue
             sol = dj.simulate(col, policy, col.initial_state(), sequence, ts, mismatch=mismatch)
-            z, u, t = np.asarray(sol.zs), np.asarray(sol.us), np.asarray(sol.ts)
-            later = t >= 15.0
-            x1, xn = z[later, 0], z[later, col.n_stages - 1]
-            du = u[later] - u_nominal  # the applied inputs
-            e1, en = x1 - float(col.x_bottom_ref), xn - float(col.x_top_ref)
+            later = np.asarray(sol.ts) >= 15.0
+            z, u = jnp.asarray(sol.zs)[later].T, jnp.asarray(sol.us)[later].T  # applied inputs
+            # The column's stage cost, once with the applied inputs and once with u⁰ (its input
+            # term zero): the composition term and the rest.
+            total = 0.5 * float(jnp.sum(col.stage_cost_batch(z, u)))
+            u0 = jnp.broadcast_to(u_nominal, u.shape)
+            composition = 0.5 * float(jnp.sum(col.stage_cost_batch(z, u0)))
+            du = np.asarray(u - u_nominal).T
+            x1, xn = np.asarray(z[0]), np.asarray(z[col.n_stages - 1])
             row = {
                 "J": float(sol.cumulative_objective),
-                "composition": float((e1**2 + en**2).sum() * 0.5),
-                "input": float(float(col.input_weight) * (du**2).sum() * 0.5),
+                "composition": composition,
+                "input": total - composition,
                 "mean_du": np.round(du.mean(axis=0), 3).tolist(),
                 "mean_x1": round(float(x1.mean()), 4),
                 "mean_xn": round(float(xn.mean()), 4),

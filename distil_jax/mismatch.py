@@ -171,7 +171,7 @@ class Mismatch(eqx.Module):
     def model(self, plant: AbstractPlant) -> AbstractPlant:
         """The model of a controller that knows this mismatch (one mismatch): the true plant
         (:meth:`apply`) with the gain error folded in (:class:`InputGainPlant`), e.g. for the
-        mismatch-aware NMPC, ``NMPC(mismatch.model(column))``."""
+        mismatch-aware NMPC (:meth:`distil_jax.NMPC.mismatch_aware`)."""
         if self.members is not None:
             raise TypeError("model() takes one mismatch; this one has members.")
         true = self.apply(plant)

@@ -46,6 +46,13 @@ def test_the_aware_model_folds_the_gain_and_the_parameters_in():
     assert not np.allclose(model.rhs(z, u, d), col.rhs(z, u, d))
     np.testing.assert_allclose(model.stage_cost(z, u), true.stage_cost(z, g * u), rtol=1e-14)
     assert dj.Mismatch(params={"alpha": 1.6}).model(col).alpha == pytest.approx(1.6)
+    # The aware NMPC is built on that model, with the column's state bounds either way.
+    from distil_jax.nmpc import NMPC
+
+    for mismatch in (dj.Mismatch(gain=(1.1, 0.9)), dj.Mismatch(params={"alpha": 1.6})):
+        aware = NMPC.mismatch_aware(col, mismatch, horizon=1.0)
+        assert aware.plant == mismatch.model(col) and aware.n_intervals == 2
+        np.testing.assert_array_equal(aware.z_max, NMPC(col, horizon=1.0).z_max)
     with pytest.raises(ValueError, match="gain"):
         dj.InputGainPlant(col, (1.1, -0.9))
 

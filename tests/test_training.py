@@ -581,7 +581,8 @@ def test_the_log_mean_objective_is_mean_log_j_and_is_recorded(column, states):
 
     # vmap: each member solved on its own, so a member's J is the same alone and in the batch
     mean, log = (
-        tr.LossSpec(0.5, solver=SolverOptions(batching="vmap"), objective=o) for o in tr.OBJECTIVES
+        tr.LossSpec(0.5, solver=SolverOptions(batching="vmap"), objective=o)
+        for o in ("mean", "log_mean")
     )
     data, state = _step_args(column, cfg, states)
     batch = sample_batch(jax.random.PRNGKey(3), data, 2)

@@ -112,8 +112,7 @@ def _evaluate_nmpc(run: MismatchRun, controller: str, case_name: str, noise: int
         if controller == "mpc":
             _CONTROLLERS[key] = NMPC(col, sample_time=0.5)
         elif controller == "mpc_aware":
-            model = mismatch.model(col)
-            _CONTROLLERS[key] = NMPC(model, sample_time=0.5, **getattr(model, "state_bounds", {}))
+            _CONTROLLERS[key] = NMPC.mismatch_aware(col, mismatch, sample_time=0.5)
         else:
             of = controller == "mpc_ekf_of"
             _CONTROLLERS[key] = mpc_ekf_controller(col, offset_free=of, dt=0.5)

@@ -209,6 +209,15 @@ class NMPC:
         self._build()
         self.reset()
 
+    @classmethod
+    def mismatch_aware(cls, plant: AbstractPlant, mismatch, **options) -> NMPC:
+        """The mismatch-aware NMPC: this NMPC on the model of a controller that knows
+        ``mismatch`` (:meth:`~distil_jax.Mismatch.model`: the true plant's parameters, the gain
+        error folded in), with the plant's state bounds; ``options`` as for :class:`NMPC`. The
+        reference of every "to aware" ratio (the mismatch study; docs/mismatch_study.md)."""
+        model = mismatch.model(plant)
+        return cls(model, **getattr(model, "state_bounds", {}), **options)
+
     @property
     def column(self) -> AbstractPlant:
         """The plant (the name from when the NMPC was the column's only)."""
