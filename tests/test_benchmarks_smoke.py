@@ -235,3 +235,16 @@ def test_offset_free_goal_ratios_take_each_case_to_its_reference():
     assert goals["g=[1.1,1.1]"] == pytest.approx((4.0, 1.3))
     assert goals["alpha x1.05"] == pytest.approx((4.0, 1.3))
     assert goals["noise g=[1.1,0.9]"] == pytest.approx((4.0, 1.5))
+
+
+def test_warm_start_benchmark_reads_nmpc_keywords_and_rejects_bad_ones():
+    import argparse
+
+    from benchmarks.bench_warm_start import _keyword
+
+    assert _keyword("mu_init=1e-4") == ("mu_init", 1e-4)
+    assert _keyword("dual_warm_start=False") == ("dual_warm_start", False)
+    for bad, says in (("mu_init", "KEY=VALUE"), ("1x=2", "KEY=VALUE"), ("tol=small", "number")):
+        with pytest.raises(argparse.ArgumentTypeError, match=says):
+            _keyword(bad)
+
