@@ -8,6 +8,8 @@ validation sequence (never the test sequence) against κ_sel.
     python -m benchmarks.train_offset_free aware --out FILE.json [--workers 2]
     python -m benchmarks.train_offset_free compare DIR1/offset_free ... --aware FILE.json
     python -m benchmarks.train_offset_free split DIR1/offset_free ...   # J's two terms, by gain
+    python -m benchmarks.train_offset_free equilibrium DIR1/offset_free ...  # c at steady state
+    python -m benchmarks.train_offset_free recentre DIR1/offset_free --out PATH
 
 κ_of starts from the study's trained κ_sel network (results/paper/policies/sel) with two
 integrators on T̄21 (→ L_T) and T̄5 (→ V_B), their controlled variables read from all the
@@ -20,7 +22,11 @@ sequence (:data:`MPC_VALIDATION`, the study's NMPC without noise). ``aware`` run
 mismatch-aware NMPC (the NMPC given the true plant, as the mismatch study's) in each mismatch
 case of ``compare`` on the same sequence and writes its objectives; ``compare --aware FILE``
 then adds the issue's goal ratios (each mismatch case to the aware NMPC of that case, the nominal
-ones to κ_mpc) and marks which goals a policy meets on the validation sequence.
+ones to κ_mpc) and marks which goals a policy meets on the validation sequence. ``equilibrium``
+holds the nominal disturbances for 800 min in the gain cases of :data:`EQUILIBRIUM_CASES` and
+prints where each policy's integrators settle, and whether they sit at their clamp.
+``recentre`` saves a policy whose integrators read c − c_nom (its nominal equilibrium, folded
+into the network's biases), so that their clamp box is centred there (:func:`recentred`).
 docs/offset_free.md reports the numbers.
 """
 
@@ -220,6 +226,52 @@ def _split(args, col, sequence) -> None:
             print(path, name, json.dumps(row), flush=True)
 
 
+#: The gain cases of ``equilibrium`` (COMPARE_CASES' keys).
+EQUILIBRIUM_CASES = ("nominal", "g=[1.1,1.1]", "g=[1.1,1.0]", "g=[0.9,0.9]", "g=[1.1,0.9]")
+
+
+def equilibrium(col, policy, mismatch, t_end: float = 800.0):
+    """The closed loop's state at ``t_end`` from the equimolar start at the nominal
+    disturbances, no noise: (c, the applied u, x_1, x_n), and whether it has settled (c moved
+    by < 1e-6 over the last 100 min)."""
+    ts = jnp.asarray([0.0, t_end - 100.0, t_end])
+    sol = dj.simulate(
+        col, policy, col.initial_state(), jnp.asarray(col.d_nominal), ts, mismatch=mismatch
+    )
+    cs, z, u = np.asarray(sol.cs), np.asarray(sol.zs)[-1], np.asarray(sol.us)[-1]
+    settled = bool(np.abs(cs[-1] - cs[-2]).max() < 1e-6)
+    return cs[-1], u, float(z[0]), float(z[col.n_stages - 1]), settled
+
+
+def _equilibrium(args, col) -> None:
+    for path in args.policies:
+        policy = dj.load_policy(path, col)[0]
+        for name in EQUILIBRIUM_CASES:
+            c, u, x1, xn, settled = equilibrium(col, policy, COMPARE_CASES[name])
+            row = {
+                "c": np.round(c, 3).tolist(),
+                "clamped": (np.abs(c) > policy.c_max).tolist(),
+                "u_applied": np.round(u, 4).tolist(),
+                "x1": round(x1, 5),
+                "xn": round(xn, 5),
+                "settled": settled,
+            }
+            print(path, name, json.dumps(row), flush=True)
+
+
+def recentred(col, policy):
+    """``policy`` with its integrators shifted by their nominal equilibrium c_nom: the returned
+    policy at (y, c) outputs what ``policy`` does at (y, c + c_nom), and its clamp box is
+    centred at c_nom. (Its integrators still start at 0, now c_nom of the old ones.)"""
+    import equinox as eqx
+
+    c_nom = jnp.asarray(equilibrium(col, policy, None)[0])
+    k = len(policy.selection)
+    b0 = policy.b0 + policy.W0[:, k:] @ c_nom
+    b1 = policy.b1 + policy.K @ c_nom
+    return eqx.tree_at(lambda p: (p.b0, p.b1), policy, (b0, b1)), c_nom
+
+
 def parameter_ranges(col, specs: list[str]) -> dict[str, tuple[float, float]]:
     """``["alpha=0.95:1.05", ...]`` (factors of the column's value) → ``{"alpha": (lo, hi)}``
     for :class:`distil_jax.MismatchDistribution` (a stage vector must be uniform: one value
@@ -279,7 +331,10 @@ def _train(args, col) -> None:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("what", choices=["evaluate", "train", "compare", "aware", "split"])
+    p.add_argument(
+        "what",
+        choices=["evaluate", "train", "compare", "aware", "split", "equilibrium", "recentre"],
+    )
     p.add_argument("policies", nargs="*", help="compare: saved policies")
     p.add_argument("--policy", help="evaluate this saved policy (else the untrained κ_of)")
     p.add_argument("--gains", type=float, nargs="+", default=[1.0, 2.0, 4.0])
@@ -339,6 +394,28 @@ def main(argv=None) -> None:
     elif args.what == "train":
         os.makedirs(args.out, exist_ok=True)
         _train(args, col)
+    elif args.what in ("equilibrium", "recentre"):
+        if not args.policies or (args.what == "recentre" and len(args.policies) != 1):
+            p.error(f"{args.what} needs saved policies (recentre: one, and --out PATH)")
+        for path in args.policies:
+            if not isinstance(dj.load_policy(path, col)[0], dj.OffsetFreePolicy):
+                p.error(f"{args.what} reads κ_of policies (dj.OffsetFreePolicy); {path} is not one")
+        if args.what == "equilibrium":
+            _equilibrium(args, col)
+        else:
+            if args.out == p.get_default("out"):
+                p.error("recentre needs --out PATH")
+            taken = [f for f in (args.out + ".eqx", args.out + ".json") if os.path.exists(f)]
+            if taken:
+                p.error(f"refusing to overwrite {', '.join(taken)}; choose another --out")
+            policy, c_nom = recentred(col, dj.load_policy(args.policies[0], col)[0])
+            dj.save_policy(
+                args.out,
+                policy,
+                plant=col,
+                extra={"recentred_from": args.policies[0], "c_nom": c_nom.tolist()},
+            )
+            print(f"{args.out}: c_nom " + ", ".join(f"{v:.4f}" for v in np.asarray(c_nom)))
     elif args.what == "split":
         if not args.policies:
             p.error("split needs one or more saved policies")

@@ -248,3 +248,21 @@ def test_warm_start_benchmark_reads_nmpc_keywords_and_rejects_bad_ones():
         with pytest.raises(argparse.ArgumentTypeError, match=says):
             _keyword(bad)
 
+
+def test_recentred_kappa_of_is_the_same_function_with_its_box_at_the_equilibrium():
+    import jax.numpy as jnp
+    import numpy as np
+
+    import distil_jax as dj
+    from benchmarks.train_offset_free import equilibrium, recentred
+
+    col = dj.Column()
+    policy = dj.load_policy(ROOT / "results/mismatch/policies/offset_free", col)[0]
+    moved, c_nom = recentred(col, policy)
+    assert np.abs(np.asarray(c_nom)).max() > 0.1  # the committed κ_of settles off centre
+    y = col.measurements(col.steady_state(), jnp.asarray(col.d_nominal))
+    for c in (jnp.zeros(2), jnp.asarray([0.3, -0.2])):
+        np.testing.assert_allclose(moved.output(y, c), policy.output(y, c + c_nom), rtol=1e-12)
+    c_eq, *_, settled = equilibrium(col, moved, None)
+    assert settled and np.abs(c_eq).max() < 1e-4
+
