@@ -40,6 +40,11 @@ Adam and other step-size schedules can be tried without a training-config field 
 - ``--horizon``: t_f (minutes); ``--curriculum T:N``: the first N iterations on a T-minute horizon.
 - ``--validate-every N``: validate every N iterations and keep the best validated policy (the
   printed ``best`` line; the ``final`` line is the last iterate's).
+- ``--own-states N:FRAC``: after N iterations, run the policy in closed loop on the study's
+  *training* sequence (``results/paper/sequences/train.csv``, the one the region came from; no
+  noise, from the equimolar start), and let its states every 0.5 min from t = 15 min replace the
+  fraction FRAC of the initial-state set (drawn at random, seeded) for the rest of the run: the
+  states the policy itself visits, where the region has the NMPC's.
 
 Prints one line per validation and a closing summary (``RESULT ...``), with the wall time of the
 training alone (validations excluded) and its CPU time (the process's, which on a machine shared
@@ -183,6 +188,23 @@ def batch_at(schedule, i: int) -> int:
     return schedule[-1][1]
 
 
+def own_states(col, policy, states, frac: float, seed: int):
+    """``states`` with the fraction ``frac`` of them (at random) replaced by the states
+    ``policy`` visits on the study's training sequence (every 0.5 min from t = 15 min, cycled if
+    fewer)."""
+    seq = read_disturbances(f"{PAPER}/sequences/train.csv")
+    ts = _save_times(seq)
+    sol = simulate(col, policy, col.initial_state(), seq, jax.numpy.asarray(ts))
+    visited = np.asarray(sol.zs)[ts >= 15.0]
+    states = np.array(states)
+    rng = np.random.default_rng(seed)
+    n = int(round(frac * len(states)))
+    idx = rng.choice(len(states), size=n, replace=False)
+    states[idx] = visited[rng.permutation(np.arange(n) % len(visited))]
+    print(f"  own states: {n} of {len(states)} replaced ({len(visited)} visited)", flush=True)
+    return jax.numpy.asarray(states)
+
+
 def run_training(args, judge: Judge) -> None:
     col = judge.col
     config = training_config(args.preset, STUDY_PRESETS["full"])
@@ -211,11 +233,30 @@ def run_training(args, judge: Judge) -> None:
         t_short, n_short = args.curriculum.split(":")
         short = (LossSpec(float(t_short), 0.0, 0.99, config.solver), int(n_short))
     spec = LossSpec(args.horizon or config.horizon, 0.0, 0.99, config.solver)
+    own = None
+    if args.own_states:
+        try:
+            at, frac = args.own_states.split(":")
+            own = (int(at), float(frac))
+        except ValueError:
+            own = (0, 0.0)
+        if not (0 < own[0] < n and 0.0 < own[1] <= 1.0):
+            raise SystemExit(
+                f"--own-states: expected N:FRAC with 0 < N < {n} (the iterations) and "
+                f"0 < FRAC <= 1; got {args.own_states!r}"
+            )
     best = (np.inf, -1, None)
     train_seconds, tic = 0.0, time.perf_counter()
     cpu_seconds, cpu = 0.0, time.process_time()
     losses = []
     for i in range(n):
+        if own is not None and i == own[0]:
+            data = make_training_data(
+                col,
+                config,
+                own_states(col, state.policy, region.initial_states, own[1], args.seed),
+                region.noise,
+            )
         s = short[0] if short is not None and i < short[1] else spec
         state, loss, _ = make_step(
             state, col, data, jax.random.fold_in(key, i), batch_at(schedule, i), s
@@ -243,7 +284,7 @@ def run_training(args, judge: Judge) -> None:
         f"opt={args.optimizer} lr={args.lr:g} "
         f"decay={args.decay} final_lr={args.final_lr:g} warmup={args.warmup} width={width} "
         f"bias={args.output_bias} noise={config.noise} horizon={spec.horizon:g} "
-        f"curriculum={args.curriculum} "
+        f"curriculum={args.curriculum} own_states={args.own_states} "
         f"seed={args.seed} | train {train_seconds:.0f} s wall, {cpu_seconds:.0f} s CPU "
         f"({1e3 * cpu_seconds / n:.1f} ms/it CPU) "
         f"skipped {int(state.n_skipped)} | validation final {final:.4f} best {best[0]:.4f} "
@@ -302,6 +343,7 @@ def main(argv=None) -> None:
     p.add_argument("--horizon", type=float, default=None)
     p.add_argument("--curriculum", default=None, help="T:N, the first N iterations at t_f = T")
     p.add_argument("--validate-every", type=int, default=0)
+    p.add_argument("--own-states", default=None, help="N:FRAC, see the module doc")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save", default=None)
     p.add_argument("--load", nargs="+", default=(), help="evaluate: saved .eqx files")

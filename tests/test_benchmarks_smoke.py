@@ -266,3 +266,20 @@ def test_recentred_kappa_of_is_the_same_function_with_its_box_at_the_equilibrium
     c_eq, *_, settled = equilibrium(col, moved, None)
     assert settled and np.abs(c_eq).max() < 1e-4
 
+
+def test_own_states_replace_the_asked_fraction_with_visited_states():
+    import numpy as np
+
+    import distil_jax as dj
+    from benchmarks.tune_training import own_states
+
+    col = dj.Column()
+    policy = dj.load_policy(ROOT / "results/paper/policies/sel", col)[0]
+    states = np.tile(np.asarray(col.initial_state()), (40, 1))
+    out = np.asarray(own_states(col, policy, states, 0.25, seed=0))
+    changed = np.abs(out - states).max(axis=1) > 1e-9
+    assert changed.sum() == 10 and out.shape == states.shape
+    # the visited states are the column's: compositions in [0, 1], holdups positive
+    x, M = out[changed, : col.n_stages], out[changed, col.n_stages :]
+    assert np.all((x >= 0) & (x <= 1)) and np.all(M > 0)
+    np.testing.assert_array_equal(own_states(col, policy, states, 0.25, seed=0), out)
