@@ -10,6 +10,7 @@ validation sequence (never the test sequence) against κ_sel.
     python -m benchmarks.train_offset_free split DIR1/offset_free ...   # J's two terms, by gain
     python -m benchmarks.train_offset_free equilibrium DIR1/offset_free ...  # c at steady state
     python -m benchmarks.train_offset_free recentre DIR1/offset_free --out PATH
+    python -m benchmarks.train_offset_free scaled --out DIR [--param alpha=0.95:1.05] [--seed S]
 
 κ_of starts from the study's trained κ_sel network (results/paper/policies/sel) with two
 integrators on T̄21 (→ L_T) and T̄5 (→ V_B), their controlled variables read from all the
@@ -27,6 +28,11 @@ holds the nominal disturbances for 800 min in the gain cases of :data:`EQUILIBRI
 prints where each policy's integrators settle, and whether they sit at their clamp.
 ``recentre`` saves a policy whose integrators read c − c_nom (its nominal equilibrium, folded
 into the network's biases), so that their clamp box is centred there (:func:`recentred`).
+``scaled`` trains and scores, in one process, the committed chain's two stages (2000 iterations
+at 20 min, seed S; 1600 at 40 min, seed S + 1) for :class:`ScaledOffsetFreePolicy`, whose
+integrators scale the static output instead of shifting its pre-activation; it prints the
+``compare --aware`` lines and the ``equilibrium`` rows, and saves the two stages' parameters
+(``DIR/stage0.eqx``, ``DIR/stage1.eqx``; an experiment, not a policy file ``load_policy`` reads).
 docs/offset_free.md reports the numbers.
 """
 
@@ -41,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import distil_jax as dj
-from distil_jax.offset_free import offset_free_start
+from distil_jax.offset_free import OffsetFreePolicy, offset_free_start
 from distil_jax.policy_io import save_training_result
 from distil_jax.studies import noise_realisations
 
@@ -164,34 +170,42 @@ def goal_ratios(row: dict, aware: dict) -> dict:
     return out
 
 
-def _compare(args, col, sequence) -> None:
-    aware = None
-    if args.aware:
-        with open(args.aware) as f:
-            saved = json.load(f)
-        if saved.get("mpc") != MPC_VALIDATION or set(saved["aware"]) != set(COMPARE_CASES) - {
-            "nominal"
-        }:
-            raise SystemExit(f"{args.aware} is not this script's aware file; rerun `aware`.")
-        aware = saved["aware"]
+def _read_aware(path):
+    """The aware NMPC's objectives from ``aware``'s file, or None without one."""
+    if not path:
+        return None
+    with open(path) as f:
+        saved = json.load(f)
+    if saved.get("mpc") != MPC_VALIDATION or set(saved["aware"]) != set(COMPARE_CASES) - {
+        "nominal"
+    }:
+        raise SystemExit(f"{path} is not this script's aware file; rerun `aware`.")
+    return saved["aware"]
+
+
+def _compare_one(args, col, sequence, label, policy, aware) -> None:
     ts = jnp.asarray(np.append(np.arange(0.0, float(sequence.t_end), 0.5), sequence.t_end))
     etas = noise_realisations(dj.NoiseModel(col), dj.VALIDATION_SEED, args.n_noise)
     z0 = jnp.broadcast_to(col.initial_state(), (args.n_noise, col.n_states))
+    row = {}
+    for name, mismatch in COMPARE_CASES.items():
+        sol = dj.simulate(col, policy, col.initial_state(), sequence, ts, mismatch=mismatch)
+        row[name] = float(sol.cumulative_objective) / MPC_VALIDATION
+    for name, gain in (("nominal", None), ("g=[1.1,0.9]", jnp.asarray(GAIN))):
+        sol = dj.simulate_batch(col, policy, z0, sequence, ts, noise=etas, gain_error=gain)
+        row[f"noise {name}"] = float(np.mean(sol.cumulative_objective)) / MPC_VALIDATION
+    print(label, json.dumps({k: round(v, 3) for k, v in row.items()}), flush=True)
+    if aware is not None:
+        goals = goal_ratios(row, aware)
+        met = sum(r <= lim for r, lim in goals.values())
+        cells = {k: f"{r:.3f}{' ok' if r <= lim else ''}" for k, (r, lim) in goals.items()}
+        print(f"  goals met {met}/{len(goals)}:", json.dumps(cells), flush=True)
+
+
+def _compare(args, col, sequence) -> None:
+    aware = _read_aware(args.aware)
     for path in args.policies:
-        policy = dj.load_policy(path, col)[0]
-        row = {}
-        for name, mismatch in COMPARE_CASES.items():
-            sol = dj.simulate(col, policy, col.initial_state(), sequence, ts, mismatch=mismatch)
-            row[name] = float(sol.cumulative_objective) / MPC_VALIDATION
-        for name, gain in (("nominal", None), ("g=[1.1,0.9]", jnp.asarray(GAIN))):
-            sol = dj.simulate_batch(col, policy, z0, sequence, ts, noise=etas, gain_error=gain)
-            row[f"noise {name}"] = float(np.mean(sol.cumulative_objective)) / MPC_VALIDATION
-        print(path, json.dumps({k: round(v, 3) for k, v in row.items()}), flush=True)
-        if aware is not None:
-            goals = goal_ratios(row, aware)
-            met = sum(r <= lim for r, lim in goals.values())
-            cells = {k: f"{r:.3f}{' ok' if r <= lim else ''}" for k, (r, lim) in goals.items()}
-            print(f"  goals met {met}/{len(goals)}:", json.dumps(cells), flush=True)
+        _compare_one(args, col, sequence, path, dj.load_policy(path, col)[0], aware)
 
 
 def _split(args, col, sequence) -> None:
@@ -272,6 +286,112 @@ def recentred(col, policy):
     return eqx.tree_at(lambda p: (p.b0, p.b1), policy, (b0, b1)), c_nom
 
 
+#: ScaledOffsetFreePolicy's integral scale s: u = u_static ∘ exp(s K c); with K = 4 / c_max at
+#: the start, the box |c| ≤ c_max reaches factors e^(±0.16).
+INTEGRAL_SCALE = 0.04
+
+
+class ScaledOffsetFreePolicy(OffsetFreePolicy):
+    """κ_of whose integrators scale the static part of the output: u = clip(u_s ∘ exp(s K c))
+    with u_s = low + (high − low) σ(W1 h + b1) and s = :data:`INTEGRAL_SCALE`, clipped to the
+    output box (the actuators'). The integrators, their clamp and h are κ_of's. Under an input
+    gain error γ the correction that holds the steady state is u_s / γ at every disturbance,
+    one value of c, where κ_of's shift of the pre-activation needs another value after each
+    change. An experiment of this script (docs/offset_free.md)."""
+
+    def output(self, y, c):
+        from distil_jax.policy import _bounded, _check_measurements, _selected, sigmoid
+
+        _check_measurements(y, self.n_candidates, batch=jnp.ndim(y) == 2)
+        ys, cs = jnp.asarray(y), jnp.asarray(c)
+        col = lambda v: jnp.reshape(jnp.asarray(v), jnp.shape(v) + (1,) * (ys.ndim - 1))
+        zeta = col(self.H) * _selected(self.selection, ys)
+        h = sigmoid(self.W0 @ jnp.concatenate([zeta, cs]) + col(self.b0))
+        u = _bounded(self.u_low, self.u_high, self.W1 @ h + col(self.b1))
+        scaled = u * jnp.exp(INTEGRAL_SCALE * (self.K @ cs))
+        return jnp.clip(scaled, col(np.asarray(self.u_low)), col(np.asarray(self.u_high)))
+
+    def output_batch(self, ys, cs):
+        return self.output(ys, cs)
+
+
+def scaled_from(col, policy: OffsetFreePolicy) -> ScaledOffsetFreePolicy:
+    """``policy``'s parameters in a :class:`ScaledOffsetFreePolicy` (the same output at c = 0)."""
+    import equinox as eqx
+    import jax
+
+    new = ScaledOffsetFreePolicy(
+        col,
+        jax.random.PRNGKey(0),
+        policy.selection.names,
+        policy.width,
+        c_max=policy.c_max,
+        anti_windup=policy.anti_windup,
+    )
+    names = ("H", "W0", "b0", "W1", "b1", "K", "G", "g0", "P")
+    get = lambda p: tuple(getattr(p, n) for n in names)
+    new = eqx.tree_at(get, new, get(policy))
+    if new.reference != policy.reference or new.selection != policy.selection:
+        raise ValueError("the policy's reference or selection is not the default one")
+    return new
+
+
+def _scaled(args, col) -> None:
+    import equinox as eqx
+
+    aware = _read_aware(args.aware)
+    policy = scaled_from(col, initial_kappa_of(col, 4.0, "pair", True))
+    region = dj.load_region(REGION, col)
+    mismatch = dj.MismatchDistribution(
+        gain_low=(args.gain_range[0],) * 2,
+        gain_high=(args.gain_range[1],) * 2,
+        params=parameter_ranges(col, args.param),
+    )
+    for stage, (iterations, horizon) in enumerate(((2000, 20.0), (1600, 40.0))):
+        config = dj.preset(
+            "sel",
+            schedule=((iterations, 4),),
+            horizon=horizon,
+            learning_rate=1e-3,
+            final_learning_rate=None,
+            mismatch=mismatch,
+        )
+        tic = time.perf_counter()
+        result = dj.train(
+            col,
+            config,
+            region.initial_states,
+            noise_set=region.noise,
+            seed=args.seed + stage,
+            policy=policy,
+            progress=False,
+        )
+        policy = result.policy
+        loss = np.asarray(result.history["loss"])
+        print(
+            f"stage {stage}: loss first/last 10 {loss[:10].mean():.3e} {loss[-10:].mean():.3e}, "
+            f"skipped {result.n_skipped} ({time.perf_counter() - tic:.0f} s)",
+            flush=True,
+        )
+        eqx.tree_serialise_leaves(os.path.join(args.out, f"stage{stage}.eqx"), policy)
+    sequence = dj.generate_sequence(dj.VALIDATION_SEED, col)
+    _compare_one(args, col, sequence, f"{args.out} (scaled)", policy, aware)
+    for name in EQUILIBRIUM_CASES:
+        c, u, x1, xn, settled = equilibrium(col, policy, COMPARE_CASES[name])
+        print(
+            name,
+            json.dumps(
+                {
+                    "c": np.round(c, 3).tolist(),
+                    "u_applied": np.round(u, 4).tolist(),
+                    "x1": round(x1, 5),
+                    "xn": round(xn, 5),
+                    "settled": settled,
+                }
+            ),
+        )
+
+
 def parameter_ranges(col, specs: list[str]) -> dict[str, tuple[float, float]]:
     """``["alpha=0.95:1.05", ...]`` (factors of the column's value) → ``{"alpha": (lo, hi)}``
     for :class:`distil_jax.MismatchDistribution` (a stage vector must be uniform: one value
@@ -333,7 +453,16 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument(
         "what",
-        choices=["evaluate", "train", "compare", "aware", "split", "equilibrium", "recentre"],
+        choices=[
+            "evaluate",
+            "train",
+            "compare",
+            "aware",
+            "split",
+            "equilibrium",
+            "recentre",
+            "scaled",
+        ],
     )
     p.add_argument("policies", nargs="*", help="compare: saved policies")
     p.add_argument("--policy", help="evaluate this saved policy (else the untrained κ_of)")
@@ -394,6 +523,13 @@ def main(argv=None) -> None:
     elif args.what == "train":
         os.makedirs(args.out, exist_ok=True)
         _train(args, col)
+    elif args.what == "scaled":
+        if args.out == p.get_default("out") or not args.aware:
+            p.error("scaled needs --out DIR and --aware FILE.json")
+        if os.path.exists(os.path.join(args.out, "stage0.eqx")):
+            p.error(f"{args.out} holds an earlier run (stage0.eqx); choose another --out")
+        os.makedirs(args.out, exist_ok=True)
+        _scaled(args, col)
     elif args.what in ("equilibrium", "recentre"):
         if not args.policies or (args.what == "recentre" and len(args.policies) != 1):
             p.error(f"{args.what} needs saved policies (recentre: one, and --out PATH)")

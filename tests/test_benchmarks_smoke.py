@@ -283,3 +283,28 @@ def test_own_states_replace_the_asked_fraction_with_visited_states():
     x, M = out[changed, : col.n_stages], out[changed, col.n_stages :]
     assert np.all((x >= 0) & (x <= 1)) and np.all(M > 0)
     np.testing.assert_array_equal(own_states(col, policy, states, 0.25, seed=0), out)
+
+
+def test_scaled_kappa_of_starts_as_kappa_of_and_keeps_the_output_box():
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import distil_jax as dj
+    from benchmarks.train_offset_free import initial_kappa_of, scaled_from
+
+    col = dj.Column()
+    policy = initial_kappa_of(col, 4.0, "pair", True)
+    scaled = scaled_from(col, policy)
+    y = col.measurements(col.steady_state(), jnp.asarray(col.d_nominal))
+    np.testing.assert_allclose(scaled.output(y, jnp.zeros(2)), policy.output(y, jnp.zeros(2)))
+    np.testing.assert_allclose(scaled.state_rhs(y, jnp.ones(2)), policy.state_rhs(y, jnp.ones(2)))
+    # c scales the static output by exp(s K c), inside the box: u rises with c₁ and stops at u_high
+    us = np.stack([np.asarray(scaled.output(y, jnp.asarray([c, 0.0]))) for c in (0.0, 0.2, 5.0)])
+    assert us[1, 0] > us[0, 0] and us[2, 0] == policy.u_high[0]
+    ys = jnp.stack([y, y], axis=1)  # members as columns, as the batch forms take them
+    np.testing.assert_allclose(
+        scaled.output_batch(ys, jnp.full((2, 2), 0.2)),
+        jnp.stack([scaled.output(y, jnp.full(2, 0.2))] * 2, 1),
+    )
+    assert jax.grad(lambda c: scaled.output(y, c)[0])(jnp.zeros(2))[0] > 0
