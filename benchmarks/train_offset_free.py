@@ -257,20 +257,24 @@ def equilibrium(col, policy, mismatch, t_end: float = 800.0):
     return cs[-1], u, float(z[0]), float(z[col.n_stages - 1]), settled
 
 
+def _print_equilibria(col, label: str, policy) -> None:
+    """One line per EQUILIBRIUM_CASES case: :func:`equilibrium`, and which c are clamped."""
+    for name in EQUILIBRIUM_CASES:
+        c, u, x1, xn, settled = equilibrium(col, policy, COMPARE_CASES[name])
+        row = {
+            "c": np.round(c, 3).tolist(),
+            "clamped": (np.abs(c) > policy.c_max).tolist(),
+            "u_applied": np.round(u, 4).tolist(),
+            "x1": round(x1, 5),
+            "xn": round(xn, 5),
+            "settled": settled,
+        }
+        print(label, name, json.dumps(row), flush=True)
+
+
 def _equilibrium(args, col) -> None:
     for path in args.policies:
-        policy = dj.load_policy(path, col)[0]
-        for name in EQUILIBRIUM_CASES:
-            c, u, x1, xn, settled = equilibrium(col, policy, COMPARE_CASES[name])
-            row = {
-                "c": np.round(c, 3).tolist(),
-                "clamped": (np.abs(c) > policy.c_max).tolist(),
-                "u_applied": np.round(u, 4).tolist(),
-                "x1": round(x1, 5),
-                "xn": round(xn, 5),
-                "settled": settled,
-            }
-            print(path, name, json.dumps(row), flush=True)
+        _print_equilibria(col, path, dj.load_policy(path, col)[0])
 
 
 def recentred(col, policy):
@@ -300,19 +304,13 @@ class ScaledOffsetFreePolicy(OffsetFreePolicy):
     change. An experiment of this script (docs/offset_free.md)."""
 
     def output(self, y, c):
-        from distil_jax.policy import _bounded, _check_measurements, _selected, sigmoid
+        import equinox as eqx
 
-        _check_measurements(y, self.n_candidates, batch=jnp.ndim(y) == 2)
-        ys, cs = jnp.asarray(y), jnp.asarray(c)
-        col = lambda v: jnp.reshape(jnp.asarray(v), jnp.shape(v) + (1,) * (ys.ndim - 1))
-        zeta = col(self.H) * _selected(self.selection, ys)
-        h = sigmoid(self.W0 @ jnp.concatenate([zeta, cs]) + col(self.b0))
-        u = _bounded(self.u_low, self.u_high, self.W1 @ h + col(self.b1))
-        scaled = u * jnp.exp(INTEGRAL_SCALE * (self.K @ cs))
-        return jnp.clip(scaled, col(np.asarray(self.u_low)), col(np.asarray(self.u_high)))
-
-    def output_batch(self, ys, cs):
-        return self.output(ys, cs)
+        # κ_of's output without its shift K c: u_s = low + (high − low) σ(W1 h + b1).
+        static = OffsetFreePolicy.output(eqx.tree_at(lambda p: p.K, self, 0.0 * self.K), y, c)
+        bound = lambda v: jnp.reshape(np.asarray(v), (-1,) + (1,) * (jnp.ndim(y) - 1))
+        scaled = static * jnp.exp(INTEGRAL_SCALE * (self.K @ jnp.asarray(c)))
+        return jnp.clip(scaled, bound(self.u_low), bound(self.u_high))
 
 
 def scaled_from(col, policy: OffsetFreePolicy) -> ScaledOffsetFreePolicy:
@@ -342,11 +340,7 @@ def _scaled(args, col) -> None:
     aware = _read_aware(args.aware)
     policy = scaled_from(col, initial_kappa_of(col, 4.0, "pair", True))
     region = dj.load_region(REGION, col)
-    mismatch = dj.MismatchDistribution(
-        gain_low=(args.gain_range[0],) * 2,
-        gain_high=(args.gain_range[1],) * 2,
-        params=parameter_ranges(col, args.param),
-    )
+    mismatch = mismatch_distribution(args, col)
     for stage, (iterations, horizon) in enumerate(((2000, 20.0), (1600, 40.0))):
         config = dj.preset(
             "sel",
@@ -376,20 +370,7 @@ def _scaled(args, col) -> None:
         eqx.tree_serialise_leaves(os.path.join(args.out, f"stage{stage}.eqx"), policy)
     sequence = dj.generate_sequence(dj.VALIDATION_SEED, col)
     _compare_one(args, col, sequence, f"{args.out} (scaled)", policy, aware)
-    for name in EQUILIBRIUM_CASES:
-        c, u, x1, xn, settled = equilibrium(col, policy, COMPARE_CASES[name])
-        print(
-            name,
-            json.dumps(
-                {
-                    "c": np.round(c, 3).tolist(),
-                    "u_applied": np.round(u, 4).tolist(),
-                    "x1": round(x1, 5),
-                    "xn": round(xn, 5),
-                    "settled": settled,
-                }
-            ),
-        )
+    _print_equilibria(col, f"{args.out} (scaled)", policy)
 
 
 def parameter_ranges(col, specs: list[str]) -> dict[str, tuple[float, float]]:
@@ -410,13 +391,18 @@ def parameter_ranges(col, specs: list[str]) -> dict[str, tuple[float, float]]:
     return out
 
 
-def _train(args, col) -> None:
-    region = dj.load_region(REGION, col)
-    mismatch = dj.MismatchDistribution(
+def mismatch_distribution(args, col) -> dj.MismatchDistribution:
+    """Each member's gains from ``--gain-range``, and the ``--param`` ranges."""
+    return dj.MismatchDistribution(
         gain_low=(args.gain_range[0],) * 2,
         gain_high=(args.gain_range[1],) * 2,
         params=parameter_ranges(col, args.param),
     )
+
+
+def _train(args, col) -> None:
+    region = dj.load_region(REGION, col)
+    mismatch = mismatch_distribution(args, col)
     config = dj.preset(
         "sel",
         schedule=((args.iterations, args.batch),),
