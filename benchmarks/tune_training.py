@@ -5,6 +5,7 @@ Run from the repository root, one training at a time (pin it to a core on a shar
     python benchmarks/tune_training.py mpc                  # κ_mpc on the validation sequence
     python benchmarks/tune_training.py baseline [--test]     # results/paper/policies/* on it
     python benchmarks/tune_training.py evaluate --preset sel --load RUN.final.eqx [--test]
+    python benchmarks/tune_training.py evaluate ... --gain-error 1.1,0.9  # also under g ∘ u
     python benchmarks/tune_training.py train --preset sel --schedule 2000x4,500x8 \\
         [--optimizer rmsprop|adam] [--lr 1e-3] [--decay none|last|cosine|exp] [--final-lr 1e-4] \\
         [--warmup 0] [--width 150] [--output-bias nominal|zero] [--horizon 20] \\
@@ -17,7 +18,9 @@ equimolar start; docs/model.md, Objective) to κ_mpc's on the **validation seque
 value is computed once (``mpc``, about a minute) and cached in ``--cache`` (default
 ``/tmp/distil_jax_validation_mpc.json``). ``--test`` also prints the ratio on the study's test
 sequence, read from ``results/paper/`` (its κ_mpc value from ``results/paper/results.json``): for
-reporting a frozen choice only, never for choosing.
+reporting a frozen choice only, never for choosing. ``--gain-error GL,GV`` (``baseline``,
+``evaluate``) adds the validation ratio with the plant receiving g ∘ u, still divided by κ_mpc's
+nominal objective: a check that a candidate does not run away under a gain error.
 
 ``train`` runs the study's training (``distil_jax.reproduce.training_config`` of the ``full``
 preset, initial states and noise set of ``results/paper/region/region.npz``) with one lever
@@ -91,9 +94,12 @@ def _save_times(seq) -> np.ndarray:
     return ts
 
 
-def policy_objective(col, policy, seq) -> float:
-    """Cumulative objective of ``policy`` on ``seq``, no noise, from the equimolar start."""
-    sol = simulate(col, policy, col.initial_state(), seq, jax.numpy.asarray(_save_times(seq)))
+def policy_objective(col, policy, seq, gain_error=None) -> float:
+    """Cumulative objective of ``policy`` on ``seq``, no noise, from the equimolar start (the
+    plant receiving ``gain_error`` ∘ u if given)."""
+    ts = jax.numpy.asarray(_save_times(seq))
+    gain = None if gain_error is None else jax.numpy.asarray(gain_error, jax.numpy.float64)
+    sol = simulate(col, policy, col.initial_state(), seq, ts, gain_error=gain)
     return float(sol.cumulative_objective)
 
 
@@ -134,6 +140,10 @@ class Judge:
 
     def validation(self, policy) -> float:
         return policy_objective(self.col, policy, self.val_seq) / self.val_mpc
+
+    def validation_gain_error(self, policy, gain_error) -> float:
+        """Under an input-gain error, still divided by κ_mpc's *nominal* objective."""
+        return policy_objective(self.col, policy, self.val_seq, gain_error) / self.val_mpc
 
     def test(self, policy) -> float:
         return policy_objective(self.col, policy, self.test_seq) / self.test_mpc
@@ -310,15 +320,32 @@ def run_evaluate(args, judge: Judge) -> None:
     for path in args.load:
         policy = eqx.tree_deserialise_leaves(path, like)
         line = f"EVALUATE {path} validation {judge.validation(policy):.4f}"
+        if args.gain_error is not None:
+            ratio = judge.validation_gain_error(policy, args.gain_error)
+            line += f"  gain error {args.gain_error}: {ratio:.4f}"
         if judge.test_seq is not None:
             line += f"  TEST {judge.test(policy):.4f}"
         print(line, flush=True)
 
 
-def run_baseline(judge: Judge) -> None:
+def _gain_pair(text: str) -> tuple[float, float]:
+    """``GL,GV`` → two positive finite gains."""
+    try:
+        gains = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        gains = ()
+    if len(gains) != 2 or not all(np.isfinite(g) and g > 0 for g in gains):
+        raise argparse.ArgumentTypeError(f"expected two positive gains GL,GV; got {text!r}")
+    return gains
+
+
+def run_baseline(args, judge: Judge) -> None:
     for name in POLICY_NAMES:
         policy, _ = dj.load_policy(f"{PAPER}/policies/{name}", judge.col)
         line = f"BASELINE {name:12s} validation {judge.validation(policy):.4f}"
+        if args.gain_error is not None:
+            ratio = judge.validation_gain_error(policy, args.gain_error)
+            line += f"  gain error {args.gain_error}: {ratio:.4f}"
         if judge.test_seq is not None:
             line += f"  TEST {judge.test(policy):.4f}"
         print(line, flush=True)
@@ -329,6 +356,13 @@ def main(argv=None) -> None:
     p.add_argument("what", choices=("mpc", "baseline", "train", "evaluate"))
     p.add_argument("--cache", default=CACHE)
     p.add_argument("--test", action="store_true", help="also the test ratio (reporting only)")
+    p.add_argument(
+        "--gain-error",
+        type=_gain_pair,
+        default=None,
+        metavar="GL,GV",
+        help="baseline/evaluate: also the validation ratio with the plant receiving g ∘ u",
+    )
     p.add_argument("--preset", default="sel")
     p.add_argument("--schedule", default=None)
     p.add_argument("--optimizer", choices=("rmsprop", "adam"), default="rmsprop")
@@ -356,7 +390,7 @@ def main(argv=None) -> None:
         flush=True,
     )
     if args.what == "baseline":
-        run_baseline(judge)
+        run_baseline(args, judge)
     elif args.what == "train":
         run_training(args, judge)
     elif args.what == "evaluate":
