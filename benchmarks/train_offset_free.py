@@ -373,6 +373,104 @@ def _scaled(args, col) -> None:
     _print_equilibria(col, f"{args.out} (scaled)", policy)
 
 
+class SingleIntegratorPolicy(OffsetFreePolicy):
+    """κ_of with one integrator: G (1, k), g₀ (1,), K (n_u, 1), P (1, 1) and the network's
+    c-input one column. Its integrator acts along ``SINGLE_DIRECTION`` (L_T up, V_B down: the
+    distillate–bottoms split), the one direction of the inputs the temperatures resolve; the
+    inputs' common direction, which they barely see (docs/offset_free.md, "What the held bias
+    costs"), is left to the static network. An experiment of this script."""
+
+    @property
+    def n_controller_states(self) -> int:
+        return self.G.shape[0]
+
+
+#: The single integrator's direction in the output pre-activations: L_T up and V_B down.
+SINGLE_DIRECTION = (1.0, -1.0)
+
+
+def single_from(col, policy: OffsetFreePolicy, gain: float) -> SingleIntegratorPolicy:
+    """``policy``'s network (its integrators dropped) with one integrator: K = K₀₀ ·
+    :data:`SINGLE_DIRECTION`, and the controlled variable the temperatures weighted by their
+    steady-state gain along that direction, scaled to the loop gain of ``gain`` · T̄21, integrated
+    towards their reference values; at c = 0 the output is ``policy``'s at c = 0."""
+    import equinox as eqx
+    import jax
+
+    from benchmarks.offset_free_bound import steady_gain
+
+    names = policy.selection.names
+    z = col.steady_state()
+    dz = steady_gain(col, z, np.asarray(col.u_nominal), np.asarray(col.d_nominal))
+    dy = np.asarray(jax.jacobian(col.measurements, 0)(z, jnp.asarray(col.d_nominal))) @ dz
+    along = -(dy @ np.asarray(SINGLE_DIRECTION))[np.asarray(policy.selection.indices)]
+    along = np.where([n.startswith("T") and n != "TF" for n in names], along, 0.0)
+    t21 = along[names.index("T21")]
+    G = (gain * t21 / float(along @ along)) * along
+    new = SingleIntegratorPolicy(
+        col,
+        jax.random.PRNGKey(0),
+        names,
+        policy.width,
+        c_max=policy.c_max,
+        anti_windup=policy.anti_windup,
+    )
+    k = len(policy.selection)
+    fields = lambda p: (p.H, p.W0, p.b0, p.W1, p.b1, p.K, p.G, p.g0, p.P)
+    values = (
+        policy.H,
+        policy.W0[:, : k + 1].at[:, k:].set(0.0),
+        policy.b0,
+        policy.W1,
+        policy.b1,
+        policy.K[0, 0] * jnp.asarray(SINGLE_DIRECTION)[:, None],
+        jnp.asarray(G)[None, :],
+        jnp.zeros(1),
+        jnp.zeros((1, 1)),
+    )
+    return eqx.tree_at(fields, new, values)
+
+
+def _single(args, col) -> None:
+    import equinox as eqx
+
+    aware = _read_aware(args.aware)
+    policy = single_from(col, initial_kappa_of(col, 4.0, "pair", True), args.gain)
+    region = dj.load_region(REGION, col)
+    mismatch = mismatch_distribution(args, col)
+    for stage, (iterations, horizon) in enumerate(((2000, 20.0), (1600, 40.0))):
+        config = dj.preset(
+            "sel",
+            schedule=((iterations, 4),),
+            horizon=horizon,
+            learning_rate=1e-3,
+            final_learning_rate=None,
+            mismatch=mismatch,
+        )
+        tic = time.perf_counter()
+        result = dj.train(
+            col,
+            config,
+            region.initial_states,
+            noise_set=region.noise,
+            seed=args.seed + stage,
+            policy=policy,
+            progress=False,
+        )
+        policy = result.policy
+        loss = np.asarray(result.history["loss"])
+        print(
+            f"stage {stage}: loss first/last 10 {loss[:10].mean():.3e} {loss[-10:].mean():.3e}, "
+            f"skipped {result.n_skipped} ({time.perf_counter() - tic:.0f} s)",
+            flush=True,
+        )
+        os.makedirs(args.out, exist_ok=True)
+        eqx.tree_serialise_leaves(os.path.join(args.out, f"stage{stage}.eqx"), policy)
+    sequence = dj.generate_sequence(dj.VALIDATION_SEED, col)
+    _compare_one(args, col, sequence, f"{args.out} (single)", policy, aware)
+    _print_equilibria(col, f"{args.out} (single)", policy)
+
+
 def parameter_ranges(col, specs: list[str]) -> dict[str, tuple[float, float]]:
     """``["alpha=0.95:1.05", ...]`` (factors of the column's value) → ``{"alpha": (lo, hi)}``
     for :class:`distil_jax.MismatchDistribution` (a stage vector must be uniform: one value
@@ -448,6 +546,7 @@ def main(argv=None) -> None:
             "equilibrium",
             "recentre",
             "scaled",
+            "single",
         ],
     )
     p.add_argument("policies", nargs="*", help="compare: saved policies")
@@ -509,13 +608,14 @@ def main(argv=None) -> None:
     elif args.what == "train":
         os.makedirs(args.out, exist_ok=True)
         _train(args, col)
-    elif args.what == "scaled":
+    elif args.what in ("scaled", "single"):
         if args.out == p.get_default("out") or not args.aware:
-            p.error("scaled needs --out DIR and --aware FILE.json")
+            p.error(f"{args.what} needs --out DIR and --aware FILE.json")
         if os.path.exists(os.path.join(args.out, "stage0.eqx")):
             p.error(f"{args.out} holds an earlier run (stage0.eqx); choose another --out")
+        _read_aware(args.aware)  # a bad file fails here, before any training
         os.makedirs(args.out, exist_ok=True)
-        _scaled(args, col)
+        (_scaled if args.what == "scaled" else _single)(args, col)
     elif args.what in ("equilibrium", "recentre"):
         if not args.policies or (args.what == "recentre" and len(args.policies) != 1):
             p.error(f"{args.what} needs saved policies (recentre: one, and --out PATH)")

@@ -308,3 +308,89 @@ def test_scaled_kappa_of_starts_as_kappa_of_and_keeps_the_output_box():
         jnp.stack([scaled.output(y, jnp.full(2, 0.2))] * 2, 1),
     )
     assert jax.grad(lambda c: scaled.output(y, c)[0])(jnp.zeros(2))[0] > 0
+
+
+def test_offset_free_noise_bound_is_below_every_pinned_combination():
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import distil_jax as dj
+    from benchmarks.offset_free_bound import (
+        noise_variance,
+        spec_steady_state,
+        steady_noise_cost,
+        trade_off,
+    )
+
+    col = dj.Column()
+    d = np.asarray(col.d_nominal)
+    z, u, gain = spec_steady_state(col, d, col.steady_state(), col.u_nominal)
+    assert abs(float(z[0]) - 0.01) < 1e-9 and abs(float(z[24]) - 0.99) < 1e-9
+    # The gain is the steady state's sensitivity: a central difference agrees.
+    h = 1e-5
+    zp = col.steady_state(jnp.asarray(u + [h, 0]), jnp.asarray(d), z_guess=z)
+    zm = col.steady_state(jnp.asarray(u - [h, 0]), jnp.asarray(d), z_guess=z)
+    np.testing.assert_allclose(
+        (np.asarray(zp) - np.asarray(zm))[[0, 24]] / (2 * h), gain[[0, 24], 0], rtol=1e-4
+    )
+    Gy = np.asarray(jax.jacobian(col.measurements, 0)(z, jnp.asarray(d)))[:28] @ gain
+    Gx, var, w = gain[[0, 24]], noise_variance(col)[:28], float(col.input_weight)
+    bound = steady_noise_cost(Gy, Gx, var, w)
+    assert bound > 0
+    # Generalised least squares attains it; pinning T̄21 and T̄5, or any other pair of
+    # combinations, costs more.
+    assert steady_noise_cost(Gy, Gx, var, w, Gy.T / var) == pytest.approx(bound, rel=1e-9)
+    pair = np.zeros((2, 28))
+    pair[0, 20] = pair[1, 4] = 1.0
+    assert steady_noise_cost(Gy, Gx, var, w, pair) > 1.5 * bound
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        assert steady_noise_cost(Gy, Gx, var, w, rng.normal(size=(2, 28))) >= bound * (1 - 1e-12)
+    # The trade-off between noise and a gain error: no feedback pays the whole gain error and no
+    # noise; a large μ removes the gain error's cost and pays at most the offset-free bound,
+    # all of it once two gain errors in independent directions must be removed.
+    segment = [(10.0, Gy, Gx, var, np.asarray(u))]
+    W = Gx.T @ Gx + w * np.eye(2)
+    delta = 0.1 * np.asarray(u)
+    N0, (R0,) = trade_off(segment, w, [(1.1, 1.1)], 1e-12)
+    assert N0 < 1e-12 and R0 == pytest.approx(10 * delta @ W @ delta, rel=1e-6)
+    points = [trade_off(segment, w, [(1.1, 1.1)], mu) for mu in np.logspace(0, 9, 10)]
+    Ns, Rs = np.array([p[0] for p in points]), np.array([p[1][0] for p in points])
+    assert np.all(np.diff(Ns) >= -1e-15) and np.all(np.diff(Rs) <= 1e-15)
+    assert Rs[-1] < 1e-3 * R0 and Ns[-1] <= 10 * bound * (1 + 1e-9)
+    N2, R2 = trade_off(segment, w, [(1.1, 1.1), (1.1, 1.0)], 1e12)
+    assert N2 == pytest.approx(10 * bound, rel=1e-3) and max(R2) < 1e-6 * R0
+    # The truncated normal's variance is below the untruncated σ².
+    std, _ = col.noise_std_bound()
+    assert np.all(noise_variance(col) < std**2) and np.all(noise_variance(col) > 0.8 * std**2)
+
+
+def test_single_integrator_kappa_of_starts_static_and_moves_the_split_only():
+    import jax.numpy as jnp
+    import numpy as np
+
+    import distil_jax as dj
+    from benchmarks.train_offset_free import initial_kappa_of, single_from
+
+    col = dj.Column()
+    policy = initial_kappa_of(col, 4.0, "pair", True)
+    single = single_from(col, policy, 4.0)
+    assert single.n_controller_states == 1 and single.initial_controller_state().shape == (1,)
+    z = col.steady_state()
+    y = col.measurements(z, jnp.asarray(col.d_nominal))
+    np.testing.assert_allclose(single.output(y, jnp.zeros(1)), policy.output(y, jnp.zeros(2)))
+    # A positive c raises L_T and lowers V_B; hotter temperatures (T̄ above the reference) make
+    # c grow: the loop closes with negative feedback.
+    du = np.asarray(single.output(y, jnp.asarray([0.1]))) - np.asarray(
+        single.output(y, jnp.zeros(1))
+    )
+    assert du[0] > 0 > du[1]
+    hot = jnp.asarray(y).at[:25].add(0.01)
+    assert float(single.state_rhs(hot, jnp.zeros(1))[0]) > 0
+    assert float(single.state_rhs(y, jnp.zeros(1))[0]) == 0.0
+    # The closed loop runs with one controller state, and the integrator moves under a gain error.
+    ts = jnp.asarray([0.0, 30.0])
+    d = jnp.asarray(col.d_nominal)
+    sol = dj.simulate(col, single, z, d, ts, gain_error=jnp.asarray([1.0, 1.05]))
+    assert np.asarray(sol.cs).shape == (2, 1) and abs(float(sol.cs[-1, 0])) > 1e-3
