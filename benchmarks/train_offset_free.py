@@ -334,14 +334,21 @@ def scaled_from(col, policy: OffsetFreePolicy) -> ScaledOffsetFreePolicy:
     return new
 
 
-def _scaled(args, col) -> None:
+#: The committed κ_of chain that ``scaled`` and ``single`` rerun: (iterations, horizon) per stage,
+#: minibatch 4, RMSProp 1e-3, stage k at seed S + k.
+CHAIN = ((2000, 20.0), (1600, 40.0))
+
+
+def _train_and_score(args, col, policy, label: str) -> None:
+    """Train ``policy`` through :data:`CHAIN` over ``--gain-range``/``--param``, save each
+    stage's parameters in ``--out`` (``stageK.eqx``), then print the ``compare --aware`` lines
+    and the ``equilibrium`` rows of the result."""
     import equinox as eqx
 
     aware = _read_aware(args.aware)
-    policy = scaled_from(col, initial_kappa_of(col, 4.0, "pair", True))
     region = dj.load_region(REGION, col)
     mismatch = mismatch_distribution(args, col)
-    for stage, (iterations, horizon) in enumerate(((2000, 20.0), (1600, 40.0))):
+    for stage, (iterations, horizon) in enumerate(CHAIN):
         config = dj.preset(
             "sel",
             schedule=((iterations, 4),),
@@ -369,8 +376,13 @@ def _scaled(args, col) -> None:
         )
         eqx.tree_serialise_leaves(os.path.join(args.out, f"stage{stage}.eqx"), policy)
     sequence = dj.generate_sequence(dj.VALIDATION_SEED, col)
-    _compare_one(args, col, sequence, f"{args.out} (scaled)", policy, aware)
-    _print_equilibria(col, f"{args.out} (scaled)", policy)
+    _compare_one(args, col, sequence, f"{args.out} ({label})", policy, aware)
+    _print_equilibria(col, f"{args.out} ({label})", policy)
+
+
+def _scaled(args, col) -> None:
+    policy = scaled_from(col, initial_kappa_of(col, 4.0, "pair", True))
+    _train_and_score(args, col, policy, "scaled")
 
 
 class SingleIntegratorPolicy(OffsetFreePolicy):
@@ -432,43 +444,8 @@ def single_from(col, policy: OffsetFreePolicy, gain: float) -> SingleIntegratorP
 
 
 def _single(args, col) -> None:
-    import equinox as eqx
-
-    aware = _read_aware(args.aware)
     policy = single_from(col, initial_kappa_of(col, 4.0, "pair", True), args.gain)
-    region = dj.load_region(REGION, col)
-    mismatch = mismatch_distribution(args, col)
-    for stage, (iterations, horizon) in enumerate(((2000, 20.0), (1600, 40.0))):
-        config = dj.preset(
-            "sel",
-            schedule=((iterations, 4),),
-            horizon=horizon,
-            learning_rate=1e-3,
-            final_learning_rate=None,
-            mismatch=mismatch,
-        )
-        tic = time.perf_counter()
-        result = dj.train(
-            col,
-            config,
-            region.initial_states,
-            noise_set=region.noise,
-            seed=args.seed + stage,
-            policy=policy,
-            progress=False,
-        )
-        policy = result.policy
-        loss = np.asarray(result.history["loss"])
-        print(
-            f"stage {stage}: loss first/last 10 {loss[:10].mean():.3e} {loss[-10:].mean():.3e}, "
-            f"skipped {result.n_skipped} ({time.perf_counter() - tic:.0f} s)",
-            flush=True,
-        )
-        os.makedirs(args.out, exist_ok=True)
-        eqx.tree_serialise_leaves(os.path.join(args.out, f"stage{stage}.eqx"), policy)
-    sequence = dj.generate_sequence(dj.VALIDATION_SEED, col)
-    _compare_one(args, col, sequence, f"{args.out} (single)", policy, aware)
-    _print_equilibria(col, f"{args.out} (single)", policy)
+    _train_and_score(args, col, policy, "single")
 
 
 def parameter_ranges(col, specs: list[str]) -> dict[str, tuple[float, float]]:
