@@ -48,6 +48,8 @@ Adam and other step-size schedules can be tried without a training-config field 
   noise, from the equimolar start), and let its states every 0.5 min from t = 15 min replace the
   fraction FRAC of the initial-state set (drawn at random, seeded) for the rest of the run: the
   states the policy itself visits, where the region has the NMPC's.
+- ``--gain-range LO:HI``: each member's two input gains drawn from [LO, HI] in every minibatch
+  (``dj.MismatchDistribution``), the robust training of the mismatch study.
 
 Prints one line per validation and a closing summary (``RESULT ...``), with the wall time of the
 training alone (validations excluded) and its CPU time (the process's, which on a machine shared
@@ -224,6 +226,10 @@ def run_training(args, judge: Judge) -> None:
         config = dataclasses.replace(config, names=names, l1=0.0, retrain_schedule=None)
     if args.no_noise:
         config = dataclasses.replace(config, noise=False)
+    if args.gain_range is not None:
+        lo, hi = args.gain_range
+        mismatch = dj.MismatchDistribution(gain_low=(lo, lo), gain_high=(hi, hi))
+        config = dataclasses.replace(config, mismatch=mismatch)
     if config.n_phases != 1:
         raise SystemExit(
             "train screens one-phase presets (all, all_nonoise, sel), or reg with --measurements."
@@ -295,6 +301,7 @@ def run_training(args, judge: Judge) -> None:
         f"decay={args.decay} final_lr={args.final_lr:g} warmup={args.warmup} width={width} "
         f"bias={args.output_bias} noise={config.noise} horizon={spec.horizon:g} "
         f"curriculum={args.curriculum} own_states={args.own_states} "
+        f"gain_range={args.gain_range} "
         f"seed={args.seed} | train {train_seconds:.0f} s wall, {cpu_seconds:.0f} s CPU "
         f"({1e3 * cpu_seconds / n:.1f} ms/it CPU) "
         f"skipped {int(state.n_skipped)} | validation final {final:.4f} best {best[0]:.4f} "
@@ -339,6 +346,17 @@ def _gain_pair(text: str) -> tuple[float, float]:
     return gains
 
 
+def _gain_range(text: str) -> tuple[float, float]:
+    """``LO:HI`` → 0 < LO ≤ HI, finite."""
+    try:
+        lo, hi = (float(v) for v in text.split(":"))
+    except ValueError:
+        lo = hi = float("nan")
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo <= hi):
+        raise argparse.ArgumentTypeError(f"expected LO:HI with 0 < LO <= HI; got {text!r}")
+    return lo, hi
+
+
 def run_baseline(args, judge: Judge) -> None:
     for name in POLICY_NAMES:
         policy, _ = dj.load_policy(f"{PAPER}/policies/{name}", judge.col)
@@ -356,6 +374,13 @@ def main(argv=None) -> None:
     p.add_argument("what", choices=("mpc", "baseline", "train", "evaluate"))
     p.add_argument("--cache", default=CACHE)
     p.add_argument("--test", action="store_true", help="also the test ratio (reporting only)")
+    p.add_argument(
+        "--gain-range",
+        type=_gain_range,
+        default=None,
+        metavar="LO:HI",
+        help="train: each member's input gains drawn from [LO, HI] (robust training)",
+    )
     p.add_argument(
         "--gain-error",
         type=_gain_pair,
