@@ -394,3 +394,18 @@ def test_single_integrator_kappa_of_starts_static_and_moves_the_split_only():
     d = jnp.asarray(col.d_nominal)
     sol = dj.simulate(col, single, z, d, ts, gain_error=jnp.asarray([1.0, 1.05]))
     assert np.asarray(sol.cs).shape == (2, 1) and abs(float(sol.cs[-1, 0])) > 1e-3
+
+
+def test_tuning_script_reads_gain_pairs_and_ranges_and_rejects_bad_ones():
+    import argparse
+
+    from benchmarks.tune_training import _gain_pair, _gain_range
+
+    assert _gain_pair("1.1,0.9") == (1.1, 0.9)
+    assert _gain_range("0.98:1.02") == (0.98, 1.02)
+    for bad in ("1.1", "1.1,0", "a,b", "1,2,3", "1,inf"):
+        with pytest.raises(argparse.ArgumentTypeError, match="two positive gains"):
+            _gain_pair(bad)
+    for bad in ("1.02:0.98", "0:1", "x:1", "1", "1:2:3"):
+        with pytest.raises(argparse.ArgumentTypeError, match="0 < LO <= HI"):
+            _gain_range(bad)
