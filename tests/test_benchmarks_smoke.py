@@ -329,8 +329,8 @@ def test_offset_free_noise_bound_is_below_every_pinned_combination():
     assert abs(float(z[0]) - 0.01) < 1e-9 and abs(float(z[24]) - 0.99) < 1e-9
     # The gain is the steady state's sensitivity: a central difference agrees.
     h = 1e-5
-    zp = col.steady_state(jnp.asarray(u + [h, 0]), jnp.asarray(d), z_guess=z)
-    zm = col.steady_state(jnp.asarray(u - [h, 0]), jnp.asarray(d), z_guess=z)
+    zp = col.steady_state(jnp.asarray(u + [h, 0]), jnp.asarray(d), z_guess=z, t_settle=1000.0)
+    zm = col.steady_state(jnp.asarray(u - [h, 0]), jnp.asarray(d), z_guess=z, t_settle=1000.0)
     np.testing.assert_allclose(
         (np.asarray(zp) - np.asarray(zm))[[0, 24]] / (2 * h), gain[[0, 24], 0], rtol=1e-4
     )
