@@ -44,6 +44,7 @@ Above 1, no controller meets both goals, to this linear steady-state order.
 from __future__ import annotations
 
 import argparse
+import json
 
 import jax
 import jax.numpy as jnp
@@ -51,10 +52,8 @@ import numpy as np
 from scipy.stats import truncnorm
 
 import distil_jax as dj
+from benchmarks.gain_grid import MPC_VALIDATION
 
-#: κ_mpc's cumulative objective without noise: on the validation sequence (docs/training.md,
-#: ``python benchmarks/tune_training.py mpc``) and on the test sequence (results/paper).
-MPC = {"validation": 0.009316, "test": 0.008632}
 T_START = 15.0
 #: Two gain errors of the grid where the specifications are reachable (the aware NMPC's
 #: objective there is κ_mpc's nominal), in two directions of the inputs (module doc).
@@ -88,9 +87,14 @@ def spec_steady_state(col, d, z_guess, u_guess):
 
 def steady_gain(col, z, u, d) -> np.ndarray:
     """dz/du at a steady state: −(∂f/∂z)⁻¹ ∂f/∂u."""
-    A = jax.jacobian(col.rhs, 0)(z, jnp.asarray(u), jnp.asarray(d))
-    B = jax.jacobian(col.rhs, 1)(z, jnp.asarray(u), jnp.asarray(d))
+    A, B = jax.jacobian(col.rhs, (0, 1))(z, jnp.asarray(u), jnp.asarray(d))
     return -np.linalg.solve(np.asarray(A), np.asarray(B))
+
+
+def gls_covariance(Gy, var) -> np.ndarray:
+    """C = (G_yᵀ Σ⁻¹ G_y)⁻¹, Σ = diag(var): the least covariance of a linear unbiased estimate
+    of the inputs from the measurements."""
+    return np.linalg.inv(Gy.T @ (Gy / var[:, None]))
 
 
 def steady_noise_cost(Gy, Gx, var, weight, phi=None) -> float:
@@ -98,18 +102,11 @@ def steady_noise_cost(Gy, Gx, var, weight, phi=None) -> float:
     ``var``) enters a controller that pins Φ (y + η) = Φ y* (``phi``, 2 × m); ``phi=None``: its
     lower bound over every Φ (module doc), attained by Φ = G_yᵀ Σ⁻¹."""
     if phi is None:
-        cov = np.linalg.inv(Gy.T @ (Gy / var[:, None]))
+        cov = gls_covariance(Gy, var)
     else:
         A = np.linalg.solve(phi @ Gy, phi)  # Δu = −A η
         cov = (A * var) @ A.T
     return float(np.trace(Gx @ cov @ Gx.T) + weight * np.trace(cov))
-
-
-def noise_cost_rate(col, z, d, gain, var, rows) -> float:
-    """The lower bound E[Δl] of the module doc at one steady state (per minute)."""
-    n = col.n_stages
-    Cy = np.asarray(jax.jacobian(col.measurements, 0)(z, jnp.asarray(d)))[rows]
-    return steady_noise_cost(Cy @ gain, gain[[0, n - 1]], var[rows], col.input_weight)
 
 
 def trade_off(segments, weight: float, gains, mu: float) -> tuple[float, list[float]]:
@@ -119,7 +116,7 @@ def trade_off(segments, weight: float, gains, mu: float) -> tuple[float, list[fl
     var, u)."""
     N, R = 0.0, np.zeros(len(gains))
     for length, Gy, Gx, var, u in segments:
-        C = np.linalg.inv(Gy.T @ (Gy / var[:, None]))
+        C = gls_covariance(Gy, var)
         W = Gx.T @ Gx + weight * np.eye(Gx.shape[1])
         deltas = [(np.asarray(g) - 1.0) * u for g in gains]
         S = C @ np.linalg.inv(C + mu * sum(np.outer(e, e) for e in deltas))
@@ -136,30 +133,31 @@ def main(argv=None) -> None:
     col = dj.Column()
     seed = dj.VALIDATION_SEED if args.sequence == "validation" else dj.TEST_SEED
     seq = dj.generate_sequence(seed, col)
+    if args.sequence == "validation":
+        mpc = MPC_VALIDATION
+    else:
+        with open("results/paper/results.json") as f:
+            mpc = json.load(f)["controllers"]["mpc"]["no_noise"]
     sets = {"κ_of's 28 (T̄1…T̄25, F, T̄_F, q_F)": np.arange(28), "all 30": np.arange(30)}
-    var = noise_variance(col)
+    var, w = noise_variance(col), float(col.input_weight)
     times = np.asarray(seq.times, float)
     values = np.asarray(seq.values, float)
     z, u = col.steady_state(), np.asarray(col.u_nominal, float)
-    rates = {name: [] for name in sets}
-    lengths, segments = [], []
+    segments = []  # (length, G_y of all 30 measurements, G_x, u) per dwell from T_START
     for k in range(len(values) - 1):
         t0, t1 = max(times[k], T_START), times[k + 1]
         if t1 <= t0:
             continue
         z, u, gain = spec_steady_state(col, values[k], z, u)
-        for name, rows in sets.items():
-            rates[name].append(noise_cost_rate(col, z, values[k], gain, var, rows))
-        Cy = np.asarray(jax.jacobian(col.measurements, 0)(z, jnp.asarray(values[k])))[:28]
-        segments.append((t1 - t0, Cy @ gain, gain[[0, col.n_stages - 1]], var[:28], u))
-        lengths.append(t1 - t0)
-    mpc = MPC[args.sequence]
+        Cy = np.asarray(jax.jacobian(col.measurements, 0)(z, jnp.asarray(values[k])))
+        segments.append((t1 - t0, Cy @ gain, gain[[0, col.n_stages - 1]], u))
+    lengths = np.array([seg[0] for seg in segments])
     print(
-        f"{args.sequence} sequence (seed {seed}): {len(lengths)} dwell segments from t = "
+        f"{args.sequence} sequence (seed {seed}): {len(segments)} dwell segments from t = "
         f"{T_START:g} min; κ_mpc's nominal objective {mpc:.6f}"
     )
-    for name, r in rates.items():
-        r = np.asarray(r)
+    for name, rows in sets.items():
+        r = np.array([steady_noise_cost(Gy[rows], Gx, var[rows], w) for _, Gy, Gx, _ in segments])
         bound = float(np.dot(r, lengths))
         print(
             f"measurements {name}: E[Δl] per minute median {np.median(r):.3e} "
@@ -178,9 +176,10 @@ def main(argv=None) -> None:
         "| μ | N | R at " + " | R at ".join(str(g) for g in GAINS) + " | max(N / 0.3, ΣR / 0.6) |"
     )
     print("|---|---|---|---|---|")
+    of_segments = [(L, Gy[:28], Gx, var[:28], u) for L, Gy, Gx, u in segments]
     best = None
     for mu in np.logspace(-2, 8, 41):
-        N, R = trade_off(segments, col.input_weight, GAINS, mu)
+        N, R = trade_off(of_segments, w, GAINS, mu)
         need = max(N / (0.3 * mpc), sum(R) / (0.6 * mpc))
         if best is None or need < best[0]:
             best = (need, mu, N / mpc, [r / mpc for r in R])

@@ -140,12 +140,20 @@ class Judge:
             with open(f"{PAPER}/results.json") as f:
                 self.test_mpc = json.load(f)["controllers"]["mpc"]["no_noise"]
 
-    def validation(self, policy) -> float:
-        return policy_objective(self.col, policy, self.val_seq) / self.val_mpc
-
-    def validation_gain_error(self, policy, gain_error) -> float:
-        """Under an input-gain error, still divided by κ_mpc's *nominal* objective."""
+    def validation(self, policy, gain_error=None) -> float:
+        """The ratio on the validation sequence; under ``gain_error`` still divided by κ_mpc's
+        *nominal* objective."""
         return policy_objective(self.col, policy, self.val_seq, gain_error) / self.val_mpc
+
+    def line(self, label: str, policy, gain_error=None) -> str:
+        """``label``'s validation ratio, under ``gain_error`` too if given, and the test ratio
+        if the judge has the test sequence."""
+        line = f"{label} validation {self.validation(policy):.4f}"
+        if gain_error is not None:
+            line += f"  gain error {gain_error}: {self.validation(policy, gain_error):.4f}"
+        if self.test_seq is not None:
+            line += f"  TEST {self.test(policy):.4f}"
+        return line
 
     def test(self, policy) -> float:
         return policy_objective(self.col, policy, self.test_seq) / self.test_mpc
@@ -326,13 +334,7 @@ def run_evaluate(args, judge: Judge) -> None:
     )
     for path in args.load:
         policy = eqx.tree_deserialise_leaves(path, like)
-        line = f"EVALUATE {path} validation {judge.validation(policy):.4f}"
-        if args.gain_error is not None:
-            ratio = judge.validation_gain_error(policy, args.gain_error)
-            line += f"  gain error {args.gain_error}: {ratio:.4f}"
-        if judge.test_seq is not None:
-            line += f"  TEST {judge.test(policy):.4f}"
-        print(line, flush=True)
+        print(judge.line(f"EVALUATE {path}", policy, args.gain_error), flush=True)
 
 
 def _gain_pair(text: str) -> tuple[float, float]:
@@ -360,13 +362,7 @@ def _gain_range(text: str) -> tuple[float, float]:
 def run_baseline(args, judge: Judge) -> None:
     for name in POLICY_NAMES:
         policy, _ = dj.load_policy(f"{PAPER}/policies/{name}", judge.col)
-        line = f"BASELINE {name:12s} validation {judge.validation(policy):.4f}"
-        if args.gain_error is not None:
-            ratio = judge.validation_gain_error(policy, args.gain_error)
-            line += f"  gain error {args.gain_error}: {ratio:.4f}"
-        if judge.test_seq is not None:
-            line += f"  TEST {judge.test(policy):.4f}"
-        print(line, flush=True)
+        print(judge.line(f"BASELINE {name:12s}", policy, args.gain_error), flush=True)
 
 
 def main(argv=None) -> None:
