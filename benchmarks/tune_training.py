@@ -234,6 +234,8 @@ def run_training(args, judge: Judge) -> None:
         config = dataclasses.replace(config, names=names, l1=0.0, retrain_schedule=None)
     if args.no_noise:
         config = dataclasses.replace(config, noise=False)
+    if args.disturbances:
+        config = dataclasses.replace(config, disturbances=args.disturbances)
     if args.gain_range is not None:
         lo, hi = args.gain_range
         mismatch = dj.MismatchDistribution(gain_low=(lo, lo), gain_high=(hi, hi))
@@ -309,7 +311,7 @@ def run_training(args, judge: Judge) -> None:
         f"decay={args.decay} final_lr={args.final_lr:g} warmup={args.warmup} width={width} "
         f"bias={args.output_bias} noise={config.noise} horizon={spec.horizon:g} "
         f"curriculum={args.curriculum} own_states={args.own_states} "
-        f"gain_range={args.gain_range} "
+        f"gain_range={args.gain_range} disturbances={config.disturbances} "
         f"seed={args.seed} | train {train_seconds:.0f} s wall, {cpu_seconds:.0f} s CPU "
         f"({1e3 * cpu_seconds / n:.1f} ms/it CPU) "
         f"skipped {int(state.n_skipped)} | validation final {final:.4f} best {best[0]:.4f} "
@@ -394,6 +396,12 @@ def main(argv=None) -> None:
     p.add_argument("--width", type=int, default=None)
     p.add_argument("--measurements", default=None, help="NAME,NAME,...: train on these only")
     p.add_argument("--no-noise", action="store_true", help="train without measurement noise")
+    p.add_argument(
+        "--disturbances",
+        choices=("levels", "changes"),
+        default=None,
+        help="the training disturbances (TrainingConfig.disturbances; default: the preset's)",
+    )
     p.add_argument("--output-bias", choices=("nominal", "zero"), default="nominal")
     p.add_argument("--horizon", type=float, default=None)
     p.add_argument("--curriculum", default=None, help="T:N, the first N iterations at t_f = T")

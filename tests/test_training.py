@@ -605,3 +605,60 @@ def test_the_log_mean_objective_is_mean_log_j_and_is_recorded(column, states):
         jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(expected), strict=True
     ):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-14)
+
+
+def test_changing_disturbances_follow_the_papers_sequences(column, states):
+    """``disturbances="changes"``: each member starts where the constant draw puts it, then one
+    disturbance at a time moves to another of its levels after a dwell of 0.5–10 min."""
+    changing = tr.TrainingConfig(disturbances="changes", horizon=20.0)
+    constant = tr.TrainingConfig(disturbances="levels", horizon=20.0)
+    key = jax.random.PRNGKey(5)
+    _, _, seq = tr.sample_batch(key, tr.make_training_data(column, changing, states), 64)
+    _, _, d0 = tr.sample_batch(key, tr.make_training_data(column, constant, states), 64)
+    times, values = np.asarray(seq.times), np.asarray(seq.values)
+    assert times.shape == (64, 42) and values.shape == (64, 42, 3)  # 40 changes fit in 20 min
+    np.testing.assert_array_equal(values[:, 0], np.asarray(d0))
+    assert np.all(times[:, 0] == 0.0) and np.all(np.diff(times, axis=1) > 0)
+    dwell = np.diff(times[:, :-1], axis=1)
+    np.testing.assert_allclose(np.unique(np.round(dwell, 9)), np.linspace(0.5, 10.0, 10))
+    steps = np.diff(values[:, :-1], axis=1) != 0  # (64, 40, 3): which component changed
+    assert np.all(steps.sum(axis=2) == 1)
+    levels = np.asarray(tr.disturbance_levels(column))
+    assert all(np.all(np.isin(values[..., j], levels[:, j])) for j in range(3))
+    assert len(np.unique(np.argmax(steps, axis=2))) == 3  # every disturbance gets changed
+    # Inside the horizon most members see a change: the training trajectories are not steady.
+    assert np.mean(times[:, 1] < 20.0) > 0.9
+
+
+def test_changing_disturbances_train_in_one_joint_solve(column, states):
+    """The joint solve over stacked per-member sequences gives each member's own J (as its
+    single solve with that sequence) within the default step budget (the solves step to the
+    jumps), differs from the constant-d loss, and a step trains."""
+    from distil_jax.closed_loop import SolverOptions, batch_objective, trajectory_objective
+
+    config = tr.TrainingConfig(preset="sel", disturbances="changes", horizon=20.0)
+    data = tr.make_training_data(column, config, states)
+    z0s, noises, seq = tr.sample_batch(jax.random.PRNGKey(2), data, 4)
+    policy = tr.initial_policy(column, config, 0)
+    J, ok = batch_objective(column, policy, z0s, noises, seq, 20.0)
+    assert bool(jnp.all(ok))
+    for b in range(4):
+        member = jax.tree_util.tree_map(lambda a, b=b: a[b], seq)
+        Jb, _ = trajectory_objective(column, policy, z0s[b], noises[b], member, 20.0)
+        np.testing.assert_allclose(float(J[b]), float(Jb), rtol=1e-4)
+    Jv, _ = batch_objective(
+        column, policy, z0s, noises, seq, 20.0, options=SolverOptions(batching="vmap")
+    )
+    np.testing.assert_allclose(np.asarray(J), np.asarray(Jv), rtol=1e-4)
+    J0, _ = batch_objective(column, policy, z0s, noises, seq.values[:, 0], 20.0)
+    assert np.all(np.asarray(seq.times[:, 1]) < 20.0)  # the longest dwell is 10 min
+    assert np.all(np.abs(np.asarray(J - J0)) > 1e-3 * np.asarray(J0))
+    state = tr.TrainState.initial(policy, tr.make_optimizer(config))
+    spec = tr.LossSpec.of(config)
+    state, loss, info = tr.make_step(state, column, data, jax.random.PRNGKey(2), 4, spec)
+    assert np.isfinite(float(loss)) and not bool(info["skipped"])
+    with pytest.raises(ValueError, match=r"\(4, K, 3\) \(stacked sequences\)"):
+        bad = jax.tree_util.tree_map(lambda a: a[:2], seq)
+        batch_objective(column, policy, z0s, noises, bad, 20.0)
+    with pytest.raises(ValueError, match="'levels', 'nominal' or 'changes'"):
+        tr.TrainingConfig(disturbances="steps")

@@ -356,19 +356,28 @@ def _check_horizon(horizon) -> float:
     return float(horizon)
 
 
+def _jump_controller(jump_times, opts: SolverOptions, joint: bool):
+    # The training loss's step control: clipped at the disturbances' jumps (of every member, in
+    # a joint solve) unless the steps are fixed (they do not stop at a change) or d is constant.
+    if opts.step == "fixed" or jump_times.shape[0] == 0:
+        return pid_controller(opts, joint)
+    return step_controller(jump_times, None, opts, joint)
+
+
 def trajectory_objective(
     plant: AbstractPlant,
     policy: AbstractPolicy,
     z0: Float[Array, " nz"],
     noise: Float[Array, " m"],
-    d: Float[Array, " nd"],
+    d: Float[Array, " nd"] | DisturbanceSequence,
     horizon: float,
     *,
     gain_error: Float[Array, " nu"] | None = None,
     mismatch: Mismatch | None = None,
     options: SolverOptions | None = None,
 ) -> tuple[Float[Array, ""], Bool[Array, ""]]:
-    """J = ∫_0^horizon l dt of one closed-loop trajectory with constant d; returns ``(J, ok)``.
+    """J = ∫_0^horizon l dt of one closed-loop trajectory with constant d (or d(t) of a
+    :class:`~distil_jax.DisturbanceSequence`); returns ``(J, ok)``.
 
     The training loss of one sample (paper eq. (nn-policy-sampled)); ``mismatch`` as in
     :func:`simulate`. Pure and jittable: nothing is raised for a failed solve, which gives
@@ -388,7 +397,7 @@ def trajectory_objective(
         0.0,
         horizon,
         diffrax.SaveAt(t1=True),
-        pid_controller(opts),
+        _jump_controller(dist.jump_times, opts, joint=False),
         opts,
         opts.max_steps or default_max_steps(horizon),
     )
@@ -400,7 +409,7 @@ def batch_objective(
     policy: AbstractPolicy,
     z0s: Float[Array, "B nz"],
     noises: Float[Array, "B m"],
-    ds: Float[Array, "B nd"],
+    ds: Float[Array, "B nd"] | DisturbanceSequence,
     horizon: float,
     *,
     gain_error: Float[Array, " nu"] | Float[Array, "B nu"] | None = None,
@@ -409,6 +418,12 @@ def batch_objective(
 ) -> tuple[Float[Array, " B"], Bool[Array, " B"]]:
     """J of B closed-loop trajectories (member b: ``z0s[b]``, ``noises[b]``, constant ``ds[b]``)
     over ``horizon`` minutes in one solve; returns ``(J, ok)``, each (B,).
+
+    ``ds`` may instead be one :class:`~distil_jax.DisturbanceSequence` per member, stacked
+    (``times`` (B, K), ``values`` (B, K, n_d); e.g. ``jax.vmap(DisturbanceSequence)(times,
+    values)``): member b then sees its own piecewise-constant d(t). The joint solve steps over
+    the members' jumps (no ``jump_ts``: they differ between members), so its step-size control
+    rejects a step or two at each.
 
     The training loss's minibatch. ``gain_error``: (n_u,) or (B, n_u); ``mismatch``: one
     :class:`~distil_jax.Mismatch` for all members or one per member (``members=B``; the joint
@@ -422,16 +437,24 @@ def batch_objective(
     B = jnp.shape(z0s)[0] if jnp.ndim(z0s) == 2 else -1
     if jnp.shape(z0s) != (B, n) or B < 1:
         raise ValueError(f"z0s must have shape (B, {n}) with B >= 1; got {jnp.shape(z0s)}.")
-    if jnp.shape(noises) != (B, m) or jnp.shape(ds) != (B, nd):
+    sequences = isinstance(ds, DisturbanceSequence)
+    d_shape = jnp.shape(ds.values) if sequences else jnp.shape(ds)
+    d_ok = (
+        len(d_shape) == 3 and d_shape[0] == B and d_shape[2] == nd
+        if sequences
+        else d_shape == (B, nd)
+    )
+    if jnp.shape(noises) != (B, m) or not d_ok:
+        want = f"({B}, K, {nd}) (stacked sequences)" if sequences else f"({B}, {nd})"
         raise ValueError(
-            f"noises and ds must have shapes ({B}, {m}) and ({B}, {nd}); got "
-            f"{jnp.shape(noises)} and {jnp.shape(ds)}."
+            f"noises and ds must have shapes ({B}, {m}) and {want}; got "
+            f"{jnp.shape(noises)} and {d_shape}."
         )
     plant, gain_error = with_mismatch(plant, mismatch, gain_error, B)
     _, gains = _batch_inputs(plant, jnp.asarray(z0s), noises, gain_error)
     _checks.check_common(plant, z0s[0], noises[0], None)
     _checks.check_values(plant, z0s, noises, gain_error)
-    plant.check_disturbance_values(ds, "ds")
+    plant.check_disturbance_values(ds.values if sequences else ds, "ds")
     params = _member_params(plant)
 
     def one(z0, eta, d, gain, p):
@@ -441,7 +464,8 @@ def batch_objective(
 
     if B == 1:
         p1 = None if params is None else jax.tree_util.tree_map(lambda a: a[0], params)
-        J, ok = one(z0s[0], noises[0], ds[0], gains[0], p1)
+        d1 = jax.tree_util.tree_map(lambda a: a[0], ds)
+        J, ok = one(z0s[0], noises[0], d1, gains[0], p1)
         return J[None], ok[None]
     if opts.batching == "vmap":
         return jax.vmap(one)(z0s, noises, ds, gains, params)
@@ -451,14 +475,16 @@ def batch_objective(
         (
             policy,
             jnp.asarray(noises, jnp.float64).T,
-            jnp.asarray(ds, jnp.float64).T,
+            ds if sequences else jnp.asarray(ds, jnp.float64).T,
             gains.T,
             -jnp.inf,
         ),
         0.0,
         horizon,
         diffrax.SaveAt(t1=True),
-        pid_controller(opts, joint=True),
+        _jump_controller(ds.times[:, 1:-1].reshape(-1), opts, joint=True)
+        if sequences
+        else pid_controller(opts, joint=True),
         opts,
         opts.max_steps or default_max_steps(horizon),
     )

@@ -15,9 +15,11 @@ the members as columns, ``(n_z + 2 + n_c, B)``.
 from __future__ import annotations
 
 import diffrax
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ..disturbances import DisturbanceSequence
 from ..plant import AbstractPlant
 
 __all__ = ["plant_vector_field", "policy_term", "joint_policy_term", "split_state"]
@@ -80,13 +82,16 @@ def policy_term(plant: AbstractPlant) -> diffrax.ODETerm:
 def joint_policy_term(plant: AbstractPlant, d_shared: bool) -> diffrax.ODETerm:
     """The batch as one ODE, one member per column: state (n_z+2+n_c, B), ``args`` = (policy,
     noises (m, B), disturbances, gains (n_u, B), cost_start); the disturbances are a shared
-    sequence (``d_shared``) or constant per-member values (n_d, B)."""
+    sequence (``d_shared``), constant per-member values (n_d, B) or one
+    :class:`~distil_jax.DisturbanceSequence` per member (its leaves with a leading axis B)."""
 
     def vf(t, Y, args):
         policy, noises, dist, gains, cost_start = args
         z = Y[: plant.n_states]
         if d_shared:
             d = jnp.broadcast_to(dist(t)[:, None], (plant.n_disturbances, Y.shape[1]))
+        elif isinstance(dist, DisturbanceSequence):
+            d = jax.vmap(lambda member: member(t))(dist).T
         else:
             d = dist
         y_meas = plant.measurements_batch(z, d) + noises

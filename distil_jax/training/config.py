@@ -87,8 +87,11 @@ class TrainingConfig:
     - ``horizon``: t_f in minutes. ``learning_rate``: RMSProp's step size;
       ``final_learning_rate``: if given, the step size decays geometrically to it over the last
       stage of each phase's schedule.
-    - ``disturbances``: ``"levels"`` (each component from 15 levels of its range) or
-      ``"nominal"``. ``replace``: draw initial states with replacement.
+    - ``disturbances``: ``"levels"`` (each component from 15 levels of its range, constant
+      over each member's horizon), ``"changes"`` (drawn so at the start, then changed along the
+      trajectory as in the paper's disturbance sequences: one component at a time, after dwell
+      times of 0.5–10 min; :class:`~distil_jax.training.TrainingData`) or ``"nominal"``.
+      ``replace``: draw initial states with replacement.
     - ``solver``: how the closed loop is integrated
       (:class:`~distil_jax.closed_loop.SolverOptions`; its tolerances are the run's).
     - ``mismatch``: a :class:`~distil_jax.MismatchDistribution` (None: the nominal plant):
@@ -156,9 +159,9 @@ class TrainingConfig:
         ):
             if lr is not None and not (isinstance(lr, int | float) and 0 < lr < math.inf):
                 raise ValueError(f"the {what} must be finite and > 0, or None; got {lr!r}.")
-        if self.disturbances not in ("levels", "nominal"):
+        if self.disturbances not in ("levels", "nominal", "changes"):
             raise ValueError(
-                f"disturbances must be 'levels' or 'nominal'; got {self.disturbances!r}."
+                f"disturbances must be 'levels', 'nominal' or 'changes'; got {self.disturbances!r}."
             )
         if isinstance(self.names, str):
             raise ValueError(

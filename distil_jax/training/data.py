@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -9,6 +11,7 @@ import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from .. import _numerics  # noqa: F401  (float64)
+from ..disturbances import DisturbanceSequence, SequenceSettings
 from ..measurements import NoiseModel
 from ..mismatch import Mismatch, MismatchDistribution
 from ..plant import AbstractPlant
@@ -34,6 +37,10 @@ class TrainingData(eqx.Module):
     - ``d_levels``: (L, n_d) the disturbance levels, per component.
     - ``replace``: draw initial states with replacement (static).
     - ``mismatch``: each member's plant–model mismatch is drawn from it (static; None: none).
+    - ``dwell_levels``, ``change_horizon``: with dwell levels (static; None: d constant over
+      each member's horizon), each member's disturbances change along its trajectory as in the
+      paper's sequences (§4.2.2): after a dwell drawn from ``dwell_levels`` (minutes) one
+      disturbance, drawn at random, moves to another of its levels, until ``change_horizon``.
     """
 
     initial_states: Float[Array, "N nz"]
@@ -42,6 +49,8 @@ class TrainingData(eqx.Module):
     d_levels: Float[Array, "L nd"]
     replace: bool = eqx.field(static=True, default=True)
     mismatch: MismatchDistribution | None = eqx.field(static=True, default=None)
+    dwell_levels: tuple[float, ...] | None = eqx.field(static=True, default=None)
+    change_horizon: float = eqx.field(static=True, default=0.0)
 
     def __check_init__(self):
         if self.noise_set is None and self.noise_model is None:
@@ -98,14 +107,24 @@ def make_training_data(
         noise_set, noise_model = None, NoiseModel(plant, std=zeros, bound=zeros)
     elif noise_set is None and noise_model is None:
         noise_model = NoiseModel(plant)
-    if config.disturbances == "levels":
+    if config.disturbances in ("levels", "changes"):
         levels = disturbance_levels(plant)
     else:
         levels = plant.d_nominal[None, :]
     if config.mismatch is not None:
         config.mismatch.check(plant)
+    dwell = None
+    if config.disturbances == "changes":
+        dwell = tuple(float(v) for v in SequenceSettings().dwell_levels())
     return TrainingData(
-        z, noise_set, noise_model, levels, replace=config.replace, mismatch=config.mismatch
+        z,
+        noise_set,
+        noise_model,
+        levels,
+        replace=config.replace,
+        mismatch=config.mismatch,
+        dwell_levels=dwell,
+        change_horizon=float(config.horizon),
     )
 
 
@@ -133,14 +152,54 @@ def sample_batch(
     else:
         noises = data.noise_model.sample(kn, (batch,))
     ds = _draw_levels(kd, data.d_levels, batch)
+    if data.dwell_levels is not None:
+        ds = _draw_changes(jax.random.fold_in(key, 4), data, kd, batch)
     if data.mismatch is None:
         return z0s, noises, ds
     return z0s, noises, ds, data.mismatch.sample(jax.random.fold_in(key, 3), batch)
 
 
-def _draw_levels(key: PRNGKeyArray, levels: Float[Array, "L nd"], n: int) -> Float[Array, "n nd"]:
+def _level_indices(key: PRNGKeyArray, levels: Float[Array, "L nd"], n: int):
     L, n_d = levels.shape
-    return levels[jax.random.randint(key, (n, n_d), 0, L), jnp.arange(n_d)[None, :]]
+    return jax.random.randint(key, (n, n_d), 0, L)
+
+
+def _draw_levels(key: PRNGKeyArray, levels: Float[Array, "L nd"], n: int) -> Float[Array, "n nd"]:
+    return levels[_level_indices(key, levels, n), jnp.arange(levels.shape[1])[None, :]]
+
+
+def _draw_changes(
+    key: PRNGKeyArray, data: TrainingData, key_start: PRNGKeyArray, n: int
+) -> DisturbanceSequence:
+    """One disturbance sequence per member: the start values of :func:`_draw_levels` (drawn
+    with ``key_start``), then a change after each dwell (module doc of :class:`TrainingData`),
+    stacked (``times`` (n, K + 2), ``values`` (n, K + 2, n_d)). K, the changes that can fall
+    within the horizon at the shortest dwell, is static."""
+    levels = data.d_levels
+    L, n_d = levels.shape
+    dwell = jnp.asarray(data.dwell_levels)
+    K = max(1, math.ceil(data.change_horizon / min(data.dwell_levels)))
+    kt, kj, kl = jax.random.split(key, 3)
+    times = jnp.cumsum(dwell[jax.random.randint(kt, (n, K), 0, dwell.size)], axis=1)
+    which = jax.random.randint(kj, (K, n), 0, n_d)
+    # The new level is one of the L - 1 others (the paper's sequences always change the plant).
+    other = jax.random.randint(kl, (K, n), 0, max(L - 1, 1))
+    members = jnp.arange(n)
+
+    def change(idx, step):
+        j, r = step
+        current = idx[members, j]
+        new = jnp.where(L > 1, r + (r >= current), current)
+        idx = idx.at[members, j].set(new)
+        return idx, idx
+
+    start = _level_indices(key_start, levels, n)
+    _, later = jax.lax.scan(change, start, (which, other))  # (K, n, n_d)
+    idx = jnp.concatenate([start[None], later, later[-1:]], axis=0).transpose(1, 0, 2)
+    values = levels[idx, jnp.arange(n_d)[None, None, :]]
+    ends = times[:, -1:] + 1.0
+    times = jnp.concatenate([jnp.zeros((n, 1)), times, ends], axis=1)
+    return jax.vmap(DisturbanceSequence)(times, values)
 
 
 def open_loop_states(

@@ -32,6 +32,7 @@ from .. import (
     parallel,
 )
 from ..closed_loop import SolverOptions, batch_objective
+from ..disturbances import DisturbanceSequence
 from ..errors import SolverFailure
 from ..plant import AbstractPlant
 from ..policy import AbstractPolicy
@@ -247,7 +248,13 @@ def _local_loss_and_grads(policy, plant, data, key, batch_size, spec):
     """This process's share of a data-parallel step: ``[loss, gradient, J, ok]`` flat."""
     _TRACE_COUNT["data_parallel_step"] += 1
     rank, b = jax.process_index(), batch_size // jax.process_count()
-    share = tuple(a[rank * b : (rank + 1) * b] for a in sample_batch(key, data, batch_size))
+    part = slice(rank * b, (rank + 1) * b)
+    share = tuple(
+        jax.tree_util.tree_map(lambda x: x[part], a)
+        if isinstance(a, DisturbanceSequence)
+        else a[part]
+        for a in sample_batch(key, data, batch_size)
+    )
     (value, (J, ok)), grads = _value_and_grad(policy, plant, share, spec)
     flat, _ = jax.flatten_util.ravel_pytree(grads)
     return jnp.concatenate([value[None], flat, J, ok.astype(jnp.float64)])
