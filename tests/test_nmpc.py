@@ -163,6 +163,26 @@ def test_dual_warm_start_gives_the_same_inputs_in_fewer_iterations(col, z_ss):
     assert not NMPC(col, warm_start=False).dual_warm_start
 
 
+def test_the_warm_started_solves_start_from_a_small_barrier(col, z_ss):
+    # The solves from the shifted multipliers start at warm_mu_init (default 1e-9), the first
+    # at mu_init: the same inputs as with the warm start's barrier at mu_init, in fewer
+    # iterations; ipopt_options given by the caller still set both instances.
+    runs = {}
+    for warm_mu in (1e-4, 1e-9):
+        ctrl = NMPC(col, warm_mu_init=warm_mu)
+        res = simulate_sampled(col, ctrl, D_STEP, z_ss, 10.0)
+        assert ctrl.n_failures == 0
+        runs[warm_mu] = (np.asarray(res.u), [r.iterations for r in ctrl.stats])
+    (u_old, it_old), (u_new, it_new) = runs[1e-4], runs[1e-9]
+    np.testing.assert_allclose(u_new, u_old, rtol=0, atol=1e-7)
+    assert it_new[0] == it_old[0] and sum(it_new[1:]) < sum(it_old[1:])
+    default = NMPC(col)
+    assert default.ipopt_options["mu_init"] == 1e-4
+    assert default.warm_ipopt_options["mu_init"] == 1e-9
+    given = NMPC(col, ipopt_options={"mu_init": 1e-3})
+    assert given.ipopt_options["mu_init"] == given.warm_ipopt_options["mu_init"] == 1e-3
+
+
 def test_prediction_is_implicit_euler_of_the_shared_model(nmpc, col, z_ss):
     nmpc.reset()
     nmpc(0.0, z_ss, None, D_STEP)
@@ -246,6 +266,8 @@ def test_failure_after_success_holds_the_previous_input(col, z_ss):
         ({"u_min": [0.0, 0.0, 0.0]}, r"u_min must be a scalar or have shape \(2,\)"),
         ({"max_iter": 0}, "max_iter must be an integer >= 1"),
         ({"tol": -1.0}, "tol must be a finite number > 0"),
+        ({"warm_mu_init": 0.0}, "warm_mu_init must be a finite number > 0"),
+        ({"warm_mu_init": float("nan")}, "warm_mu_init must be a finite number > 0"),
     ],
 )
 def test_bad_construction(col, kwargs, match):

@@ -147,8 +147,10 @@ class NMPC:
     (state bounds, scalars or (n_z,), default none) or, for the column only, ``x_min``/``x_max``
     (composition bounds, default 0/1, scalars or per stage) and ``M_min`` (holdup lower bound,
     default 0), ``max_iter`` (IPOPT iteration limit per solve), ``tol`` (IPOPT ``tol``),
-    ``mu_init`` (initial barrier parameter; small because every solve but the first is
-    warm-started), ``objective_scale`` (IPOPT ``obj_scaling_factor``), ``warm_start`` (shifted
+    ``mu_init`` (initial barrier parameter of the first solve, or of every solve without
+    ``dual_warm_start``), ``warm_mu_init`` (that of the solves started from the shifted
+    multipliers: they start near the optimum, so the barrier starts near where it ends),
+    ``objective_scale`` (IPOPT ``obj_scaling_factor``), ``warm_start`` (shifted
     warm start from the previous solution, default True), ``dual_warm_start`` (shift the
     multipliers too and start IPOPT from them, default True; only with ``warm_start``) and
     ``ipopt_options`` (extra IPOPT options, e.g. ``{"print_level": 5}``; they override the
@@ -178,6 +180,7 @@ class NMPC:
         max_iter: int = 100,
         tol: float = 1e-8,
         mu_init: float = 1e-4,
+        warm_mu_init: float = 1e-9,
         objective_scale: float = 1e4,
         warm_start: bool = True,
         dual_warm_start: bool = True,
@@ -190,6 +193,8 @@ class NMPC:
                 f"{type(plant).__name__}."
             )
         N = _check_settings(sample_time, horizon, max_iter, tol, mu_init, objective_scale)
+        if not (isinstance(warm_mu_init, int | float) and 0 < warm_mu_init < math.inf):
+            raise ValueError(f"warm_mu_init must be a finite number > 0; got {warm_mu_init!r}.")
         nu = plant.n_inputs
         self.plant = plant
         self.max_iter = max_iter
@@ -206,6 +211,13 @@ class NMPC:
         self.dual_warm_start = self.warm_start and bool(dual_warm_start)
         self._u_nominal = np.clip(np.asarray(plant.u_nominal, float), self.u_min, self.u_max)
         self.ipopt_options = _ipopt_options(max_iter, tol, mu_init, objective_scale, ipopt_options)
+        # The dual warm start's IPOPT instance; options given by the caller still win.
+        self.warm_ipopt_options = {
+            **self.ipopt_options,
+            "warm_start_init_point": "yes",
+            "mu_init": float(warm_mu_init),
+            **(ipopt_options or {}),
+        }
         self._build()
         self.reset()
 
@@ -248,7 +260,7 @@ class NMPC:
         # IPOPT instance of the same NLP with warm_start_init_point (the first solve, and a
         # solve with nothing to shift, keeps IPOPT's own initialisation).
         self._warm_solver = (
-            self._nlpsol("nmpc_warm", nlp, {**self.ipopt_options, "warm_start_init_point": "yes"})
+            self._nlpsol("nmpc_warm", nlp, self.warm_ipopt_options)
             if self.dual_warm_start
             else self._solver
         )
