@@ -356,14 +356,6 @@ def _check_horizon(horizon) -> float:
     return float(horizon)
 
 
-def _jump_controller(jump_times, opts: SolverOptions, joint: bool):
-    # The training loss's step control: clipped at the disturbances' jumps (of every member, in
-    # a joint solve) unless the steps are fixed (they do not stop at a change) or d is constant.
-    if opts.step == "fixed" or jump_times.shape[0] == 0:
-        return pid_controller(opts, joint)
-    return step_controller(jump_times, None, opts, joint)
-
-
 def trajectory_objective(
     plant: AbstractPlant,
     policy: AbstractPolicy,
@@ -397,7 +389,7 @@ def trajectory_objective(
         0.0,
         horizon,
         diffrax.SaveAt(t1=True),
-        _jump_controller(dist.jump_times, opts, joint=False),
+        step_controller(dist.jump_times, None, opts),
         opts,
         opts.max_steps or default_max_steps(horizon),
     )
@@ -421,9 +413,8 @@ def batch_objective(
 
     ``ds`` may instead be one :class:`~distil_jax.DisturbanceSequence` per member, stacked
     (``times`` (B, K), ``values`` (B, K, n_d); e.g. ``jax.vmap(DisturbanceSequence)(times,
-    values)``): member b then sees its own piecewise-constant d(t). The joint solve steps over
-    the members' jumps (no ``jump_ts``: they differ between members), so its step-size control
-    rejects a step or two at each.
+    values)``): member b then sees its own piecewise-constant d(t). The solve steps to every
+    member's jumps (``jump_ts``; fixed steps, which would not stop there, raise ValueError).
 
     The training loss's minibatch. ``gain_error``: (n_u,) or (B, n_u); ``mismatch``: one
     :class:`~distil_jax.Mismatch` for all members or one per member (``members=B``; the joint
@@ -482,7 +473,7 @@ def batch_objective(
         0.0,
         horizon,
         diffrax.SaveAt(t1=True),
-        _jump_controller(ds.times[:, 1:-1].reshape(-1), opts, joint=True)
+        step_controller(ds.times[:, 1:-1].reshape(-1), None, opts, joint=True)
         if sequences
         else pid_controller(opts, joint=True),
         opts,

@@ -56,7 +56,9 @@ def _check_ordered(lo_name: str, hi_name: str, lo: np.ndarray, hi: np.ndarray) -
         )
 
 
-def _check_settings(sample_time, horizon, max_iter, tol, mu_init, objective_scale) -> int:
+def _check_settings(
+    sample_time, horizon, max_iter, tol, mu_init, objective_scale, warm_mu_init=1e-9
+) -> int:
     """Raise ValueError for a bad setting; return the number of intervals N = horizon / h."""
     h, H = float(sample_time), float(horizon)
     if not (math.isfinite(h) and h > 0):
@@ -71,7 +73,12 @@ def _check_settings(sample_time, horizon, max_iter, tol, mu_init, objective_scal
         )
     if not (isinstance(max_iter, int) and max_iter >= 1):
         raise ValueError(f"max_iter must be an integer >= 1; got {max_iter!r}.")
-    for name, value in (("tol", tol), ("mu_init", mu_init), ("objective_scale", objective_scale)):
+    for name, value in (
+        ("tol", tol),
+        ("mu_init", mu_init),
+        ("warm_mu_init", warm_mu_init),
+        ("objective_scale", objective_scale),
+    ):
         if not (math.isfinite(float(value)) and float(value) > 0):
             raise ValueError(f"{name} must be a finite number > 0; got {value!r}.")
     return N

@@ -192,9 +192,9 @@ class NMPC:
                 f"plant must be a distil_jax AbstractPlant (e.g. a Column); got "
                 f"{type(plant).__name__}."
             )
-        N = _check_settings(sample_time, horizon, max_iter, tol, mu_init, objective_scale)
-        if not (isinstance(warm_mu_init, int | float) and 0 < warm_mu_init < math.inf):
-            raise ValueError(f"warm_mu_init must be a finite number > 0; got {warm_mu_init!r}.")
+        N = _check_settings(
+            sample_time, horizon, max_iter, tol, mu_init, objective_scale, warm_mu_init
+        )
         nu = plant.n_inputs
         self.plant = plant
         self.max_iter = max_iter

@@ -170,6 +170,11 @@ class TrainingConfig:
             )
         if not isinstance(self.solver, SolverOptions):
             raise ValueError(f"solver must be a SolverOptions; got {type(self.solver).__name__}.")
+        if self.disturbances == "changes" and self.solver.step == "fixed":
+            raise ValueError(
+                "disturbances='changes' needs the adaptive solver (SolverOptions(step="
+                "'adaptive')): a fixed step does not stop at a disturbance change."
+            )
         if self.mismatch is not None and not isinstance(self.mismatch, MismatchDistribution):
             raise ValueError(
                 "mismatch must be a MismatchDistribution or None; got "

@@ -55,6 +55,11 @@ class TrainingData(eqx.Module):
     def __check_init__(self):
         if self.noise_set is None and self.noise_model is None:
             raise ValueError("TrainingData needs a noise_set or a noise_model (zero for no noise).")
+        if self.dwell_levels is not None and self.d_levels.shape[0] < 2:
+            raise ValueError(
+                "changing disturbances (dwell_levels) need at least 2 levels per disturbance; "
+                f"got d_levels of shape {self.d_levels.shape}."
+            )
 
 
 def disturbance_levels(plant: AbstractPlant, n_levels: int = 15) -> Float[Array, "L nd"]:
@@ -151,52 +156,56 @@ def sample_batch(
         noises = data.noise_set[jax.random.randint(kn, (batch,), 0, data.noise_set.shape[0])]
     else:
         noises = data.noise_model.sample(kn, (batch,))
-    ds = _draw_levels(kd, data.d_levels, batch)
-    if data.dwell_levels is not None:
-        ds = _draw_changes(jax.random.fold_in(key, 4), data, kd, batch)
+    start = _level_indices(kd, data.d_levels, batch)
+    if data.dwell_levels is None:
+        ds = _levels_at(data.d_levels, start)
+    else:
+        ds = _draw_changes(jax.random.fold_in(key, 4), data, start)
     if data.mismatch is None:
         return z0s, noises, ds
     return z0s, noises, ds, data.mismatch.sample(jax.random.fold_in(key, 3), batch)
 
 
 def _level_indices(key: PRNGKeyArray, levels: Float[Array, "L nd"], n: int):
+    # Each member's level index per component, drawn uniformly: (n, n_d).
     L, n_d = levels.shape
     return jax.random.randint(key, (n, n_d), 0, L)
 
 
+def _levels_at(levels: Float[Array, "L nd"], idx):
+    # The values of level indices idx (..., n_d), component by component.
+    return levels[idx, jnp.arange(levels.shape[1])]
+
+
 def _draw_levels(key: PRNGKeyArray, levels: Float[Array, "L nd"], n: int) -> Float[Array, "n nd"]:
-    return levels[_level_indices(key, levels, n), jnp.arange(levels.shape[1])[None, :]]
+    return _levels_at(levels, _level_indices(key, levels, n))
 
 
-def _draw_changes(
-    key: PRNGKeyArray, data: TrainingData, key_start: PRNGKeyArray, n: int
-) -> DisturbanceSequence:
-    """One disturbance sequence per member: the start values of :func:`_draw_levels` (drawn
-    with ``key_start``), then a change after each dwell (module doc of :class:`TrainingData`),
-    stacked (``times`` (n, K + 2), ``values`` (n, K + 2, n_d)). K, the changes that can fall
-    within the horizon at the shortest dwell, is static."""
+def _draw_changes(key: PRNGKeyArray, data: TrainingData, start) -> DisturbanceSequence:
+    """One disturbance sequence per member from the level indices ``start`` (n, n_d), then a
+    change after each dwell (:class:`TrainingData`), stacked (``times`` (n, K + 2), ``values``
+    (n, K + 2, n_d)). K, the changes that can fall within the horizon at the shortest dwell, is
+    static."""
     levels = data.d_levels
     L, n_d = levels.shape
+    n = start.shape[0]
     dwell = jnp.asarray(data.dwell_levels)
     K = max(1, math.ceil(data.change_horizon / min(data.dwell_levels)))
     kt, kj, kl = jax.random.split(key, 3)
     times = jnp.cumsum(dwell[jax.random.randint(kt, (n, K), 0, dwell.size)], axis=1)
     which = jax.random.randint(kj, (K, n), 0, n_d)
     # The new level is one of the L - 1 others (the paper's sequences always change the plant).
-    other = jax.random.randint(kl, (K, n), 0, max(L - 1, 1))
+    other = jax.random.randint(kl, (K, n), 0, L - 1)
     members = jnp.arange(n)
 
     def change(idx, step):
         j, r = step
-        current = idx[members, j]
-        new = jnp.where(L > 1, r + (r >= current), current)
-        idx = idx.at[members, j].set(new)
+        idx = idx.at[members, j].set(r + (r >= idx[members, j]))
         return idx, idx
 
-    start = _level_indices(key_start, levels, n)
     _, later = jax.lax.scan(change, start, (which, other))  # (K, n, n_d)
     idx = jnp.concatenate([start[None], later, later[-1:]], axis=0).transpose(1, 0, 2)
-    values = levels[idx, jnp.arange(n_d)[None, None, :]]
+    values = _levels_at(levels, idx)
     ends = times[:, -1:] + 1.0
     times = jnp.concatenate([jnp.zeros((n, 1)), times, ends], axis=1)
     return jax.vmap(DisturbanceSequence)(times, values)
