@@ -182,10 +182,11 @@ def test_sampled_policy_scan_equals_python_loop(column, policy, sequence):
 
     class AsPython:
         def reset(self):
-            self.calls = 0
+            self.calls, self.seen = 0, []
 
         def __call__(self, t, z, y, d):
             self.calls += 1
+            self.seen.append((t, d))
             return np.asarray(policy(jnp.asarray(y)))
 
     eta = NoiseModel(column).sample(jax.random.PRNGKey(4))
@@ -195,6 +196,9 @@ def test_sampled_policy_scan_equals_python_loop(column, policy, sequence):
     ctrl = AsPython()
     b = simulate_sampled(column, ctrl, sequence, column.equimolar_state(), 3.0, **kw)
     assert ctrl.calls == 7
+    # The controller gets d(t) of each sample, the new value at a change time.
+    for t, d in ctrl.seen:
+        np.testing.assert_array_equal(d, np.asarray(sequence(t)))
     np.testing.assert_allclose(a.t, np.arange(0, 3.01, 0.5))
     for name in ("z", "u", "u_controller", "d", "objective", "cumulative"):
         np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-10, atol=1e-14)

@@ -99,6 +99,11 @@ _interval_solve_jit = eqx.filter_jit(_interval_solve)
 
 
 @eqx.filter_jit
+def _disturbances_at(dist, t):
+    return jax.vmap(dist)(t)
+
+
+@eqx.filter_jit
 def _sampled_policy_scan(plant, policy, y0, noise, gain, dist, tgrid, cost_start, opts, max_steps):
     n = plant.n_states
 
@@ -267,6 +272,9 @@ class _PythonLoop:
         self.noise, self.gain = np.asarray(noise), np.asarray(gain)
         self.cs, self.opts, self.max_steps = cs, opts, max_steps
         self.meas = eqx.filter_jit(lambda p, z, d: p.measurements(z, d))
+        # d at every sample in one call (looked up one sample at a time, eagerly, it cost more
+        # than the plant's solve over the interval).
+        self.ds = np.asarray(_disturbances_at(dist, jnp.asarray(grid)))
 
     def _control(self, k, z, d, clip_tolerance):
         plant, t = self.plant, float(self.grid[k])
@@ -299,7 +307,7 @@ class _PythonLoop:
         with meter.start(N, "closed loop", "sample") as bar:
             for k in range(N + 1):
                 ys[k] = np.asarray(y)
-                ds[k] = np.asarray(self.dist(grid[k]))
+                ds[k] = self.ds[k]
                 u, ctrl_s[k] = self._control(k, ys[k, :n].copy(), ds[k].copy(), clip_tolerance)
                 u_cs[k], us[k] = u, self.gain * u
                 if k == N:
