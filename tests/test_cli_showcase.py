@@ -1,5 +1,6 @@
 """`distil-jax showcase`: the committed study's policies re-run now, labelled and checked."""
 
+import dataclasses
 import json
 import pathlib
 
@@ -97,3 +98,19 @@ def test_showcase_reports_a_mismatch_and_a_missing_study(capsys, committed, tmp_
     assert err.count("\n") == 1 and "no finished study in" in err and "--results DIR" in err
     code, _, err = _showcase(capsys, "--nmpc-minutes", "10")
     assert code == 2 and "--nmpc-minutes must be a number of minutes above 15" in err
+
+
+def test_the_quick_training_is_the_full_studys_kappa_sel_shortened():
+    from distil_jax.commands.showcase import QUICK_ITERATIONS, quick_config, quick_schedule
+    from distil_jax.reproduce import PRESETS, training_config
+
+    full = training_config("sel", PRESETS["full"])
+    assert full.schedule == ((3000, 4), (1000, 8))  # the proportions quick_schedule keeps
+    assert quick_schedule(QUICK_ITERATIONS) == ((600, 4), (200, 8))
+    assert quick_schedule(1) == ((1, 4),) and quick_schedule(5) == ((4, 4), (1, 8))
+    quick = quick_config(QUICK_ITERATIONS)
+    assert quick.iterations == QUICK_ITERATIONS
+    # Everything else is the full study's: the step size 1e-2 decaying to 1e-4, κ_sel's inputs,
+    # width and noise.
+    assert (quick.learning_rate, quick.final_learning_rate) == (1e-2, 1e-4)
+    assert quick == dataclasses.replace(full, schedule=quick.schedule)

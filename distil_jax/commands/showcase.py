@@ -12,9 +12,10 @@ it is:
 2. **The first ``--nmpc-minutes`` of the sequence** (default 60): the NMPC run now (sampled every
    30 s, exact state; docs/nmpc.md) and every policy on the same stretch, the cumulative
    objective from 15 min to the stretch's end (docs/model.md, Objective), ratios to that NMPC.
-3. Beside them, a κ_sel trained now for the quick preset's iterations
-   (:data:`distil_jax.reproduce.PRESETS`, on the committed region; ``--train-iterations``
-   changes their number, 0 skips it): what a short training run reaches.
+3. Beside them, a κ_sel trained now on the committed region with the full study's settings
+   (:data:`distil_jax.reproduce.PRESETS`) shortened to :data:`QUICK_ITERATIONS` iterations
+   (:func:`quick_schedule`; ``--train-iterations`` changes their number, 0 skips it): what a
+   short training run reaches.
 
 Progress goes to stderr; the last stdout line is JSON. The exit code is 1 if a re-evaluated
 objective differs from ``results.json``.
@@ -31,7 +32,15 @@ import time
 
 from ..errors import UserInputError, check_seed
 
-__all__ = ["register", "run", "default_results_dir", "MATCH_RTOL"]
+__all__ = [
+    "register",
+    "run",
+    "default_results_dir",
+    "quick_config",
+    "quick_schedule",
+    "MATCH_RTOL",
+    "QUICK_ITERATIONS",
+]
 
 #: The largest relative difference between an objective re-evaluated now and results.json's
 #: that counts as a match (a batched and a single solve differ by round-off, ~1e-8).
@@ -41,6 +50,8 @@ COST_START = 15.0  # minutes; docs/model.md, Objective
 DT = 0.5  # minutes between saved points and NMPC samples
 WHAT_POLICY = "committed {preset}-study policy, re-evaluated now"
 WHAT_QUICK = "this run's quick-trained policy"
+#: Iterations of the quick κ_sel training (about 40 s on one core of the 2-core machine).
+QUICK_ITERATIONS = 800
 
 
 def register(sub) -> None:
@@ -72,7 +83,7 @@ def register(sub) -> None:
         type=int,
         default=None,
         metavar="N",
-        help="iterations of the quick κ_sel training (default: the quick preset's; 0: none)",
+        help=f"iterations of the quick κ_sel training (default {QUICK_ITERATIONS}; 0: none)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the quick training")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -170,16 +181,30 @@ def _nmpc_run(column, seq, minutes: float, progress: bool) -> tuple[float, int]:
     return res.cumulative_objective, ctrl.summary()["n_solves"]
 
 
-def _quick_train(column, results_dir: pathlib.Path, iterations, seed: int, progress: bool):
-    """κ_sel trained now on the committed region: the quick preset's schedule, or
-    ``iterations`` at its first minibatch size. Returns ``(policy, iterations, seconds)``."""
-    from ..region import load_region
+def quick_schedule(iterations: int) -> tuple[tuple[int, int], ...]:
+    """The full study's κ_sel schedule (3000 iterations at minibatch 4, then 1000 at 8, the step
+    size decaying over the last stage) shortened to ``iterations`` in the same proportions."""
+    last = iterations // 4
+    return ((iterations - last, 4), (last, 8)) if last else ((iterations, 4),)
+
+
+def quick_config(iterations: int):
+    """The quick κ_sel's :class:`~distil_jax.training.TrainingConfig`: the full study's κ_sel
+    on :func:`quick_schedule` ``(iterations)``."""
     from ..reproduce import PRESETS, training_config
+
+    full = training_config("sel", PRESETS["full"])
+    return dataclasses.replace(full, schedule=quick_schedule(iterations))
+
+
+def _quick_train(column, results_dir: pathlib.Path, iterations, seed: int, progress: bool):
+    """κ_sel trained now on the committed region: the full study's settings on
+    :func:`quick_schedule` (``iterations``, default :data:`QUICK_ITERATIONS`). Returns
+    ``(policy, iterations, seconds)``."""
+    from ..region import load_region
     from ..training import train
 
-    config = training_config("sel", PRESETS["quick"])
-    if iterations is not None:
-        config = dataclasses.replace(config, schedule=((iterations, config.schedule[0][1]),))
+    config = quick_config(QUICK_ITERATIONS if iterations is None else iterations)
     region = load_region(results_dir / "region" / "region.npz", column)
     tic = time.perf_counter()
     result = train(
@@ -282,7 +307,7 @@ def _committed_lines(column, results_dir, results, seq, ts, k_stretch) -> list[_
 
 def _quick_line(column, results_dir, results, seq, ts, k_stretch, args) -> _Line:
     """κ_sel trained now (:func:`_quick_train`), evaluated like the committed policies."""
-    _log("training κ_sel now (the quick preset's iterations, unless --train-iterations)")
+    _log("training κ_sel now (the full study's settings, shortened; --train-iterations)")
     progress = not args.no_progress
     policy, n, secs = _quick_train(column, results_dir, args.train_iterations, args.seed, progress)
     done = results["controllers"]["sel"].get("training", {}).get("iterations", "?")
