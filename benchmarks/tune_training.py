@@ -8,7 +8,8 @@ Run from the repository root, one training at a time (pin it to a core on a shar
     python benchmarks/tune_training.py evaluate ... --gain-error 1.1,0.9  # also under g ∘ u
     python benchmarks/tune_training.py train --preset sel --schedule 2000x4,500x8 \\
         [--optimizer rmsprop|adam] [--lr 1e-3] [--decay none|last|cosine|exp] [--final-lr 1e-4] \\
-        [--warmup 0] [--width 150] [--output-bias nominal|zero] [--horizon 20] \\
+        [--warmup 0] [--rms-decay 0.9] [--clip NORM] [--objective mean|log_mean] \\
+        [--width 150] [--output-bias nominal|zero] [--horizon 20] \\
         [--curriculum 5:500] [--validate-every 0] [--seed 0] [--save PATH] [--test]
     python benchmarks/tune_training.py train --preset reg --measurements T8,T9,T10,T11,T14,T16,F ...
 
@@ -33,7 +34,10 @@ Adam and other step-size schedules can be tried without a training-config field 
   defaults). ``--lr``: the initial step size.
 - ``--decay``: ``last`` (geometric to ``--final-lr`` over the schedule's last stage, as the
   package), ``cosine`` or ``exp`` (cosine / geometric to ``--final-lr`` over the whole run), or
-  ``none``. ``--warmup N``: a linear warm-up from 0 over the first N iterations.
+  ``none``. ``--warmup N``: a linear warm-up from 0 over the first N iterations (the decay of
+  ``last`` still spans the last stage). ``--rms-decay``: RMSProp's decay of its second moment.
+  ``--clip NORM``: the gradient clipped to that global norm before the optimiser.
+- ``--objective``: the minibatch's objective, mean J or mean log J (``TrainingConfig.objective``).
 - ``--width``, ``--output-bias``: the policy's hidden width and output-bias initialisation.
 - ``--measurements NAME,...``: the policy reads these measurements only, trained without the
   penalty: with ``--preset reg``, κ_reg's retrain on a fixed selection (from a fresh
@@ -167,7 +171,10 @@ def step_sizes(args, n: int, last: int) -> optax.Schedule:
         main = optax.constant_schedule(lr0)
     elif args.decay == "last":
         decay = optax.exponential_decay(lr0, max(1, last - 1), lr1 / lr0)
-        main = optax.join_schedules([optax.constant_schedule(lr0), decay], [n - last])
+        # (after a warm-up, ``main`` counts from its end: the decay still spans the last stage)
+        main = optax.join_schedules(
+            [optax.constant_schedule(lr0), decay], [max(0, n - last - args.warmup)]
+        )
     elif args.decay == "cosine":
         main = optax.cosine_decay_schedule(lr0, max(1, n - args.warmup), alpha=lr1 / lr0)
     else:  # exp over the whole run
@@ -186,7 +193,9 @@ def optimiser(args, n: int, last: int) -> optax.GradientTransformation:
         if args.optimizer == "adam":
             inner = optax.adam(learning_rate)
         else:  # the package's: Flux.jl's RMSProp defaults
-            inner = optax.rmsprop(learning_rate, decay=0.9, eps=1e-8, eps_in_sqrt=False)
+            inner = optax.rmsprop(learning_rate, decay=args.rms_decay, eps=1e-8, eps_in_sqrt=False)
+        if args.clip:
+            inner = optax.chain(optax.clip_by_global_norm(args.clip), inner)
         return optax.apply_if_finite(inner, max_consecutive_errors=never)
 
     return optax.inject_hyperparams(build)(learning_rate=step_sizes(args, n, last))
@@ -257,8 +266,11 @@ def run_training(args, judge: Judge) -> None:
     short = None
     if args.curriculum:
         t_short, n_short = args.curriculum.split(":")
-        short = (LossSpec(float(t_short), 0.0, 0.99, config.solver), int(n_short))
-    spec = LossSpec(args.horizon or config.horizon, 0.0, 0.99, config.solver)
+        short = (
+            LossSpec(float(t_short), 0.0, 0.99, config.solver, args.objective),
+            int(n_short),
+        )
+    spec = LossSpec(args.horizon or config.horizon, 0.0, 0.99, config.solver, args.objective)
     own = None
     if args.own_states:
         try:
@@ -307,11 +319,12 @@ def run_training(args, judge: Judge) -> None:
         best = (final, n, state.policy)
     line = (
         f"RESULT preset={args.preset} measurements={args.measurements} schedule={schedule} "
-        f"opt={args.optimizer} lr={args.lr:g} "
+        f"opt={args.optimizer} lr={args.lr:g} rms_decay={args.rms_decay:g} clip={args.clip} "
         f"decay={args.decay} final_lr={args.final_lr:g} warmup={args.warmup} width={width} "
         f"bias={args.output_bias} noise={config.noise} horizon={spec.horizon:g} "
         f"curriculum={args.curriculum} own_states={args.own_states} "
         f"gain_range={args.gain_range} disturbances={config.disturbances} "
+        f"objective={args.objective} "
         f"seed={args.seed} | train {train_seconds:.0f} s wall, {cpu_seconds:.0f} s CPU "
         f"({1e3 * cpu_seconds / n:.1f} ms/it CPU) "
         f"skipped {int(state.n_skipped)} | validation final {final:.4f} best {best[0]:.4f} "
@@ -393,6 +406,16 @@ def main(argv=None) -> None:
     p.add_argument("--decay", choices=("none", "last", "cosine", "exp"), default="last")
     p.add_argument("--final-lr", type=float, default=1e-4)
     p.add_argument("--warmup", type=int, default=0)
+    p.add_argument(
+        "--objective",
+        choices=("mean", "log_mean"),
+        default="mean",
+        help="the minibatch's objective (TrainingConfig.objective)",
+    )
+    p.add_argument(
+        "--rms-decay", type=float, default=0.9, help="RMSProp's decay (the package's: 0.9)"
+    )
+    p.add_argument("--clip", type=float, default=None, help="clip the gradient's global norm first")
     p.add_argument("--width", type=int, default=None)
     p.add_argument("--measurements", default=None, help="NAME,NAME,...: train on these only")
     p.add_argument("--no-noise", action="store_true", help="train without measurement noise")

@@ -409,3 +409,34 @@ def test_tuning_script_reads_gain_pairs_and_ranges_and_rejects_bad_ones():
     for bad in ("1.02:0.98", "0:1", "x:1", "1", "1:2:3"):
         with pytest.raises(argparse.ArgumentTypeError, match="0 < LO <= HI"):
             _gain_range(bad)
+
+
+def test_tuning_scripts_step_sizes_decay_over_the_last_stage_after_a_warm_up():
+    import argparse
+
+    import jax.numpy as jnp
+    import optax
+
+    from benchmarks.tune_training import optimiser, step_sizes
+
+    args = argparse.Namespace(lr=5e-2, final_lr=1e-4, decay="last", warmup=1000)
+    lr = step_sizes(args, 5000, 2000)  # 3000 constant (the first 1000 warming up), 2000 decaying
+    for it, expected in ((0, 0.0), (500, 2.5e-2), (1000, 5e-2), (2999, 5e-2), (4999, 1e-4)):
+        assert float(lr(it)) == pytest.approx(expected, rel=1e-9, abs=1e-12), it
+    assert float(lr(3000)) == pytest.approx(5e-2) and float(lr(3001)) < 5e-2
+    # The optimiser's other levers reach it: clipping bounds the first RMSProp step's input.
+    args = argparse.Namespace(
+        lr=1e-2, final_lr=1e-4, decay="none", warmup=0, optimizer="rmsprop", rms_decay=0.9, clip=1.0
+    )
+    grads = {"w": jnp.array([30.0, 40.0])}  # norm 50
+    clipped = optimiser(args, 10, 5)
+    plain = optimiser(argparse.Namespace(**{**vars(args), "clip": None}), 10, 5)
+    u_clip, _ = clipped.update(grads, clipped.init(grads))
+    u_plain, _ = plain.update(grads, plain.init(grads))
+    # RMSProp normalises a single step, so the clipped and plain first steps agree in direction
+    # and size; the second moment they keep differs by the clip factor² (1/50²).
+    assert jnp.allclose(u_clip["w"], u_plain["w"], rtol=1e-6)
+    nu = lambda state: optax.tree_utils.tree_get(state, "nu")["w"]
+    s_clip = clipped.update(grads, clipped.init(grads))[1]
+    s_plain = plain.update(grads, plain.init(grads))[1]
+    assert jnp.allclose(nu(s_clip) * 2500.0, nu(s_plain), rtol=1e-9)
