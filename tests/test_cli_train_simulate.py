@@ -240,6 +240,8 @@ def test_train_saves_refuses_overwrite_and_resumes(tmp_path, region_file, capsys
         "1",
         "--checkpoint-every",
         "2",
+        "--clip-norm",
+        "1e-9",  # binds over half a minute: the resumes below restore a clipped optimiser
         "--no-progress",
     ]
     rc, stdout, _ = _run(capsys, argv)
@@ -248,6 +250,7 @@ def test_train_saves_refuses_overwrite_and_resumes(tmp_path, region_file, capsys
     assert summary["iterations"] == 4 and len(summary["selected_measurements"]) == 30
     policy, meta = load_policy(out)
     assert meta["seed"] == 1 and meta["training_config"]["preset"] == "all"
+    assert meta["training_config"]["clip_norm"] == 1e-9
     assert len(meta["loss_history"]) == 4 and (tmp_path / "pols" / "all.ckpt").exists()
     # Never overwrite without --force.
     rc, _, err = _run(capsys, argv)
@@ -363,6 +366,8 @@ def test_train_never_clobbers_a_checkpoint_and_checks_its_flags_first(tmp_path, 
     _one_line_error(rc, err, "--seed must be an integer in [0, 2**32)")
     rc, _, err = _run(capsys, base + ["--out", str(tmp_path / "q"), "--learning-rate", "inf"])
     _one_line_error(rc, err, "the learning rate must be finite and > 0; got inf")
+    rc, _, err = _run(capsys, base + ["--out", str(tmp_path / "q"), "--clip-norm", "0"])
+    _one_line_error(rc, err, "clip_norm must be a finite number > 0, or None; got 0.0")
     rc, _, err = _run(capsys, base + ["--out", str(tmp_path / "q"), "--l1", "inf"])
     _one_line_error(rc, err, "need a finite λ1 >= 0")
     rc, _, err = _run(capsys, base + ["--out", str(tmp_path / "q"), "--retrain-iterations", "5"])

@@ -1,5 +1,6 @@
 """Training: presets, the jitted step, skipping bad steps, elastic net + retrain, resume."""
 
+import dataclasses
 import glob
 import io
 import json
@@ -664,3 +665,57 @@ def test_changing_disturbances_train_in_one_joint_solve(column, states):
         tr.TrainingConfig(disturbances="changes", solver=SolverOptions(step="fixed", dt=0.05))
     with pytest.raises(ValueError, match="at least 2 levels"):
         tr.TrainingData(states, None, data.noise_model, column.d_nominal[None], dwell_levels=(1.0,))
+
+
+def test_the_gradient_is_clipped_to_clip_norm_before_rmsprop(column, states):
+    cfg = tr.TrainingConfig(schedule=((4, 2),), clip_norm=1e-3)
+    saved = json.loads(json.dumps(cfg.to_json()))
+    assert saved["clip_norm"] == 1e-3 and tr.TrainingConfig.from_json(saved) == cfg
+    assert "clip_norm" not in tr.TrainingConfig().to_json()  # older files read as unclipped
+    for bad in (0.0, -1.0, math.inf, math.nan, True, "1e-3"):
+        with pytest.raises(ValueError, match="clip_norm must be a finite number > 0, or None"):
+            tr.TrainingConfig(clip_norm=bad)
+    clipped, plain = (
+        tr.make_optimizer(cfg),
+        tr.make_optimizer(tr.TrainingConfig(schedule=((4, 2),))),
+    )
+    assert clipped is tr.make_optimizer(cfg) and clipped is not plain
+    g = {"w": jnp.array([3e-3, 4e-3])}  # global norm 5e-3: clipped to 1e-3, a factor 1/5
+    _, s_clip = clipped.update(g, clipped.init(g))
+    _, s_plain = plain.update(g, plain.init(g))
+    nu = lambda s: optax.tree_utils.tree_get(s, "nu")["w"]
+    np.testing.assert_allclose(nu(s_clip) * 25.0, nu(s_plain), rtol=1e-12)
+    np.testing.assert_allclose(nu(s_plain), 0.1 * g["w"] ** 2, rtol=1e-12)  # RMSProp's decay 0.9
+    small = {"w": jnp.array([3e-4, 4e-4])}  # below the clip: untouched
+    _, s_small = clipped.update(small, clipped.init(small))
+    np.testing.assert_allclose(nu(s_small), 0.1 * small["w"] ** 2, rtol=1e-12)
+    # The finiteness guard still sees the raw gradient, and training states read its count.
+    data, state = _step_args(column, cfg, states)
+    assert int(state.n_skipped) == 0
+    bad_g = {"w": jnp.array([jnp.nan, 1.0])}
+    _, s_bad = clipped.update(bad_g, clipped.init(bad_g))
+    assert int(optax.tree_utils.tree_get(s_bad, "total_notfinite")) == 1
+
+
+def test_a_clipped_run_resumes_bit_identically_and_refuses_an_unclipped_checkpoint(
+    column, states, tmp_path
+):
+    # Over half a minute the gradients are far below a κ_sel's 4e-4: a clip that binds.
+    clipped = tr.preset(
+        "all", horizon=0.5, schedule=((3, 1), (3, 2)), learning_rate=1e-2, clip_norm=1e-9
+    )
+    full, _ = _resume_case(column, states, tmp_path, clipped, interrupt_at=(0, 4))
+    assert full.config.clip_norm == 1e-9
+    plain = dataclasses.replace(clipped, clip_norm=None)
+    unclipped = tr.train(column, plain, states, seed=7, progress=False)
+    assert not _leaves_equal(unclipped.policy, full.policy)  # the clip changed the run
+    with pytest.raises(UserInputError, match="different configuration or seed"):
+        tr.train(
+            column,
+            plain,
+            states,
+            seed=7,
+            checkpoint_path=tmp_path / "run.ckpt",
+            resume=True,
+            progress=False,
+        )

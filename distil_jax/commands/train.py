@@ -66,6 +66,13 @@ def register(sub) -> None:
         "selected measurements (default: the same schedule as the penalised run)",
     )
     p.add_argument("--learning-rate", type=float, default=None, help="RMSProp step size")
+    p.add_argument(
+        "--clip-norm",
+        type=float,
+        default=None,
+        metavar="NORM",
+        help="clip each gradient to this global norm before RMSProp (default: no clipping)",
+    )
     p.add_argument("--checkpoint-every", type=int, default=100, metavar="N")
     p.add_argument("--resume", action="store_true", help="continue from OUT.ckpt")
     p.add_argument(
@@ -134,7 +141,7 @@ def _config(args):
     from ..training import preset
 
     overrides = {}
-    for name in ("horizon", "l1", "learning_rate"):
+    for name in ("horizon", "l1", "learning_rate", "clip_norm"):
         if getattr(args, name) is not None:
             overrides[name] = getattr(args, name)
     for name in ("iterations", "batch", "retrain_iterations"):

@@ -100,6 +100,10 @@ class TrainingConfig:
       (the paper's φ, mean J_i) or ``"log_mean"`` (mean log J_i: each member's *relative*
       change counts the same, so members whose J is small — an easy disturbance or mismatch —
       are not outweighed by those with a large, partly unavoidable J; docs/training.md).
+    - ``clip_norm``: if given, each gradient is clipped to this global norm before RMSProp
+      (``optax.clip_by_global_norm``; None: not clipped, the paper's). The gradient's norm
+      falls by about three orders of magnitude over a run (≈ 1 at the start, ≈ 4e-4 at a trained
+      κ_sel), so a clip sized for the end acts on the early steps throughout (docs/training.md).
 
     **Raises:** ValueError for a setting out of range.
     """
@@ -124,6 +128,7 @@ class TrainingConfig:
     retrain_learning_rate: float | None = None
     retrain_final_learning_rate: float | None = None
     objective: str = "mean"
+    clip_norm: float | None = None
 
     def __post_init__(self):
         self._check()
@@ -143,6 +148,11 @@ class TrainingConfig:
         if self.horizon <= 0:
             raise ValueError(f"the training horizon must be > 0 minutes; got {self.horizon}.")
         check_objective(self.objective)
+        c = self.clip_norm
+        if c is not None and (
+            isinstance(c, bool) or not isinstance(c, int | float) or not 0 < c < math.inf
+        ):
+            raise ValueError(f"clip_norm must be a finite number > 0, or None; got {c!r}.")
         _check_schedule("training schedule", self.schedule)
         if self.retrain_schedule is not None:
             _check_schedule("retrain schedule", self.retrain_schedule)
@@ -252,6 +262,8 @@ class TrainingConfig:
                 del d[key]
         if self.objective == "mean":  # files written before the field existed read the same
             del d["objective"]
+        if self.clip_norm is None:  # the same
+            del d["clip_norm"]
         if self.mismatch is None:
             del d["mismatch"]
         else:

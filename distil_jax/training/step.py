@@ -5,7 +5,8 @@ nn-policy-sampled and elastic-reg), the minibatch's n_s trajectories in one solv
 (:func:`distil_jax.closed_loop.batch_objective`), the gradient by reverse mode through the
 solver. The optimiser is ``optax.rmsprop`` with Flux.jl's defaults (docs/training.md,
 "Training"), its step size an optax schedule of the iteration count
-(``optax.inject_hyperparams``) and every update guarded by ``optax.apply_if_finite``.
+(``optax.inject_hyperparams``), the gradient clipped to a global norm first if the config asks
+(``TrainingConfig.clip_norm``), and every update guarded by ``optax.apply_if_finite``.
 
 **Skipped steps.** ``apply_if_finite`` discards an update whose gradient is non-finite (and
 never gives up: ``max_consecutive_errors`` is the largest int32). A step whose loss is
@@ -123,24 +124,44 @@ def _rmsprop_skipping_nonfinite(learning_rate) -> optax.GradientTransformation:
     return optax.apply_if_finite(rmsprop, max_consecutive_errors=_NEVER)
 
 
+def _clipped_rmsprop_skipping_nonfinite(clip_norm: float):
+    """:func:`_rmsprop_skipping_nonfinite` on the gradient clipped to ``clip_norm`` (the
+    finiteness guard sees the raw gradient)."""
+
+    def clipped_rmsprop_skipping_nonfinite(learning_rate) -> optax.GradientTransformation:
+        rmsprop = optax.rmsprop(learning_rate, decay=0.9, eps=1e-8, eps_in_sqrt=False)
+        clipped = optax.chain(optax.clip_by_global_norm(clip_norm), rmsprop)
+        return optax.apply_if_finite(clipped, max_consecutive_errors=_NEVER)
+
+    return clipped_rmsprop_skipping_nonfinite
+
+
 _OPTIMIZERS: dict[tuple, optax.GradientTransformation] = {}
 
 
 def make_optimizer(
     config: TrainingConfig | None = None, phase: int = 0
 ) -> optax.GradientTransformation:
-    """RMSProp (Flux.jl's defaults) at ``config``'s step-size schedule for ``phase``, guarded by
-    ``optax.apply_if_finite`` (module doc).
+    """RMSProp (Flux.jl's defaults) at ``config``'s step-size schedule for ``phase``, on the
+    gradient clipped to ``config.clip_norm`` if set, guarded by ``optax.apply_if_finite``
+    (module doc).
 
     Equal settings return the same object: the optimiser is static in the jitted step, so a
     second run with the same step sizes reuses the compiled step.
     """
-    p = (TrainingConfig() if config is None else config).phase(phase)
+    config = TrainingConfig() if config is None else config
+    p, clip = config.phase(phase), config.clip_norm
     decays = p.final_learning_rate is not None
-    key = (p.learning_rate, p.final_learning_rate, p.schedule if decays else None)
+    key = (p.learning_rate, p.final_learning_rate, p.schedule if decays else None, clip)
     if key not in _OPTIMIZERS:
-        inject = optax.inject_hyperparams(_rmsprop_skipping_nonfinite)
-        _OPTIMIZERS[key] = inject(learning_rate=p.learning_rate_schedule())
+        factory = (
+            _rmsprop_skipping_nonfinite
+            if clip is None
+            else _clipped_rmsprop_skipping_nonfinite(clip)
+        )
+        _OPTIMIZERS[key] = optax.inject_hyperparams(factory)(
+            learning_rate=p.learning_rate_schedule()
+        )
     return _OPTIMIZERS[key]
 
 
