@@ -293,6 +293,13 @@ def _resume_case(column, states, tmp_path, config, interrupt_at):
     return full, resumed
 
 
+def _resume_from(column, states, config, ckpt):
+    """``tr.train`` resuming seed 7's run of ``config`` from ``ckpt``."""
+    return tr.train(
+        column, config, states, seed=7, checkpoint_path=ckpt, resume=True, progress=False
+    )
+
+
 def test_kill_and_resume_is_bit_identical(column, states, tmp_path):
     config = tr.preset("all", horizon=0.5, schedule=((3, 1), (3, 2)), learning_rate=1e-2)
     _resume_case(column, states, tmp_path, config, interrupt_at=(0, 4))
@@ -302,36 +309,12 @@ def test_kill_and_resume_is_bit_identical(column, states, tmp_path):
         UserInputError,
         match=r"different configuration or seed \(learning_rate: 0.01 there, 0.02 now",
     ):
-        tr.train(
-            column,
-            other,
-            states,
-            seed=7,
-            checkpoint_path=tmp_path / "run.ckpt",
-            resume=True,
-            progress=False,
-        )
+        _resume_from(column, states, other, tmp_path / "run.ckpt")
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
-        tr.train(
-            column,
-            config,
-            states,
-            seed=7,
-            checkpoint_path=tmp_path / "none.ckpt",
-            resume=True,
-            progress=False,
-        )
+        _resume_from(column, states, config, tmp_path / "none.ckpt")
     (tmp_path / "bad.ckpt").write_bytes(b"garbage")
     with pytest.raises(UserInputError, match="not a distil_jax training checkpoint"):
-        tr.train(
-            column,
-            config,
-            states,
-            seed=7,
-            checkpoint_path=tmp_path / "bad.ckpt",
-            resume=True,
-            progress=False,
-        )
+        _resume_from(column, states, config, tmp_path / "bad.ckpt")
 
 
 @pytest.mark.parametrize("retrain_schedule", [None, ((6, 1),)])
@@ -710,12 +693,4 @@ def test_a_clipped_run_resumes_bit_identically_and_refuses_an_unclipped_checkpoi
     unclipped = tr.train(column, plain, states, seed=7, progress=False)
     assert not _leaves_equal(unclipped.policy, full.policy)  # the clip changed the run
     with pytest.raises(UserInputError, match="different configuration or seed"):
-        tr.train(
-            column,
-            plain,
-            states,
-            seed=7,
-            checkpoint_path=tmp_path / "run.ckpt",
-            resume=True,
-            progress=False,
-        )
+        _resume_from(column, states, plain, tmp_path / "run.ckpt")
