@@ -106,8 +106,10 @@ def test_the_quick_training_is_the_full_studys_kappa_sel_shortened():
 
     full = training_config("sel", PRESETS["full"])
     assert full.schedule == ((3000, 4), (1000, 8))  # the proportions quick_schedule keeps
-    assert quick_schedule(QUICK_ITERATIONS) == ((600, 4), (200, 8))
-    assert quick_schedule(1) == ((1, 4),) and quick_schedule(5) == ((4, 4), (1, 8))
+    assert quick_schedule(full.schedule, QUICK_ITERATIONS) == ((600, 4), (200, 8))
+    assert quick_schedule(full.schedule, 5) == ((3, 4), (2, 8))
+    assert quick_schedule(full.schedule, 1) == ((1, 8),)  # the first stage rounds to none
+    assert quick_schedule(((2, 1), (2, 2), (4, 3)), 4) == ((1, 1), (1, 2), (2, 3))
     quick = quick_config(QUICK_ITERATIONS)
     assert quick.iterations == QUICK_ITERATIONS
     # Everything else is the full study's: the step size 1e-2 decaying to 1e-4, κ_sel's inputs,

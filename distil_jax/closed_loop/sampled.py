@@ -272,9 +272,7 @@ class _PythonLoop:
         self.noise, self.gain = np.asarray(noise), np.asarray(gain)
         self.cs, self.opts, self.max_steps = cs, opts, max_steps
         self.meas = eqx.filter_jit(lambda p, z, d: p.measurements(z, d))
-        # d at every sample in one call (looked up one sample at a time, eagerly, it cost more
-        # than the plant's solve over the interval).
-        self.ds = np.asarray(_disturbances_at(dist, jnp.asarray(grid)))
+        self.ds = np.array(_disturbances_at(dist, jnp.asarray(grid)))  # d at every sample
 
     def _control(self, k, z, d, clip_tolerance):
         plant, t = self.plant, float(self.grid[k])
@@ -300,14 +298,13 @@ class _PythonLoop:
         n, N, nu = plant.n_states, grid.shape[0] - 1, plant.n_inputs
         ys = np.empty((N + 1, n + 2))
         u_cs, us = np.empty((N + 1, nu)), np.empty((N + 1, nu))
-        ds = np.empty((N + 1, plant.n_disturbances))
+        ds = self.ds
         steps, rej, ctrl_s = np.zeros(N, dtype=int), np.zeros(N, dtype=int), np.zeros(N + 1)
         self.controller.reset()
         y = y0
         with meter.start(N, "closed loop", "sample") as bar:
             for k in range(N + 1):
                 ys[k] = np.asarray(y)
-                ds[k] = self.ds[k]
                 u, ctrl_s[k] = self._control(k, ys[k, :n].copy(), ds[k].copy(), clip_tolerance)
                 u_cs[k], us[k] = u, self.gain * u
                 if k == N:

@@ -50,7 +50,7 @@ COST_START = 15.0  # minutes; docs/model.md, Objective
 DT = 0.5  # minutes between saved points and NMPC samples
 WHAT_POLICY = "committed {preset}-study policy, re-evaluated now"
 WHAT_QUICK = "this run's quick-trained policy"
-#: Iterations of the quick κ_sel training (about 40 s on one core of the 2-core machine).
+#: Iterations of the quick κ_sel training (docs/cli.md: how they were chosen).
 QUICK_ITERATIONS = 800
 
 
@@ -181,20 +181,23 @@ def _nmpc_run(column, seq, minutes: float, progress: bool) -> tuple[float, int]:
     return res.cumulative_objective, ctrl.summary()["n_solves"]
 
 
-def quick_schedule(iterations: int) -> tuple[tuple[int, int], ...]:
-    """The full study's κ_sel schedule (3000 iterations at minibatch 4, then 1000 at 8, the step
-    size decaying over the last stage) shortened to ``iterations`` in the same proportions."""
-    last = iterations // 4
-    return ((iterations - last, 4), (last, 8)) if last else ((iterations, 4),)
+def quick_schedule(full, iterations: int) -> tuple[tuple[int, int], ...]:
+    """The schedule ``full`` ((iterations, n_s), ...) shortened to ``iterations`` in the same
+    proportions: every stage but the last rounded down, the last taking the rest; stages left
+    with no iteration are dropped."""
+    total = sum(its for its, _ in full)
+    stages = [(its * iterations // total, n_s) for its, n_s in full[:-1]]
+    stages.append((iterations - sum(its for its, _ in stages), full[-1][1]))
+    return tuple((its, n_s) for its, n_s in stages if its > 0)
 
 
 def quick_config(iterations: int):
     """The quick κ_sel's :class:`~distil_jax.training.TrainingConfig`: the full study's κ_sel
-    on :func:`quick_schedule` ``(iterations)``."""
+    with its schedule shortened to ``iterations`` (:func:`quick_schedule`)."""
     from ..reproduce import PRESETS, training_config
 
     full = training_config("sel", PRESETS["full"])
-    return dataclasses.replace(full, schedule=quick_schedule(iterations))
+    return dataclasses.replace(full, schedule=quick_schedule(full.schedule, iterations))
 
 
 def _quick_train(column, results_dir: pathlib.Path, iterations, seed: int, progress: bool):

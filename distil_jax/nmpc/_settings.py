@@ -57,7 +57,7 @@ def _check_ordered(lo_name: str, hi_name: str, lo: np.ndarray, hi: np.ndarray) -
 
 
 def _check_settings(
-    sample_time, horizon, max_iter, tol, mu_init, objective_scale, warm_mu_init=1e-9
+    sample_time, horizon, max_iter, tol, mu_init, objective_scale, warm_mu_init
 ) -> int:
     """Raise ValueError for a bad setting; return the number of intervals N = horizon / h."""
     h, H = float(sample_time), float(horizon)

@@ -119,21 +119,11 @@ class TrainState(eqx.Module):
         return optax.tree_utils.tree_get(self.opt_state, "total_notfinite")
 
 
-def _rmsprop_skipping_nonfinite(learning_rate) -> optax.GradientTransformation:
+def _rmsprop_skipping_nonfinite(learning_rate, clip_norm=None) -> optax.GradientTransformation:
     rmsprop = optax.rmsprop(learning_rate, decay=0.9, eps=1e-8, eps_in_sqrt=False)
+    if clip_norm is not None:  # the gradient clipped first; the guard still sees the raw one
+        rmsprop = optax.chain(optax.clip_by_global_norm(clip_norm), rmsprop)
     return optax.apply_if_finite(rmsprop, max_consecutive_errors=_NEVER)
-
-
-def _clipped_rmsprop_skipping_nonfinite(clip_norm: float):
-    """:func:`_rmsprop_skipping_nonfinite` on the gradient clipped to ``clip_norm`` (the
-    finiteness guard sees the raw gradient)."""
-
-    def clipped_rmsprop_skipping_nonfinite(learning_rate) -> optax.GradientTransformation:
-        rmsprop = optax.rmsprop(learning_rate, decay=0.9, eps=1e-8, eps_in_sqrt=False)
-        clipped = optax.chain(optax.clip_by_global_norm(clip_norm), rmsprop)
-        return optax.apply_if_finite(clipped, max_consecutive_errors=_NEVER)
-
-    return clipped_rmsprop_skipping_nonfinite
 
 
 _OPTIMIZERS: dict[tuple, optax.GradientTransformation] = {}
@@ -154,14 +144,9 @@ def make_optimizer(
     decays = p.final_learning_rate is not None
     key = (p.learning_rate, p.final_learning_rate, p.schedule if decays else None, clip)
     if key not in _OPTIMIZERS:
-        factory = (
-            _rmsprop_skipping_nonfinite
-            if clip is None
-            else _clipped_rmsprop_skipping_nonfinite(clip)
-        )
-        _OPTIMIZERS[key] = optax.inject_hyperparams(factory)(
-            learning_rate=p.learning_rate_schedule()
-        )
+        inject = optax.inject_hyperparams(_rmsprop_skipping_nonfinite, static_args="clip_norm")
+        clipping = {} if clip is None else {"clip_norm": clip}
+        _OPTIMIZERS[key] = inject(learning_rate=p.learning_rate_schedule(), **clipping)
     return _OPTIMIZERS[key]
 
 
