@@ -12,6 +12,8 @@ Run from the repository root, one training at a time (pin it to a core on a shar
         [--width 150] [--output-bias nominal|zero] [--horizon 20] \\
         [--curriculum 5:500] [--validate-every 0] [--seed 0] [--save PATH] [--test]
     python benchmarks/tune_training.py train --preset reg --measurements T8,T9,T10,T11,T14,T16,F ...
+    python benchmarks/tune_training.py polish --preset sel --load POLICY [--polish-batch 256] \\
+        [--iterations 150] [--horizon 20] [--validate-every 50] [--seed 0] [--save PATH] [--test]
 
 Every number it prints is a ratio of the cumulative objective (no noise, from t = 15 min, from the
 equimolar start; docs/model.md, Objective) to κ_mpc's on the **validation sequence**: a
@@ -54,6 +56,11 @@ Adam and other step-size schedules can be tried without a training-config field 
   states the policy itself visits, where the region has the NMPC's.
 - ``--gain-range LO:HI``: each member's two input gains drawn from [LO, HI] in every minibatch
   (``dj.MismatchDistribution``), the robust training of the mismatch study.
+
+``polish`` runs the package's polish (:mod:`distil_jax.training.polish`: L-BFGS on one fixed
+sample of ``--polish-batch`` trajectories over ``--horizon`` minutes, drawn from the study's
+training data with ``PRNGKey(--seed)``) for ``--iterations`` from a trained policy: ``--load``
+a saved policy (``results/paper/policies/sel``) or a ``train --save`` file (``RUN.final.eqx``).
 
 Prints one line per validation and a closing summary (``RESULT ...``), with the wall time of the
 training alone (validations excluded) and its CPU time (the process's, which on a machine shared
@@ -340,6 +347,61 @@ def run_training(args, judge: Judge) -> None:
         eqx.tree_serialise_leaves(args.save + ".best.eqx", best[2])
 
 
+def run_polish(args, judge: Judge) -> None:
+    """The package's polish from a trained policy, validated every ``--validate-every``."""
+    from distil_jax.training.data import sample_batch
+    from distil_jax.training.polish import polish_optimizer, polish_step
+
+    col = judge.col
+    config = training_config(args.preset, STUDY_PRESETS["full"])
+    if len(args.load) != 1:
+        raise SystemExit("polish: --load one policy (a saved policy path or a RUN.final.eqx).")
+    path = args.load[0]
+    if path.endswith(".eqx"):
+        names = tuple(args.measurements.split(",")) if args.measurements else config.names
+        like = MLPPolicy(col, jax.random.PRNGKey(0), names=names, width=args.width or config.width)
+        policy = eqx.tree_deserialise_leaves(path, like)
+    else:
+        policy, _ = dj.load_policy(path, col)
+    names = tuple(policy.measurement_names)
+    config = dataclasses.replace(config, names=names, l1=0.0, retrain_schedule=None)
+    if args.no_noise:
+        config = dataclasses.replace(config, noise=False)
+    region = dj.load_region(f"{PAPER}/region/region.npz", col)
+    data = make_training_data(col, config, region.initial_states, region.noise)
+    batch = sample_batch(jax.random.PRNGKey(args.seed), data, args.polish_batch)
+    spec = LossSpec(args.horizon or config.horizon, 0.0, 0.99, config.solver, args.objective)
+    state = TrainState.initial(policy, polish_optimizer())
+    start = judge.validation(policy)
+    best = (start, 0, policy)
+    print(f"  it      0  validation {start:.4f}", flush=True)
+    cpu, cpu_seconds = time.process_time(), 0.0
+    value = float("nan")
+    for i in range(1, args.iterations + 1):
+        state, value = polish_step(state, col, batch, spec)
+        if args.validate_every and (i % args.validate_every == 0 or i == args.iterations):
+            cpu_seconds += time.process_time() - cpu
+            r = judge.validation(state.policy)
+            if r < best[0]:
+                best = (r, i, state.policy)
+            print(f"  it {i:6d}  sample objective {float(value):.4e}  val {r:.4f}", flush=True)
+            cpu = time.process_time()
+    cpu_seconds += time.process_time() - cpu
+    final = judge.validation(state.policy)
+    line = (
+        f"RESULT polish preset={args.preset} load={path} batch={args.polish_batch} "
+        f"iterations={args.iterations} horizon={spec.horizon:g} seed={args.seed} | "
+        f"{cpu_seconds:.0f} s CPU | validation start {start:.4f} final {final:.4f} "
+        f"best {best[0]:.4f} (it {best[1]})"
+    )
+    if judge.test_seq is not None:
+        line += f" | TEST start {judge.test(policy):.4f} final {judge.test(state.policy):.4f}"
+    print(line, flush=True)
+    if args.save:
+        eqx.tree_serialise_leaves(args.save + ".final.eqx", state.policy)
+        dj.save_policy(args.save, state.policy, plant=col, force=True)
+
+
 def run_evaluate(args, judge: Judge) -> None:
     """Ratios of policies saved by ``train --save`` (``--load PATH.final.eqx`` ...)."""
     config = training_config(args.preset, STUDY_PRESETS["full"])
@@ -382,7 +444,7 @@ def run_baseline(args, judge: Judge) -> None:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("what", choices=("mpc", "baseline", "train", "evaluate"))
+    p.add_argument("what", choices=("mpc", "baseline", "train", "evaluate", "polish"))
     p.add_argument("--cache", default=CACHE)
     p.add_argument("--test", action="store_true", help="also the test ratio (reporting only)")
     p.add_argument(
@@ -433,6 +495,8 @@ def main(argv=None) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save", default=None)
     p.add_argument("--load", nargs="+", default=(), help="evaluate: saved .eqx files")
+    p.add_argument("--iterations", type=int, default=150, help="polish: L-BFGS iterations")
+    p.add_argument("--polish-batch", type=int, default=256, help="polish: the sample's size")
     args = p.parse_args(argv)
     col = dj.Column()
     judge = Judge(col, args.cache, args.test)
@@ -447,6 +511,8 @@ def main(argv=None) -> None:
         run_training(args, judge)
     elif args.what == "evaluate":
         run_evaluate(args, judge)
+    elif args.what == "polish":
+        run_polish(args, judge)
 
 
 if __name__ == "__main__":

@@ -192,6 +192,13 @@ def training_config(name: str, preset: ReproducePreset):
             overrides["retrain_schedule"] = preset.reg_retrain_schedule or preset.schedule
         if preset.reg_retrain_learning_rate is not None:
             overrides["retrain_learning_rate"] = preset.reg_retrain_learning_rate
+    polish = dict(preset.polish).get(name, 0)
+    if polish:
+        overrides.update(
+            polish_iterations=polish,
+            polish_batch=preset.polish_batch,
+            polish_horizon=preset.polish_horizon,
+        )
     return training_preset(name, **overrides)
 
 

@@ -37,9 +37,12 @@ which no measurement is selected, for 2000 + 750 iterations (``reg_schedule``) a
 1e-3 (``reg_learning_rate``: λ1 is set against RMSProp's noise floor, which grows with the step
 size); its unpenalised retrain on the selected measurements runs ``reg_retrain_schedule``
 (3000 + 1000) at 1e-2 (``reg_retrain_learning_rate``), decaying to 1e-4. results.md states the
-deviation. The choices were made on the validation sequence (docs/training.md, Tuning on the
-validation sequence). ``quick`` (CI and a first look, labelled in every output) uses 8-change
-sequences, a 300-point region and 40 + 10 iterations for every policy.
+deviation. Every policy then ends with the polish (``polish``: L-BFGS on one fixed sample of
+``polish_batch`` = 256 trajectories over ``polish_horizon`` = 40 minutes; 150 iterations for
+κ_sel, 50 for the others). The choices were made on the validation sequence (docs/training.md,
+Tuning on the validation sequence). ``quick`` (CI and a first look, labelled in every output)
+uses 8-change sequences, a 300-point region and 40 + 10 iterations for every policy, without the
+polish.
 """
 
 from __future__ import annotations
@@ -107,17 +110,28 @@ class ReproducePreset:
     reg_retrain_schedule: tuple[tuple[int, int], ...] | None = ((3000, 4), (1000, 8))
     # κ_reg's retrain step size, decaying to ``final_learning_rate``; None = ``reg_learning_rate``.
     reg_retrain_learning_rate: float | None = 1e-2
+    # ((policy, L-BFGS iterations), ...): the policies that end with the polish, on one fixed
+    # sample of ``polish_batch`` trajectories (TrainingConfig.polish_iterations).
+    polish: tuple[tuple[str, int], ...] = ()
+    polish_batch: int = 256
+    polish_horizon: float | None = None  # None: the training horizon
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
-        for key in ("schedule", "reg_schedule", "reg_retrain_schedule"):
+        for key in ("schedule", "reg_schedule", "reg_retrain_schedule", "polish"):
             if d[key] is not None:
                 d[key] = [list(s) for s in d[key]]
+        if not self.polish:  # a study directory made before the polish existed resumes
+            del d["polish"], d["polish_batch"], d["polish_horizon"]
         return d
 
 
 PRESETS = {
-    "full": ReproducePreset("full"),
+    "full": ReproducePreset(
+        "full",
+        polish=(("all_nonoise", 50), ("all", 50), ("reg", 50), ("sel", 150)),
+        polish_horizon=40.0,
+    ),
     "quick": ReproducePreset(
         "quick",
         n_changes=8,
@@ -249,6 +263,14 @@ def prepare_study_dir(
 
 
 # ----------------------------------------------------------------------------- the results
+
+
+def _minibatch_losses(meta: dict) -> list:
+    """A policy's minibatch losses: its loss history without the polish's iterations (the
+    objective of its one fixed sample, over the polish's own horizon)."""
+    history = list(meta.get("loss_history") or [])
+    polish = int((meta.get("training_config") or {}).get("polish_iterations", 0))
+    return history[: len(history) - polish]
 
 
 def _controllers(evals: dict, metas: dict) -> dict:
@@ -416,7 +438,7 @@ def _finish(run: StudyRun, train_seq, test_seq, elapsed_before: float, tic: floa
         region=region,
         evals=evals,
         used={k: list(p.measurement_names) for k, p in policies.items()},
-        loss_histories={k: metas[k].get("loss_history", []) for k in POLICY_NAMES},
+        loss_histories={k: _minibatch_losses(metas[k]) for k in POLICY_NAMES},
         selected=selected,
         quick=run.preset.name == "quick",
     )

@@ -112,7 +112,9 @@ def test_the_quick_training_is_the_full_studys_kappa_sel_shortened():
     assert quick_schedule(((2, 1), (2, 2), (4, 3)), 4) == ((1, 1), (1, 2), (2, 3))
     quick = quick_config(QUICK_ITERATIONS)
     assert quick.iterations == QUICK_ITERATIONS
-    # Everything else is the full study's: the step size 1e-2 decaying to 1e-4, κ_sel's inputs,
-    # width and noise.
+    # Everything else is the full study's but the polish: the step size 1e-2 decaying to 1e-4,
+    # κ_sel's inputs, width and noise.
     assert (quick.learning_rate, quick.final_learning_rate) == (1e-2, 1e-4)
-    assert quick == dataclasses.replace(full, schedule=quick.schedule)
+    assert full.polish_iterations > 0 and quick.polish_iterations == 0
+    unpolished = dataclasses.replace(full, polish_iterations=0, polish_horizon=None)
+    assert quick == dataclasses.replace(unpolished, schedule=quick.schedule)

@@ -242,16 +242,22 @@ def test_train_saves_refuses_overwrite_and_resumes(tmp_path, region_file, capsys
         "2",
         "--clip-norm",
         "1e-9",  # binds over half a minute: the resumes below restore a clipped optimiser
+        "--polish",
+        "2",  # the resumes below restore the polish's L-BFGS state too
+        "--polish-batch",
+        "2",
         "--no-progress",
     ]
     rc, stdout, _ = _run(capsys, argv)
     assert rc == 0
     summary = json.loads(stdout.strip().splitlines()[-1])
-    assert summary["iterations"] == 4 and len(summary["selected_measurements"]) == 30
+    assert summary["iterations"] == 6 and len(summary["selected_measurements"]) == 30
     policy, meta = load_policy(out)
     assert meta["seed"] == 1 and meta["training_config"]["preset"] == "all"
     assert meta["training_config"]["clip_norm"] == 1e-9
-    assert len(meta["loss_history"]) == 4 and (tmp_path / "pols" / "all.ckpt").exists()
+    assert meta["training_config"]["polish_iterations"] == 2
+    assert meta["training_config"]["polish_batch"] == 2
+    assert len(meta["loss_history"]) == 6 and (tmp_path / "pols" / "all.ckpt").exists()
     # Never overwrite without --force.
     rc, _, err = _run(capsys, argv)
     _one_line_error(rc, err, "refusing to overwrite the existing policy")
@@ -264,7 +270,7 @@ def test_train_saves_refuses_overwrite_and_resumes(tmp_path, region_file, capsys
     for p in policy_paths(out):
         os.unlink(p)
     rc, _, err = _run(capsys, argv)
-    _one_line_error(rc, err, "is of a finished run (4 iterations) whose policy files are not")
+    _one_line_error(rc, err, "is of a finished run (6 iterations) whose policy files are not")
     rc, _, _ = _run(capsys, argv + ["--resume"])
     assert rc == 0 and load_policy(out)[1]["leaves_sha256"] == meta["leaves_sha256"]
 
@@ -368,6 +374,10 @@ def test_train_never_clobbers_a_checkpoint_and_checks_its_flags_first(tmp_path, 
     _one_line_error(rc, err, "the learning rate must be finite and > 0; got inf")
     rc, _, err = _run(capsys, base + ["--out", str(tmp_path / "q"), "--clip-norm", "0"])
     _one_line_error(rc, err, "clip_norm must be a finite number > 0, or None; got 0.0")
+    rc, _, err = _run(capsys, base + ["--out", str(tmp_path / "q"), "--polish", "-1"])
+    _one_line_error(rc, err, "polish_iterations must be an integer >= 0; got -1")
+    rc, _, err = _run(capsys, base + ["--out", str(tmp_path / "q"), "--polish-batch", "0"])
+    _one_line_error(rc, err, "polish_batch must be an integer >= 1; got 0")
     rc, _, err = _run(capsys, base + ["--out", str(tmp_path / "q"), "--l1", "inf"])
     _one_line_error(rc, err, "need a finite λ1 >= 0")
     rc, _, err = _run(capsys, base + ["--out", str(tmp_path / "q"), "--retrain-iterations", "5"])

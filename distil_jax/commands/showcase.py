@@ -193,11 +193,18 @@ def quick_schedule(full, iterations: int) -> tuple[tuple[int, int], ...]:
 
 def quick_config(iterations: int):
     """The quick κ_sel's :class:`~distil_jax.training.TrainingConfig`: the full study's κ_sel
-    with its schedule shortened to ``iterations`` (:func:`quick_schedule`)."""
+    with its schedule shortened to ``iterations`` (:func:`quick_schedule`) and without the
+    study's polish (its compilation and 150 L-BFGS iterations alone would exceed the command's
+    few minutes)."""
     from ..reproduce import PRESETS, training_config
 
     full = training_config("sel", PRESETS["full"])
-    return dataclasses.replace(full, schedule=quick_schedule(full.schedule, iterations))
+    return dataclasses.replace(
+        full,
+        schedule=quick_schedule(full.schedule, iterations),
+        polish_iterations=0,
+        polish_horizon=None,
+    )
 
 
 def _quick_train(column, results_dir: pathlib.Path, iterations, seed: int, progress: bool):

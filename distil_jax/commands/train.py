@@ -73,6 +73,27 @@ def register(sub) -> None:
         metavar="NORM",
         help="clip each gradient to this global norm before RMSProp (default: no clipping)",
     )
+    p.add_argument(
+        "--polish",
+        type=int,
+        default=None,
+        metavar="N",
+        help="end with N L-BFGS iterations on one fixed sample (docs/training.md; default: none)",
+    )
+    p.add_argument(
+        "--polish-batch",
+        type=int,
+        default=None,
+        metavar="B",
+        help="the polish's sample size (default 256)",
+    )
+    p.add_argument(
+        "--polish-horizon",
+        type=float,
+        default=None,
+        metavar="MIN",
+        help="the polish's trajectory length t_f, minutes (default: the training horizon)",
+    )
     p.add_argument("--checkpoint-every", type=int, default=100, metavar="N")
     p.add_argument("--resume", action="store_true", help="continue from OUT.ckpt")
     p.add_argument(
@@ -144,6 +165,13 @@ def _config(args):
     for name in ("horizon", "l1", "learning_rate", "clip_norm"):
         if getattr(args, name) is not None:
             overrides[name] = getattr(args, name)
+    for flag, name in (
+        ("polish", "polish_iterations"),
+        ("polish_batch", "polish_batch"),
+        ("polish_horizon", "polish_horizon"),
+    ):
+        if getattr(args, flag) is not None:
+            overrides[name] = getattr(args, flag)
     for name in ("iterations", "batch", "retrain_iterations"):
         v = getattr(args, name)
         if v is not None and v < 1:

@@ -28,6 +28,7 @@ from ..errors import UserInputError
 from ..plant import AbstractPlant
 from ..policy import AbstractPolicy
 from .config import TrainingConfig
+from .polish import polish_optimizer
 from .selection import restrict
 from .step import TrainState, make_optimizer
 
@@ -191,10 +192,12 @@ def load(
     header, payload = read(path)
     _check_same_run(path, header, config, seed)
     phase, done, history = header["phase"], header["iteration"], header["history"]
-    # The state's shape: the phase's policy (κ_reg's retrain: on the kept inputs).
-    policy = restrict(init, init, plant, header["keep"]) if phase == 1 else init
-    optim = make_optimizer(config, phase)
-    pen_template = eqx.filter(init, eqx.is_inexact_array) if phase == 1 else None
+    # The state's shape: the phase's policy (κ_reg's retrain and polish: on the kept inputs)
+    # and optimiser (the polish's: L-BFGS).
+    restricted = phase >= 1 and config.n_phases == 2
+    policy = restrict(init, init, plant, header["keep"]) if restricted else init
+    optim = polish_optimizer() if phase == config.polish_phase else make_optimizer(config, phase)
+    pen_template = eqx.filter(init, eqx.is_inexact_array) if restricted else None
     if header.get("format", 1) == 1:
         pairs = zip(history["skipped"], history["phase"], strict=True)
         phase_skips = [bool(s) for s, p in pairs if p == phase]

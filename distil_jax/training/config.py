@@ -104,6 +104,11 @@ class TrainingConfig:
       (``optax.clip_by_global_norm``; None: not clipped, the paper's). The gradient's norm
       falls by about three orders of magnitude over a run (≈ 1 at the start, ≈ 4e-4 at a trained
       κ_sel), so a clip sized for the end acts on the early steps throughout (docs/training.md).
+    - ``polish_iterations``: if > 0, the procedure ends with that many L-BFGS iterations on one
+      fixed sample of ``polish_batch`` trajectories, drawn as a minibatch is
+      (:mod:`~distil_jax.training.polish`; 0: none, the paper's), each trajectory over
+      ``polish_horizon`` minutes (None: ``horizon``). The last phase must be unpenalised
+      (L-BFGS needs a smooth objective).
 
     **Raises:** ValueError for a setting out of range.
     """
@@ -129,6 +134,9 @@ class TrainingConfig:
     retrain_final_learning_rate: float | None = None
     objective: str = "mean"
     clip_norm: float | None = None
+    polish_iterations: int = 0
+    polish_batch: int = 256
+    polish_horizon: float | None = None
 
     def __post_init__(self):
         self._check()
@@ -153,6 +161,22 @@ class TrainingConfig:
             isinstance(c, bool) or not isinstance(c, int | float) or not 0 < c < math.inf
         ):
             raise ValueError(f"clip_norm must be a finite number > 0, or None; got {c!r}.")
+        for what, n, low in (
+            ("polish_iterations", self.polish_iterations, 0),
+            ("polish_batch", self.polish_batch, 1),
+        ):
+            if isinstance(n, bool) or not isinstance(n, int) or n < low:
+                raise ValueError(f"{what} must be an integer >= {low}; got {n!r}.")
+        ph = self.polish_horizon
+        if ph is not None and (
+            isinstance(ph, bool) or not isinstance(ph, int | float) or not 0 < ph < math.inf
+        ):
+            raise ValueError(f"polish_horizon must be a finite number > 0, or None; got {ph!r}.")
+        if self.polish_iterations and self.l1 > 0 and not self.retrain:
+            raise ValueError(
+                "the polish (polish_iterations > 0) needs an unpenalised last phase: with l1 > 0 "
+                "set retrain=True (κ_reg's procedure, whose retrain is unpenalised) or l1 = 0."
+            )
         _check_schedule("training schedule", self.schedule)
         if self.retrain_schedule is not None:
             _check_schedule("retrain schedule", self.retrain_schedule)
@@ -237,13 +261,20 @@ class TrainingConfig:
         return self.phase(phase).schedule
 
     @property
+    def polish_phase(self) -> int | None:
+        """The polish's index (its key stream and checkpoint tag: after the phases), or None
+        without a polish."""
+        return self.n_phases if self.polish_iterations else None
+
+    @property
     def phase_lengths(self) -> list[int]:
-        """The iterations of each phase."""
-        return [p.n_iterations for p in self.phases]
+        """The iterations of each phase, the polish's last if there is one."""
+        polish = [self.polish_iterations] if self.polish_iterations else []
+        return [p.n_iterations for p in self.phases] + polish
 
     @property
     def batch_sizes(self) -> list[int]:
-        """Every minibatch size the run uses (all phases)."""
+        """Every minibatch size the run uses (all phases; not the polish's sample)."""
         return [b for p in self.phases for _, b in p.schedule]
 
     # ------------------------------------------------------------------ files
@@ -264,6 +295,10 @@ class TrainingConfig:
             del d["objective"]
         if self.clip_norm is None:  # the same
             del d["clip_norm"]
+        if not self.polish_iterations:  # the same
+            del d["polish_iterations"], d["polish_batch"]
+        if self.polish_horizon is None:
+            del d["polish_horizon"]
         if self.mismatch is None:
             del d["mismatch"]
         else:

@@ -5,12 +5,15 @@ iteration, iteration ``i`` of phase ``p`` drawing with ``fold_in(fold_in(train_k
 (``train_key``: the second half of ``split(PRNGKey(seed))``), so a resumed run draws what an
 uninterrupted one would. The plain procedure is one phase; κ_reg's is the penalised phase, the
 selection of the measurements it kept and the retraining of the policy restricted to them
-(paper §5.2.2; :mod:`distil_jax.training.selection`).
+(paper §5.2.2; :mod:`distil_jax.training.selection`). With ``polish_iterations`` either ends with
+the polish (:mod:`distil_jax.training.polish`), index and key stream ``n_phases``: its fixed
+sample is drawn once with ``fold_in(train_key, n_phases)``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from collections.abc import Callable
 
@@ -27,7 +30,8 @@ from ..policy import AbstractPolicy, MLPPolicy
 from ..progress import AbstractProgressMeter, NoProgressMeter, Progress, as_progress_meter
 from . import checkpoint
 from .config import Phase, TrainingConfig
-from .data import TrainingData, make_training_data
+from .data import TrainingData, make_training_data, sample_batch
+from .polish import polish_optimizer, polish_step
 from .selection import restrict, selected_inputs
 from .step import LossSpec, TrainState, make_optimizer, make_step
 
@@ -53,10 +57,15 @@ class TrainingResult:
     penalised_policy: AbstractPolicy | None = None
 
     def summary(self) -> dict:
+        """The run in numbers: its iterations (the polish's included), the minibatch losses'
+        first, last-50 mean and least (the phases' alone), the counters, and with a polish
+        its fixed sample's objective at its start and end."""
         loss = np.asarray(self.history["loss"], dtype=float)
-        finite = loss[np.isfinite(loss) & ~np.asarray(self.history["skipped"], bool)]
+        good = np.isfinite(loss) & ~np.asarray(self.history["skipped"], bool)
+        polish = np.asarray(self.history["phase"]) == self.config.polish_phase
+        finite = loss[good & ~polish]
         tail = finite[-min(50, finite.size) :] if finite.size else finite
-        return {
+        out = {
             "iterations": int(loss.size),
             "first_loss": float(finite[0]) if finite.size else None,
             "final_loss_mean_last_50": float(tail.mean()) if tail.size else None,
@@ -64,6 +73,11 @@ class TrainingResult:
             "n_skipped": self.n_skipped,
             "n_failed_trajectories": self.n_failed_trajectories,
         }
+        if self.config.polish_iterations:
+            sample = loss[good & polish]
+            out["polish_objective_start"] = float(sample[0]) if sample.size else None
+            out["polish_objective_end"] = float(sample[-1]) if sample.size else None
+        return out
 
 
 def initial_policy(plant: AbstractPlant, config: TrainingConfig, seed: int) -> MLPPolicy:
@@ -103,7 +117,9 @@ class _Run:
         return len(self.history["loss"])
 
     def train_phase(self, phase: Phase, policy: AbstractPolicy) -> AbstractPolicy:
-        """Train ``policy`` for ``phase`` (from the checkpoint if it holds this phase)."""
+        """Train ``policy`` for ``phase`` (from the checkpoint if it holds this phase). A phase
+        finished before the checkpoint returns κ_reg's penalised policy (the only earlier
+        result a later phase needs; the later phase resumes from the checkpoint's state)."""
         saved = self.saved
         if saved is not None and saved.phase > phase.index:  # finished before the checkpoint
             return saved.penalised
@@ -119,34 +135,77 @@ class _Run:
             state, loss, info = make_step(
                 state, self.plant, self.data, step_key, phase.batch_size(i), spec
             )
-            self._record(phase, i, float(loss), info, state)
+            failed = int(np.sum(~np.asarray(info["ok"])))
+            self._record(
+                phase.index,
+                phase.n_iterations,
+                i,
+                float(loss),
+                bool(info["skipped"]),
+                failed,
+                state,
+                int(state.n_skipped),
+            )
         return state.policy
 
-    def _record(self, phase: Phase, i: int, loss: float, info: dict, state: TrainState) -> None:
-        skipped = bool(info["skipped"])
+    def polish(self, policy: AbstractPolicy) -> AbstractPolicy:
+        """The polish of ``policy`` (:mod:`distil_jax.training.polish`; from the checkpoint
+        if it holds the polish, ``policy`` then unused)."""
+        config, index = self.config, self.config.polish_phase
+        n = config.polish_iterations
+        saved = self.saved
+        if saved is not None and saved.phase == index:
+            state, start = saved.state, saved.iteration
+        else:
+            state, start = TrainState.initial(policy, polish_optimizer()), 0
+        last = config.phases[-1]  # unpenalised (TrainingConfig checks it)
+        horizon = config.horizon if config.polish_horizon is None else config.polish_horizon
+        spec = LossSpec(horizon, last.l1, last.l2_mix, config.solver, config.objective)
+        batch = sample_batch(_phase_key(self.seed, index), self.data, config.polish_batch)
+        self._running = None
+        stopped = any(self.history["skipped"][len(self.history["loss"]) - start :])
+        for i in range(start, n):
+            if stopped:  # an earlier iteration ended non-finite: the rest are skipped
+                self._record(index, n, i, math.nan, True, 0, state, self._skips + 1)
+                continue
+            new, value = polish_step(state, self.plant, batch, spec)
+            value = float(value)
+            stopped = not (math.isfinite(value) and _all_finite(new.policy))
+            if not stopped:
+                state = new
+            self._record(index, n, i, value, stopped, 0, state, self._skips + stopped)
+        return state.policy
+
+    @property
+    def _skips(self) -> int:
+        return int(np.sum(self.history["skipped"]))
+
+    def _record(self, index, n, i, loss, skipped, failed, state, n_skipped) -> None:
+        """Iteration ``i`` (0-based) of the ``n`` of phase ``index``: its history entry, the
+        progress bar, the checkpoint when due and the callback."""
         self.history["loss"].append(loss)
         self.history["skipped"].append(skipped)
-        self.history["failed"].append(int(np.sum(~np.asarray(info["ok"]))))
-        self.history["phase"].append(phase.index)
+        self.history["failed"].append(failed)
+        self.history["phase"].append(index)
         if not skipped:
             self._running = loss if self._running is None else 0.95 * self._running + 0.05 * loss
         shown = "nan" if self._running is None else f"{self._running:.4g}"
-        self.bar.update(1, loss=shown, skipped=int(state.n_skipped))
+        self.bar.update(1, loss=shown, skipped=n_skipped)
         done = i + 1
-        due = done % self.checkpoint_every == 0 or done == phase.n_iterations
+        due = done % self.checkpoint_every == 0 or done == n
         if self.checkpoint_path is not None and due:
             checkpoint.save(
                 self.checkpoint_path,
                 self.config,
                 self.seed,
-                (phase.index, done),
+                (index, done),
                 self.history,
                 state,
                 self.penalised,
                 self.keep,
             )
         if self.callback is not None:
-            self.callback(phase.index, i, loss)
+            self.callback(index, i, loss)
 
 
 def _train_plain(run: _Run, init: AbstractPolicy) -> AbstractPolicy:
@@ -184,7 +243,7 @@ def _check_run(config: TrainingConfig, data: TrainingData, checkpoint_every, res
     if resume and path is None:
         raise ValueError("resume=True needs a checkpoint_path.")
     N = data.initial_states.shape[0]
-    for b in config.batch_sizes:
+    for b in config.batch_sizes + ([config.polish_batch] if config.polish_iterations else []):
         if not config.replace and b > N:
             raise ValueError(
                 f"batch size {b} exceeds the {N} initial states; cannot sample without replacement."
@@ -254,6 +313,8 @@ def train(
     total = sum(config.phase_lengths)
     with meter.start(total, f"train {config.preset}", "it", initial=run.done) as run.bar:
         trained = procedure(run, init)
+        if config.polish_iterations:
+            trained = run.polish(trained)
     if not _all_finite(trained):
         raise SolverFailure(
             f"training ended with non-finite parameters (learning rate {config.learning_rate:g}: "
