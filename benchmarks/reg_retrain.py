@@ -59,7 +59,11 @@ def main(argv=None) -> None:
     p.add_argument("--test", action="store_true", help="also the test ratio (reporting only)")
     args = p.parse_args(argv)
     col = dj.Column()
-    config = dataclasses.replace(training_config("reg", PRESETS["full"]), **RETRAINS[args.retrain])
+    # The retrains compared as they were screened, before the study's polish existed.
+    unpolished = {"polish_iterations": 0, "polish_horizon": None}
+    config = dataclasses.replace(
+        training_config("reg", PRESETS["full"]), **unpolished, **RETRAINS[args.retrain]
+    )
     region = dj.load_region("results/paper/region/region.npz", col)
     tic = time.process_time()
     result = dj.train(

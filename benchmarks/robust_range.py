@@ -50,6 +50,8 @@ def main(argv=None) -> int:
         config = dataclasses.replace(
             training_config("sel", PRESETS["full"]),
             preset="sel_robust",
+            polish_iterations=0,  # as the mismatch study trains it: without the polish
+            polish_horizon=None,
             mismatch=MismatchDistribution(gain_low=(1 - w, 1 - w), gain_high=(1 + w, 1 + w)),
         )
         seconds = train_and_save(

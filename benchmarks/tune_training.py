@@ -12,6 +12,7 @@ Run from the repository root, one training at a time (pin it to a core on a shar
         [--width 150] [--output-bias nominal|zero] [--horizon 20] \\
         [--curriculum 5:500] [--validate-every 0] [--seed 0] [--save PATH] [--test]
     python benchmarks/tune_training.py train --preset reg --measurements T8,T9,T10,T11,T14,T16,F ...
+    python benchmarks/tune_training.py study --preset sel --seed 1 [--save PATH] [--test]
     python benchmarks/tune_training.py polish --preset sel --load POLICY [--polish-batch 256] \\
         [--iterations 150] [--horizon 20] [--validate-every 50] [--seed 0] [--save PATH] [--test]
 
@@ -56,6 +57,10 @@ Adam and other step-size schedules can be tried without a training-config field 
   states the policy itself visits, where the region has the NMPC's.
 - ``--gain-range LO:HI``: each member's two input gains drawn from [LO, HI] in every minibatch
   (``dj.MismatchDistribution``), the robust training of the mismatch study.
+
+``study`` trains ``--preset`` exactly as the full study does (``dj.train`` with
+``distil_jax.reproduce.training_config(preset, PRESETS["full"])``, the polish included) at
+``--seed``: the seeds' spread of the final preset.
 
 ``polish`` runs the package's polish (:mod:`distil_jax.training.polish`: L-BFGS on one fixed
 sample of ``--polish-batch`` trajectories over ``--horizon`` minutes, drawn from the study's
@@ -347,6 +352,27 @@ def run_training(args, judge: Judge) -> None:
         eqx.tree_serialise_leaves(args.save + ".best.eqx", best[2])
 
 
+def run_study(args, judge: Judge) -> None:
+    """The full study's training of ``--preset`` at ``--seed`` through ``dj.train``."""
+    col = judge.col
+    config = training_config(args.preset, STUDY_PRESETS["full"])
+    region = dj.load_region(f"{PAPER}/region/region.npz", col)
+    cpu = time.process_time()
+    result = dj.train(
+        col, config, region.initial_states, seed=args.seed, noise_set=region.noise, progress=False
+    )
+    cpu = time.process_time() - cpu
+    line = (
+        f"RESULT study preset={args.preset} seed={args.seed} | {cpu:.0f} s CPU | "
+        f"validation {judge.validation(result.policy):.4f}"
+    )
+    if judge.test_seq is not None:
+        line += f" | TEST {judge.test(result.policy):.4f}"
+    print(line, flush=True)
+    if args.save:
+        dj.save_policy(args.save, result.policy, plant=col, force=True)
+
+
 def run_polish(args, judge: Judge) -> None:
     """The package's polish from a trained policy, validated every ``--validate-every``."""
     from distil_jax.training.data import sample_batch
@@ -444,7 +470,7 @@ def run_baseline(args, judge: Judge) -> None:
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("what", choices=("mpc", "baseline", "train", "evaluate", "polish"))
+    p.add_argument("what", choices=("mpc", "baseline", "train", "evaluate", "polish", "study"))
     p.add_argument("--cache", default=CACHE)
     p.add_argument("--test", action="store_true", help="also the test ratio (reporting only)")
     p.add_argument(
@@ -513,6 +539,8 @@ def main(argv=None) -> None:
         run_evaluate(args, judge)
     elif args.what == "polish":
         run_polish(args, judge)
+    elif args.what == "study":
+        run_study(args, judge)
 
 
 if __name__ == "__main__":

@@ -105,6 +105,10 @@ def test_sel_robust_trains_over_its_own_gain_box(tmp_path):
     assert box(full, "sel_robust") == (0.925, 0.925, 1.075, 1.075)
     for name in ("reg_robust", "offset_free", "offset_free_warmup", "sweep/l1_0.001_robust"):
         assert box(full, name) == (0.9, 0.9, 1.1, 1.1), name
+    # The paper study's polish is not carried into the trainings over mismatch or the sweep.
+    run = MismatchRun(str(tmp_path / "m"), SOURCE, col, full, 0, False)
+    for name in ("sel_robust", "reg_robust", "offset_free", "sweep/l1_0.001"):
+        assert training_config(name, run).polish_iterations == 0, name
     same = dataclasses.replace(full, sel_robust_gain_range=None)
     assert box(same, "sel_robust") == (0.9, 0.9, 1.1, 1.1)
 

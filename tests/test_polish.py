@@ -93,58 +93,38 @@ def test_polish_settings_are_checked_and_saved_only_when_used():
         tr.preset("reg", retrain=False, polish_iterations=2)
 
 
+def _same_params(a, b) -> None:
+    for x, y in zip(_params(a), _params(b), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
 def test_a_reg_run_interrupted_in_its_polish_resumes_bit_identically(column, states, tmp_path):
     config = tr.preset(
-        "reg",
-        horizon=0.5,
-        schedule=((2, 2),),
-        learning_rate=1e-2,
-        polish_iterations=3,
-        **POLISH,
+        "reg", horizon=0.5, schedule=((2, 2),), learning_rate=1e-2, polish_iterations=3, **POLISH
     )
-    full = tr.train(column, config, states, seed=7, progress=False)
-    np.testing.assert_array_equal(full.history["phase"], [0, 0, 1, 1, 2, 2, 2])
     ckpt = tmp_path / "run.ckpt"
+
+    def run(**kw):
+        return tr.train(column, config, states, seed=7, progress=False, **kw)
+
+    full = run()
+    np.testing.assert_array_equal(full.history["phase"], [0, 0, 1, 1, 2, 2, 2])
 
     def stop(phase, i, loss):
         if (phase, i) == (2, 1):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        tr.train(
-            column,
-            config,
-            states,
-            seed=7,
-            progress=False,
-            checkpoint_path=ckpt,
-            checkpoint_every=2,
-            callback=stop,
-        )
+        run(checkpoint_path=ckpt, checkpoint_every=2, callback=stop)
     assert tr.checkpoint_progress(ckpt) == (6, 7)  # inside the polish: its L-BFGS state
-    resumed = tr.train(
-        column,
-        config,
-        states,
-        seed=7,
-        progress=False,
-        checkpoint_path=ckpt,
-        resume=True,
-        checkpoint_every=1,
-    )
-    for a, b in zip(_params(resumed.policy), _params(full.policy), strict=True):
-        np.testing.assert_array_equal(a, b)
+    resumed = run(checkpoint_path=ckpt, resume=True, checkpoint_every=1)
+    _same_params(resumed.policy, full.policy)
     np.testing.assert_array_equal(resumed.history["loss"], full.history["loss"])
     assert resumed.selected_names == full.selected_names
-    for a, b in zip(_params(resumed.penalised_policy), _params(full.penalised_policy), strict=True):
-        np.testing.assert_array_equal(a, b)
+    _same_params(resumed.penalised_policy, full.penalised_policy)
     # The finished run's checkpoint resumes to the same policy.
     assert tr.checkpoint_progress(ckpt) == (7, 7)
-    again = tr.train(
-        column, config, states, seed=7, progress=False, checkpoint_path=ckpt, resume=True
-    )
-    for a, b in zip(_params(again.policy), _params(full.policy), strict=True):
-        np.testing.assert_array_equal(a, b)
+    _same_params(run(checkpoint_path=ckpt, resume=True).policy, full.policy)
 
 
 def test_a_polish_that_ends_non_finite_keeps_the_last_finite_policy(column, states, monkeypatch):
@@ -166,8 +146,7 @@ def test_a_polish_that_ends_non_finite_keeps_the_last_finite_policy(column, stat
     assert len(calls) == 2  # no iteration after the failed one is computed
     np.testing.assert_array_equal(res.history["skipped"], [False] * 4 + [True] * 3)
     assert res.n_skipped == 3 and np.all(np.isnan(res.history["loss"][5:]))
-    for a, b in zip(_params(res.policy), _params(calls[0].policy), strict=True):
-        np.testing.assert_array_equal(a, b)
+    _same_params(res.policy, calls[0].policy)
 
 
 def test_the_study_polishes_the_policies_its_preset_names():

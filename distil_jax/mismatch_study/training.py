@@ -27,7 +27,13 @@ def training_config(name: str, run: MismatchRun):
     (``sel_robust``, ``reg_robust``, ``offset_free``, or a sweep point
     ``sweep/l1_<λ1>[_robust]`` / ``sweep/l1_<λ1>[_robust]_retrain``)."""
     from ..reproduce import PRESETS
-    from ..reproduce import training_config as paper_config
+    from ..reproduce import training_config as polished_config
+
+    def paper_config(policy, preset):
+        # The paper study's settings without its polish: the polish was screened for the
+        # paper's four policies alone, not for trainings over mismatch or the sweep's penalty.
+        cfg = polished_config(policy, preset)
+        return dataclasses.replace(cfg, polish_iterations=0, polish_horizon=None)
 
     paper = PRESETS[run.preset.training]
     mismatch = _distribution(run.preset)
