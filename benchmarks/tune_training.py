@@ -15,6 +15,8 @@ Run from the repository root, one training at a time (pin it to a core on a shar
     python benchmarks/tune_training.py study --preset sel --seed 1 [--save PATH] [--test]
     python benchmarks/tune_training.py polish --preset sel --load POLICY [--polish-batch 256] \\
         [--iterations 150] [--horizon 20] [--validate-every 50] [--seed 0] [--save PATH] [--test]
+    python benchmarks/tune_training.py polish --load results/mismatch/policies/sel_robust \
+        --own-config [--gain-range 0.9:1.1] [--gain-error 1.1,0.9] ...
 
 Every number it prints is a ratio of the cumulative objective (no noise, from t = 15 min, from the
 equimolar start; docs/model.md, Objective) to κ_mpc's on the **validation sequence**: a
@@ -66,6 +68,9 @@ Adam and other step-size schedules can be tried without a training-config field 
 sample of ``--polish-batch`` trajectories over ``--horizon`` minutes, drawn from the study's
 training data with ``PRNGKey(--seed)``) for ``--iterations`` from a trained policy: ``--load``
 a saved policy (``results/paper/policies/sel``) or a ``train --save`` file (``RUN.final.eqx``).
+``--own-config`` draws the sample with the saved policy's own training settings instead of
+``--preset``'s (a robust policy's gain box, κ_of's names; ``--gain-range`` replaces the box), and
+``--gain-error`` adds the ratio under g ∘ u to every validation line.
 
 Prints one line per validation and a closing summary (``RESULT ...``), with the wall time of the
 training alone (validations excluded) and its CPU time (the process's, which on a machine shared
@@ -388,11 +393,17 @@ def run_polish(args, judge: Judge) -> None:
         like = MLPPolicy(col, jax.random.PRNGKey(0), names=names, width=args.width or config.width)
         policy = eqx.tree_deserialise_leaves(path, like)
     else:
-        policy, _ = dj.load_policy(path, col)
+        policy, meta = dj.load_policy(path, col)
+        if args.own_config:  # the settings it was trained with: its mismatch, noise, horizon
+            config = dj.TrainingConfig.from_json(meta["training_config"])
     names = tuple(policy.measurement_names)
     config = dataclasses.replace(config, names=names, l1=0.0, retrain_schedule=None)
     if args.no_noise:
         config = dataclasses.replace(config, noise=False)
+    if args.gain_range is not None:
+        lo, hi = args.gain_range
+        mismatch = dj.MismatchDistribution(gain_low=(lo, lo), gain_high=(hi, hi))
+        config = dataclasses.replace(config, mismatch=mismatch)
     region = dj.load_region(f"{PAPER}/region/region.npz", col)
     data = make_training_data(col, config, region.initial_states, region.noise)
     batch = sample_batch(jax.random.PRNGKey(args.seed), data, args.polish_batch)
@@ -400,7 +411,12 @@ def run_polish(args, judge: Judge) -> None:
     state = TrainState.initial(policy, polish_optimizer())
     start = judge.validation(policy)
     best = (start, 0, policy)
-    print(f"  it      0  validation {start:.4f}", flush=True)
+    gain = args.gain_error
+
+    def under_gain(p) -> str:
+        return "" if gain is None else f"  g = {list(gain)}: {judge.validation(p, gain):.4f}"
+
+    print(f"  it      0  validation {start:.4f}{under_gain(policy)}", flush=True)
     cpu, cpu_seconds = time.process_time(), 0.0
     value = float("nan")
     for i in range(1, args.iterations + 1):
@@ -410,7 +426,11 @@ def run_polish(args, judge: Judge) -> None:
             r = judge.validation(state.policy)
             if r < best[0]:
                 best = (r, i, state.policy)
-            print(f"  it {i:6d}  sample objective {float(value):.4e}  val {r:.4f}", flush=True)
+            print(
+                f"  it {i:6d}  sample objective {float(value):.4e}  val {r:.4f}"
+                + under_gain(state.policy),
+                flush=True,
+            )
             cpu = time.process_time()
     cpu_seconds += time.process_time() - cpu
     final = judge.validation(state.policy)
@@ -478,14 +498,14 @@ def main(argv=None) -> None:
         type=_gain_range,
         default=None,
         metavar="LO:HI",
-        help="train: each member's input gains drawn from [LO, HI] (robust training)",
+        help="train/polish: each member's input gains drawn from [LO, HI] (robust training)",
     )
     p.add_argument(
         "--gain-error",
         type=_gain_pair,
         default=None,
         metavar="GL,GV",
-        help="baseline/evaluate: also the validation ratio with the plant receiving g ∘ u",
+        help="baseline/evaluate/polish: also the validation ratio with the plant receiving g ∘ u",
     )
     p.add_argument("--preset", default="sel")
     p.add_argument("--schedule", default=None)
@@ -523,6 +543,12 @@ def main(argv=None) -> None:
     p.add_argument("--load", nargs="+", default=(), help="evaluate: saved .eqx files")
     p.add_argument("--iterations", type=int, default=150, help="polish: L-BFGS iterations")
     p.add_argument("--polish-batch", type=int, default=256, help="polish: the sample's size")
+    p.add_argument(
+        "--own-config",
+        action="store_true",
+        help="polish: draw the sample with the loaded policy's own training settings (its "
+        "mismatch distribution, noise) instead of --preset's",
+    )
     args = p.parse_args(argv)
     col = dj.Column()
     judge = Judge(col, args.cache, args.test)

@@ -105,12 +105,38 @@ def test_sel_robust_trains_over_its_own_gain_box(tmp_path):
     assert box(full, "sel_robust") == (0.925, 0.925, 1.075, 1.075)
     for name in ("reg_robust", "offset_free", "offset_free_warmup", "sweep/l1_0.001_robust"):
         assert box(full, name) == (0.9, 0.9, 1.1, 1.1), name
-    # The paper study's polish is not carried into the trainings over mismatch or the sweep.
+    # The paper study's polish is not carried into the trainings over mismatch or the sweep:
+    # the study's own preset says which end with one (κ_sel robust alone, chosen on the
+    # validation sequence).
     run = MismatchRun(str(tmp_path / "m"), SOURCE, col, full, 0, False)
-    for name in ("sel_robust", "reg_robust", "offset_free", "sweep/l1_0.001"):
+    for name in ("reg_robust", "offset_free", "offset_free_warmup", "sweep/l1_0.001"):
         assert training_config(name, run).polish_iterations == 0, name
+    cfg = training_config("sel_robust", run)
+    assert (cfg.polish_iterations, cfg.polish_batch, cfg.polish_horizon) == (150, 256, 40.0)
     same = dataclasses.replace(full, sel_robust_gain_range=None)
     assert box(same, "sel_robust") == (0.9, 0.9, 1.1, 1.1)
+
+
+def test_the_preset_polishes_the_policies_it_names_and_never_the_sweep(tmp_path):
+    col = dj.Column()
+    full = MISMATCH_PRESETS["full"]
+    preset = dataclasses.replace(
+        full, polish=(("sel_robust", 7), ("offset_free", 3)), polish_horizon=30.0, polish_batch=9
+    )
+    run = MismatchRun(str(tmp_path / "m"), SOURCE, col, preset, 0, False)
+    for name, its in (("sel_robust", 7), ("offset_free", 3)):
+        cfg = training_config(name, run)
+        assert (cfg.polish_iterations, cfg.polish_batch, cfg.polish_horizon) == (its, 9, 30.0)
+        # the sample is drawn over the policy's own mismatch distribution
+        assert cfg.mismatch == training_config(name, dataclasses.replace(run, preset=full)).mismatch
+    for name in ("reg_robust", "offset_free_warmup", "sweep/l1_0.001", "sweep/l1_0.001_robust"):
+        assert training_config(name, run).polish_iterations == 0, name
+    # Only the study's trained policies can be named; a preset without a polish keeps the
+    # state file of a directory made before the polish existed.
+    with pytest.raises(ValueError, match="sweep/l1_0.001"):
+        dataclasses.replace(full, polish=(("sweep/l1_0.001", 5),))
+    assert "polish" not in MISMATCH_PRESETS["quick"].to_json()
+    assert preset.to_json()["polish"] == [["sel_robust", 7], ["offset_free", 3]]
 
 
 def test_bad_arguments_are_refused_before_any_work(tmp_path, capsys):

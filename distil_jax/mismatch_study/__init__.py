@@ -5,7 +5,8 @@
 1. ``sequences/test.csv`` — the test sequence (seed :data:`~distil_jax.disturbances.TEST_SEED`).
 2. ``policies/{sel_robust,reg_robust,offset_free}.eqx`` + ``.json`` — κ_sel and κ_reg retrained
    over a :class:`~distil_jax.MismatchDistribution` of input-gain errors (κ_reg's measurement
-   selection done under it), and κ_of (:class:`~distil_jax.OffsetFreePolicy`) trained over the
+   selection done under it; κ_sel robust ends with the polish of :attr:`MismatchPreset.polish`,
+   drawn over its gain box), and κ_of (:class:`~distil_jax.OffsetFreePolicy`) trained over the
    same distribution with noise, starting from the study's κ_sel with the exact local method's
    controlled variables (:func:`~distil_jax.offset_free.local_offset_free`);
    ``policies/sweep/`` — the λ1 sweep's policies, nominal and robust.

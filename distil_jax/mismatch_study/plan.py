@@ -58,13 +58,33 @@ class MismatchPreset:
     # The robust policies' schedules; None: those of the ``training`` preset's κ_sel and κ_reg.
     robust_schedule: tuple[tuple[int, int], ...] | None = None
     robust_retrain_schedule: tuple[tuple[int, int], ...] | None = None
+    # ((policy, L-BFGS iterations), ...): the trained policies that end with the polish on one
+    # fixed sample (TrainingConfig.polish_iterations), drawn over their own mismatch
+    # distribution; the sweep's are never polished.
+    polish: tuple[tuple[str, int], ...] = ()
+    polish_batch: int = 256
+    polish_horizon: float | None = None  # None: the policy's training horizon
+
+    def __post_init__(self):
+        unknown = sorted({n for n, _ in self.polish} - set(TRAINED_POLICIES))
+        if unknown:
+            raise ValueError(
+                f"polish names {unknown}; only the study's trained policies "
+                f"{list(TRAINED_POLICIES)} can end with the polish."
+            )
 
     def to_json(self) -> dict:
-        return json.loads(json.dumps(dataclasses.asdict(self)))
+        d = json.loads(json.dumps(dataclasses.asdict(self)))
+        if not self.polish:  # a directory made before the polish existed resumes
+            del d["polish"], d["polish_batch"], d["polish_horizon"]
+        return d
 
 
 MISMATCH_PRESETS = {
-    "full": MismatchPreset("full"),
+    # κ_sel robust ends with the paper study's polish (150 L-BFGS iterations, 256 trajectories
+    # of 40 min) over its own gain box; κ_reg robust and κ_of got worse with it on the
+    # validation sequence (docs/mismatch_study.md).
+    "full": MismatchPreset("full", polish=(("sel_robust", 150),), polish_horizon=40.0),
     "quick": MismatchPreset(
         "quick",
         n_changes=3,

@@ -30,10 +30,21 @@ def training_config(name: str, run: MismatchRun):
     from ..reproduce import training_config as polished_config
 
     def paper_config(policy, preset):
-        # The paper study's settings without its polish: the polish was screened for the
-        # paper's four policies alone, not for trainings over mismatch or the sweep's penalty.
+        # The paper study's settings without its polish: this study's own ``polish`` says
+        # which of its policies end with one (the sweep's never do).
         cfg = polished_config(policy, preset)
         return dataclasses.replace(cfg, polish_iterations=0, polish_horizon=None)
+
+    def polished(cfg):
+        iterations = dict(p.polish).get(name, 0)
+        if not iterations:
+            return cfg
+        return dataclasses.replace(
+            cfg,
+            polish_iterations=iterations,
+            polish_batch=p.polish_batch,
+            polish_horizon=p.polish_horizon,
+        )
 
     paper = PRESETS[run.preset.training]
     mismatch = _distribution(run.preset)
@@ -45,11 +56,12 @@ def training_config(name: str, run: MismatchRun):
             sizes["schedule"] = p.robust_schedule
         if p.robust_retrain_schedule is not None and base.l1 > 0:
             sizes["retrain_schedule"] = p.robust_retrain_schedule
-        return dataclasses.replace(base, preset=name, mismatch=_distribution(p, name), **sizes)
+        cfg = dataclasses.replace(base, preset=name, mismatch=_distribution(p, name), **sizes)
+        return polished(cfg)
     if name in ("offset_free", "offset_free_warmup"):
         base = paper_config("sel", paper)
         warmup = name == "offset_free_warmup"
-        return dataclasses.replace(
+        cfg = dataclasses.replace(
             base,
             preset=name,
             names=default_names(run.column),
@@ -59,6 +71,7 @@ def training_config(name: str, run: MismatchRun):
             final_learning_rate=None,
             mismatch=mismatch,
         )
+        return polished(cfg)
     l1, robust, retrain = _sweep_point(name)
     mm = mismatch if robust else None
     if not retrain:
