@@ -37,10 +37,11 @@ which no measurement is selected, for 2000 + 750 iterations (``reg_schedule``) a
 1e-3 (``reg_learning_rate``: λ1 is set against RMSProp's noise floor, which grows with the step
 size); its unpenalised retrain on the selected measurements runs ``reg_retrain_schedule``
 (3000 + 1000) at 1e-2 (``reg_retrain_learning_rate``), decaying to 1e-4. results.md states the
-deviation. Every policy then ends with the polish (``polish``: L-BFGS on one fixed sample of
+deviation. κ_sel and κ_reg then end with the polish (``polish``: L-BFGS on one fixed sample of
 ``polish_batch`` = 256 trajectories over ``polish_horizon`` = 40 minutes; 150 iterations for
-κ_sel, 50 for the others). The choices were made on the validation sequence (docs/training.md,
-Tuning on the validation sequence). ``quick`` (CI and a first look, labelled in every output)
+κ_sel, 50 for κ_reg); κ_all and κ_all^no-noise do not, since polished they ran away under input
+gain errors. The choices were made on the validation sequence (docs/training.md, Tuning on the
+validation sequence). ``quick`` (CI and a first look, labelled in every output)
 uses 8-change sequences, a 300-point region and 40 + 10 iterations for every policy, without the
 polish.
 """
@@ -129,7 +130,9 @@ class ReproducePreset:
 PRESETS = {
     "full": ReproducePreset(
         "full",
-        polish=(("all_nonoise", 50), ("all", 50), ("reg", 50), ("sel", 150)),
+        # κ_all and κ_all^no-noise are not polished: polished, they ran away under gain errors
+        # of the validation grid (docs/training.md, The polish).
+        polish=(("reg", 50), ("sel", 150)),
         polish_horizon=40.0,
     ),
     "quick": ReproducePreset(
