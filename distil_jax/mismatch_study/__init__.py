@@ -7,8 +7,9 @@
    over a :class:`~distil_jax.MismatchDistribution` of input-gain errors (κ_reg's measurement
    selection done under it; κ_sel robust ends with the polish of :attr:`MismatchPreset.polish`,
    drawn over its gain box), and κ_of (:class:`~distil_jax.OffsetFreePolicy`) trained over the
-   same distribution with noise, starting from the study's κ_sel with the exact local method's
-   controlled variables (:func:`~distil_jax.offset_free.local_offset_free`);
+   same distribution with noise, starting from the study's κ_sel with two integrators on T̄21
+   → L_T and T̄5 → V_B and their saturation coupling
+   (:func:`~distil_jax.offset_free.offset_free_start`);
    ``policies/sweep/`` — the λ1 sweep's policies, nominal and robust.
 3. ``evaluations/`` — each controller on the test sequence in each case.
 4. ``results.json``, ``results.md``, ``figures/*.png``.
