@@ -262,10 +262,7 @@ def run_training(args, judge: Judge) -> None:
         config = dataclasses.replace(config, noise=False)
     if args.disturbances:
         config = dataclasses.replace(config, disturbances=args.disturbances)
-    if args.gain_range is not None:
-        lo, hi = args.gain_range
-        mismatch = dj.MismatchDistribution(gain_low=(lo, lo), gain_high=(hi, hi))
-        config = dataclasses.replace(config, mismatch=mismatch)
+    config = with_gain_range(config, args.gain_range)
     if config.n_phases != 1:
         raise SystemExit(
             "train screens one-phase presets (all, all_nonoise, sel), or reg with --measurements."
@@ -357,6 +354,15 @@ def run_training(args, judge: Judge) -> None:
         eqx.tree_serialise_leaves(args.save + ".best.eqx", best[2])
 
 
+def with_gain_range(config, gain_range):
+    """``config`` training over each input's gain uniform in ``gain_range`` (None: unchanged)."""
+    if gain_range is None:
+        return config
+    lo, hi = gain_range
+    mismatch = dj.MismatchDistribution(gain_low=(lo, lo), gain_high=(hi, hi))
+    return dataclasses.replace(config, mismatch=mismatch)
+
+
 def run_study(args, judge: Judge) -> None:
     """The full study's training of ``--preset`` at ``--seed`` through ``dj.train``."""
     col = judge.col
@@ -400,10 +406,7 @@ def run_polish(args, judge: Judge) -> None:
     config = dataclasses.replace(config, names=names, l1=0.0, retrain_schedule=None)
     if args.no_noise:
         config = dataclasses.replace(config, noise=False)
-    if args.gain_range is not None:
-        lo, hi = args.gain_range
-        mismatch = dj.MismatchDistribution(gain_low=(lo, lo), gain_high=(hi, hi))
-        config = dataclasses.replace(config, mismatch=mismatch)
+    config = with_gain_range(config, args.gain_range)
     region = dj.load_region(f"{PAPER}/region/region.npz", col)
     data = make_training_data(col, config, region.initial_states, region.noise)
     batch = sample_batch(jax.random.PRNGKey(args.seed), data, args.polish_batch)

@@ -192,14 +192,22 @@ def training_config(name: str, preset: ReproducePreset):
             overrides["retrain_schedule"] = preset.reg_retrain_schedule or preset.schedule
         if preset.reg_retrain_learning_rate is not None:
             overrides["retrain_learning_rate"] = preset.reg_retrain_learning_rate
-    polish = dict(preset.polish).get(name, 0)
-    if polish:
-        overrides.update(
-            polish_iterations=polish,
-            polish_batch=preset.polish_batch,
-            polish_horizon=preset.polish_horizon,
-        )
+    overrides.update(polish_overrides(preset, name))
     return training_preset(name, **overrides)
+
+
+def polish_overrides(preset, name: str) -> dict[str, Any]:
+    """The :class:`~distil_jax.training.TrainingConfig` fields that give policy ``name`` the
+    polish of a study's ``preset`` (its ``polish``, ``polish_batch``, ``polish_horizon``);
+    empty when the preset does not polish it."""
+    iterations = dict(preset.polish).get(name, 0)
+    if not iterations:
+        return {}
+    return {
+        "polish_iterations": iterations,
+        "polish_batch": preset.polish_batch,
+        "polish_horizon": preset.polish_horizon,
+    }
 
 
 def _policy_ready(run: StudyRun, name: str) -> bool:

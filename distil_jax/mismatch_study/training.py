@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 import os
 
-from .._study_jobs import _checkpoint_problem, _set_aside
+from .._study_jobs import _checkpoint_problem, _set_aside, polish_overrides
 from ..offset_free import default_names
 from .plan import SOURCE_POLICIES, MismatchPreset, MismatchRun
 
@@ -36,15 +36,7 @@ def training_config(name: str, run: MismatchRun):
         return dataclasses.replace(cfg, polish_iterations=0, polish_horizon=None)
 
     def polished(cfg):
-        iterations = dict(p.polish).get(name, 0)
-        if not iterations:
-            return cfg
-        return dataclasses.replace(
-            cfg,
-            polish_iterations=iterations,
-            polish_batch=p.polish_batch,
-            polish_horizon=p.polish_horizon,
-        )
+        return dataclasses.replace(cfg, **polish_overrides(p, name))
 
     paper = PRESETS[run.preset.training]
     mismatch = _distribution(run.preset)
