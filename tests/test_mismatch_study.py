@@ -154,6 +154,40 @@ def test_bad_arguments_are_refused_before_any_work(tmp_path, capsys):
     assert not out.exists() and (tmp_path / "other" / "mine.txt").read_text() == "keep"
 
 
+def test_an_update_keeps_the_study_where_its_evaluations_still_hold(tmp_path, capsys):
+    # An update moves a finished study's report aside and takes the new training settings;
+    # it refuses, before any work, what would keep evaluations of other cases or noise.
+    out = tmp_path / "m"
+    quick = MISMATCH_PRESETS["quick"]
+    _prepare(str(out), quick, 0, SOURCE, force=False)
+    (out / "results.json").write_text("{}")
+    (out / "results.md").write_text("the earlier report")
+    before = (out / "mismatch.json").read_text()
+    for preset, seed, what in (
+        (dataclasses.replace(quick, n_noise=3), 0, "n_noise"),
+        (dataclasses.replace(quick, gains=((1.0, 1.0),)), 0, "gains"),
+        (quick, 1, "seed"),
+    ):
+        with pytest.raises(UserInputError, match=f"recorded {what}, and those differ"):
+            _prepare(str(out), preset, seed, SOURCE, force=False, update=True)
+        assert (out / "mismatch.json").read_text() == before
+        assert (out / "results.json").is_file() and not (out / "previous").exists()
+    rc = main(["mismatch", "--quick", "--out", str(out), "--source", SOURCE, "--force", "--update"])
+    _one_line_error(rc, capsys.readouterr().err, "exclude each other")
+
+    boxed = dataclasses.replace(quick, reg_robust_gain_range=(0.95, 1.05))
+    state = _prepare(str(out), boxed, 0, SOURCE, force=False, update=True)
+    assert state["preset"] == boxed.to_json() and "reg_robust_gain_range" in state["preset"]
+    assert state["updates"][-1]["preset_changed"] == ["reg_robust_gain_range"]
+    assert json.loads((out / "mismatch.json").read_text()) == state
+    (moved,) = (out / "previous").iterdir()
+    assert (moved / "results.md").read_text() == "the earlier report"
+    assert not (out / "results.json").exists() and not (out / "results.md").exists()
+    run = MismatchRun(str(out), SOURCE, dj.Column(), boxed, 0, False)
+    m = training_config("reg_robust", run).mismatch
+    assert (*m.gain_low, *m.gain_high) == (0.95, 0.95, 1.05, 1.05)
+
+
 @pytest.mark.slow
 def test_quick_study_end_to_end_resumes_and_keeps_results(tmp_path, capsys, monkeypatch):
     # The quick preset on a test sequence of one disturbance change (16.6 instead of 29.2 min):
@@ -219,6 +253,33 @@ def test_quick_study_end_to_end_resumes_and_keeps_results(tmp_path, capsys, monk
     rc = main(["mismatch", "--quick", "--out", str(out), "--source", SOURCE])
     _one_line_error(rc, capsys.readouterr().err, "already holds a finished mismatch study")
 
+    # --update after a training setting changed (here κ_reg robust's box): that policy is
+    # retrained and re-evaluated, everything else is kept; the earlier report is kept too.
+    boxed = dataclasses.replace(short, reg_robust_gain_range=(0.95, 1.05))
+    monkeypatch.setitem(MISMATCH_PRESETS, "quick", boxed)
+    untouched = (
+        "policies/sel_robust.eqx",
+        "policies/offset_free.eqx",
+        "evaluations/sel_robust.npz",
+        f"evaluations/nmpc/mpc__{g}.npz",
+    )
+    kept = {p: os.stat(out / p).st_mtime_ns for p in untouched}
+    args = ["mismatch", "--quick", "--out", str(out), "--source", SOURCE, "--update"]
+    assert main([*args, "--workers", "1", "--no-progress"]) == 0, capsys.readouterr().err
+    capsys.readouterr()
+    for p, mtime in kept.items():
+        assert os.stat(out / p).st_mtime_ns == mtime, p
+    meta = dj.load_policy(out / "policies" / "reg_robust", col)[1]
+    assert meta["training_config"]["mismatch"]["gain_low"] == [0.95, 0.95]
+    updated = json.loads((out / "results.json").read_text())
+    assert updated["controllers"]["sel_robust"] == json.loads(json.dumps(ctrl["sel_robust"]))
+    assert updated["controllers"]["reg_robust"] != json.loads(json.dumps(ctrl["reg_robust"]))
+    assert [u["preset_changed"] for u in updated["run"]["updates"]] == [["reg_robust_gain_range"]]
+    assert "its last update" in (out / "results.md").read_text()
+    earlier = list((out / "previous").glob("*/results.json"))
+    assert len(earlier) == 1 and json.loads(earlier[0].read_text())["controllers"]["reg_robust"]
+    assert list((out / "previous").glob("*/policies/reg_robust.eqx"))  # set aside, not lost
+
     # Interrupted after some outputs: what exists and verifies is loaded, the rest redone.
     os.unlink(out / "results.json")
     os.unlink(out / "evaluations" / "sel.npz")
@@ -270,7 +331,8 @@ def test_quick_study_end_to_end_resumes_and_keeps_results(tmp_path, capsys, monk
 
     # force starts afresh, moving everything there to previous/<time>/ (nothing is deleted).
     _prepare(str(out), MISMATCH_PRESETS["quick"], 1, SOURCE, force=True)
-    moved = [p for p in (out / "previous").iterdir() if not p.name.startswith("damaged-")]
-    assert len(moved) == 1 and (moved[0] / "policies" / "sel_robust.eqx").is_file()
+    moved = sorted(p for p in (out / "previous").iterdir() if not p.name.startswith("damaged-"))
+    assert len(moved) == 2  # the update's earlier report, then everything force moved
+    assert (moved[-1] / "policies" / "sel_robust.eqx").is_file()
     state = json.loads((out / "mismatch.json").read_text())
     assert state["seed"] == 1 and not (out / "policies").exists()

@@ -1,5 +1,5 @@
-"""``distil-jax mismatch --out DIR [--quick] [--seed N] [--force]``: every controller under
-plant–model mismatch (docs/mismatch_study.md, docs/cli.md)."""
+"""``distil-jax mismatch --out DIR [--quick] [--seed N] [--force | --update]``: every controller
+under plant–model mismatch (docs/mismatch_study.md, docs/cli.md)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,9 @@ def register(sub) -> None:
             "sweep, and compare every controller with the mismatch-aware NMPC on the test "
             "sequence under gain errors and parameter mismatches, into DIR (results.json, "
             "results.md, figures/, policies/). An interrupted run resumes; a finished one is "
-            "never overwritten without --force (earlier results are moved to DIR/previous/)."
+            "never overwritten without --force (earlier results are moved to DIR/previous/); "
+            "--update brings a study up to date after its source or the preset's training "
+            "settings changed, redoing only what they touch."
         ),
     )
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
@@ -30,19 +32,33 @@ def register(sub) -> None:
         "(default: results/paper)",
     )
     add_study_options(p, seed_help="seed of the trainings and the noise")
+    p.add_argument(
+        "--update",
+        action="store_true",
+        help="bring the study in DIR, finished or not, up to date with --source and this "
+        "version's preset: keep every output still valid, retrain and re-evaluate the rest "
+        "(the earlier report is moved to DIR/previous/)",
+    )
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     import json
 
+    from ..errors import UserInputError
     from ..mismatch_study import mismatch_study
 
+    if args.force and args.update:
+        raise UserInputError(
+            "--force and --update exclude each other: --force starts afresh, --update keeps "
+            "what is still valid; give one."
+        )
     check_study_args(args)
     results = mismatch_study(
         args.out,
         quick=args.quick,
         force=args.force,
+        update=args.update,
         seed=args.seed,
         source=args.source,
         progress=not args.no_progress,

@@ -138,12 +138,17 @@ def _jobs(run: MismatchRun) -> list[Job]:
 # ----------------------------------------------------------------------------- the directory
 
 
-def _prepare(out: str, preset: MismatchPreset, seed: int, source: str, force: bool) -> dict:
+def _prepare(
+    out: str, preset: MismatchPreset, seed: int, source: str, force: bool, update: bool = False
+) -> dict:
     """Create/validate ``out``; returns its state (``mismatch.json``;
-    :func:`distil_jax.reproduce.prepare_study_dir`, whose errors it raises)."""
-    from ..reproduce import prepare_study_dir
+    :func:`distil_jax.reproduce.prepare_study_dir`, whose errors it raises). With ``update``, a
+    study already in ``out`` is brought up to date instead (:func:`_prepare_update`)."""
+    from ..reproduce import _read_state, prepare_study_dir
 
     want = {"preset": preset.to_json(), "seed": seed, "source": source}
+    if update and _read_state(out, False, "mismatch.json", "the mismatch study") is not None:
+        return _prepare_update(out, want)
     return prepare_study_dir(
         out,
         want,
@@ -152,6 +157,66 @@ def _prepare(out: str, preset: MismatchPreset, seed: int, source: str, force: bo
         study="mismatch study",
         made_by="the mismatch study",
     )
+
+
+#: The preset's settings the evaluations were made with (the sequence, the cases, the noise
+#: realisations): an evaluation does not record them, so an update keeps a study only where
+#: these are unchanged. Every other setting is the trainings', which each saved policy records.
+_EVALUATED_WITH = ("n_changes", "gains", "param_cases", "n_noise", "ekf_n_noise", "ekf_noise_cases")
+
+
+def _prepare_update(out: str, want: dict) -> dict:
+    """``out``'s state, moved to the settings ``want`` (preset, seed, source), with the
+    finished study's report (``results.json``, ``results.md``, ``figures/``) moved to
+    ``out/previous/<timestamp>/``: the run then keeps every output still of these settings and
+    of the source, and redoes the rest (docs/mismatch_study.md, Updating a study).
+
+    **Raises** UserInputError where an evaluation kept could be of other settings: another seed
+    or a change of :data:`_EVALUATED_WITH`.
+    """
+    import datetime
+    import shutil
+
+    from .._study_jobs import stamp
+    from ..reproduce import _read_state
+
+    state = _read_state(out, False, "mismatch.json", "the mismatch study")
+    recorded = state["preset"]
+    changed = [k for k in _EVALUATED_WITH if recorded.get(k) != want["preset"].get(k)]
+    if state.get("seed") != want["seed"]:
+        changed.append("seed")
+    if changed:
+        raise UserInputError(
+            f"{out} holds a mismatch study of preset {recorded.get('name')!r}, seed "
+            f"{state.get('seed')}; an update keeps its evaluations, which were made with the "
+            f"recorded {', '.join(changed)}, and those differ from this run's: run with the "
+            "recorded settings, or with --force to start afresh (the earlier contents are kept "
+            "under previous/)."
+        )
+    report = [
+        e for e in ("results.json", "results.md", "figures") if os.path.exists(os.path.join(out, e))
+    ]
+    if report:
+        backup = os.path.join(out, "previous", stamp())
+        os.makedirs(backup)
+        for entry in report:
+            shutil.move(os.path.join(out, entry), os.path.join(backup, entry))
+        log(f"the earlier report of {out} moved to {backup}; updating the study")
+    state.setdefault("updates", []).append(
+        {
+            "started": datetime.datetime.now().isoformat(timespec="seconds"),
+            "elapsed_before": state.get("elapsed_seconds", 0.0),
+            "preset_changed": sorted(
+                k
+                for k in set(recorded) | set(want["preset"])
+                if recorded.get(k) != want["preset"].get(k)
+            ),
+            "source_before": state.get("source"),
+        }
+    )
+    state.update(want)
+    atomic_write(os.path.join(out, "mismatch.json"), json.dumps(state, indent=2))
+    return state
 
 
 def _check_checkpoints(run: MismatchRun, state: dict) -> None:
@@ -225,6 +290,7 @@ def mismatch_study(
     source: str = os.path.join("results", "paper"),
     progress: bool = True,
     workers: int | None = None,
+    update: bool = False,
 ) -> dict:
     """Run the mismatch study into ``out`` (module doc), resuming an unfinished run there.
 
@@ -233,16 +299,26 @@ def mismatch_study(
     moved to ``out/previous/<timestamp>/``); ``seed``: of the trainings and the noise
     realisations; ``source``: a finished ``reproduce`` directory (κ_all, κ_sel, κ_reg and the
     region); ``progress``: progress meters (one worker only); ``workers``: jobs at a time, each
-    in a one-core process (default: the usable cores, at most 2). A script calling it with
+    in a one-core process (default: the usable cores, at most 2); ``update``: bring the study
+    in ``out``, finished or not, up to date with this preset and ``source``: every output still
+    of these settings and of the source is kept, the rest redone, the earlier report moved to
+    ``out/previous/<timestamp>/`` (docs/mismatch_study.md). A script calling it with
     ``workers > 1`` must do so under ``if __name__ == "__main__":``.
 
     **Returns** the results dictionary, also written to ``out/results.json``.
 
-    **Raises** UserInputError for a bad seed, ``workers``, ``out`` or ``source``, or a
-    directory the run may not use (module doc) or that another run is writing.
+    **Raises** UserInputError for a bad seed, ``workers``, ``out`` or ``source``, ``force``
+    with ``update``, a directory the run may not use (module doc) or that another run is
+    writing, or an update the recorded evaluations cannot be kept for (another seed, sequence,
+    case or number of noise realisations).
     """
     from ..reproduce import _check_workers
 
+    if force and update:
+        raise UserInputError(
+            "force and update exclude each other: force starts afresh, update keeps what is "
+            "still valid; give one."
+        )
     check_seed(seed)
     workers = _check_workers(workers)
     if not os.fspath(out).strip():
@@ -255,7 +331,7 @@ def mismatch_study(
     preset = MISMATCH_PRESETS["quick" if quick else "full"]
     os.makedirs(os.path.dirname(out), exist_ok=True)
     with output_lock(out, what="out"):
-        state = _prepare(out, preset, seed, source, force)
+        state = _prepare(out, preset, seed, source, force, update)
         run = MismatchRun(out, source, column, preset, seed, progress and workers == 1)
         tic = time.perf_counter()
         _check_checkpoints(run, state)
@@ -264,7 +340,7 @@ def mismatch_study(
         from .report import write_results
 
         elapsed = state.get("elapsed_seconds", 0.0) + time.perf_counter() - tic
-        results = write_results(run, elapsed)
+        results = write_results(run, elapsed, state.get("updates"))
         state["elapsed_seconds"] = elapsed
         atomic_write(os.path.join(out, "mismatch.json"), json.dumps(state, indent=2))
     log(f"done in {elapsed / 60:.1f} min: {os.path.join(out, 'results.md')}")

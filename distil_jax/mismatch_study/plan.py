@@ -24,8 +24,9 @@ _TRAININGS = ("reg_robust", "offset_free_warmup", "sel_robust", "offset_free")
 class MismatchPreset:
     """Sizes of one mismatch study (module doc). ``training``: the ``reproduce`` preset whose
     κ_sel and κ_reg settings the robust policies take; ``gain_range``: each input's gain of the
-    training distribution; ``sel_robust_gain_range``: κ_sel robust's instead (None:
-    ``gain_range``); ``of_*``: κ_of's training; ``param_cases``: ``(name, factor)``."""
+    training distribution; ``sel_robust_gain_range``, ``reg_robust_gain_range``: κ_sel robust's
+    and κ_reg robust's instead (None: ``gain_range``); ``of_*``: κ_of's training;
+    ``param_cases``: ``(name, factor)``."""
 
     name: str
     n_changes: int = 100
@@ -45,6 +46,7 @@ class MismatchPreset:
     # nominal ratio rises more than κ_sel's + 0.1; over [0.925, 1.075]² it stays within it and
     # still halves κ_sel's objective under [1.1, 0.9].
     sel_robust_gain_range: tuple[float, float] | None = (0.925, 1.075)
+    reg_robust_gain_range: tuple[float, float] | None = None
     # κ_of: a warm-up at the training preset's horizon, then ``of_schedule`` at ``of_horizon``.
     of_warmup_schedule: tuple[tuple[int, int], ...] = ((2000, 4),)
     of_schedule: tuple[tuple[int, int], ...] = ((1600, 4),)
@@ -77,6 +79,8 @@ class MismatchPreset:
         d = json.loads(json.dumps(dataclasses.asdict(self)))
         if not self.polish:  # a directory made before the polish existed resumes
             del d["polish"], d["polish_batch"], d["polish_horizon"]
+        if self.reg_robust_gain_range is None:  # nor one made before κ_reg robust's own box
+            del d["reg_robust_gain_range"]
         return d
 
 

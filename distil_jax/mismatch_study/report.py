@@ -175,7 +175,9 @@ def _sweep(run, evals, ref_nominal: float) -> list[dict]:
     return rows
 
 
-def collect(run, evals: Mapping, elapsed: float, figures: list[str]) -> dict:
+def collect(
+    run, evals: Mapping, elapsed: float, figures: list[str], updates: list | None = None
+) -> dict:
     """The results dictionary (results.json's content) from the study's evaluations."""
     from .plan import study_cases
 
@@ -206,8 +208,18 @@ def collect(run, evals: Mapping, elapsed: float, figures: list[str]) -> dict:
         "sweep": _sweep(run, evals, ref),
         "nmpc_failures": failures,
         "figures": figures,
-        "run": _run_record(elapsed),
+        "run": {**_run_record(elapsed), "updates": _updates(updates or [], elapsed)},
     }
+
+
+def _updates(updates: list, elapsed: float) -> list[dict]:
+    """Each update of the study (``mismatch_study(update=True)``) with its own wall seconds: up
+    to the next one's start, the last up to ``elapsed``."""
+    out = []
+    for i, u in enumerate(updates):
+        end = updates[i + 1]["elapsed_before"] if i + 1 < len(updates) else elapsed
+        out.append({**u, "wall_seconds": end - u["elapsed_before"]})
+    return out
 
 
 def _f(v, digits=3) -> str:
@@ -226,7 +238,7 @@ def results_markdown(results: Mapping[str, Any]) -> str:
         "",
         f"Preset `{results['preset']}`, seed {results['seed']}, source `{results['source']}`; "
         f"κ_mpc's nominal objective on the test sequence: {results['mpc_nominal']:.5f}. "
-        f"Wall time {results['run']['wall_seconds'] / 60:.1f} min "
+        f"Wall time {results['run']['wall_seconds'] / 60:.1f} min{_update_note(results)} "
         f"({results['run']['machine']}). docs/mismatch_study.md says what runs.",
         "",
         "## Goals",
@@ -410,12 +422,31 @@ def draw_figures(run, evals, results) -> list[str]:
     return [os.path.relpath(f, run.out) for f in figs if f]
 
 
-def write_results(run, elapsed: float) -> dict:
-    """Collect the results, draw the figures, write results.md and results.json (last)."""
+def _update_note(results: Mapping[str, Any]) -> str:
+    """ ", the last update …" for results.md's run line, or nothing for a study never updated."""
+    ups = results["run"].get("updates") or []
+    if not ups:
+        return ""
+    last = ups[-1]
+    what = (
+        [f"preset's {', '.join(last['preset_changed'])} changed"] if last["preset_changed"] else []
+    )
+    if last["source_before"] != results["source"]:
+        what.append(f"source before: {last['source_before']}")
+    why = f"; {'; '.join(what)}" if what else ""
+    return (
+        f" in all; its last update ({last['started'].replace('T', ' ')}{why}) took "
+        f"{last['wall_seconds'] / 60:.1f} min"
+    )
+
+
+def write_results(run, elapsed: float, updates: list | None = None) -> dict:
+    """Collect the results, draw the figures, write results.md and results.json (last);
+    ``updates``: the state's record of the study's updates."""
     from .evaluation import load_all
 
     evals = load_all(run)
-    results = collect(run, evals, elapsed, [])
+    results = collect(run, evals, elapsed, [], updates)
     results["figures"] = draw_figures(run, evals, results)
     atomic_write(run.path("results.md"), results_markdown(results))
     atomic_write(run.path("results.json"), json.dumps(results, indent=2, default=float))

@@ -13,12 +13,11 @@ from .plan import SOURCE_POLICIES, MismatchPreset, MismatchRun
 
 def _distribution(preset: MismatchPreset, name: str | None = None):
     """The gain errors policy ``name`` trains over: each input's gain uniform in the preset's
-    range (κ_sel robust's own range, where the preset gives one)."""
+    range (κ_sel robust's or κ_reg robust's own range, where the preset gives one)."""
     from ..mismatch import MismatchDistribution
 
-    lo, hi = preset.gain_range
-    if name == "sel_robust" and preset.sel_robust_gain_range is not None:
-        lo, hi = preset.sel_robust_gain_range
+    own = {"sel_robust": preset.sel_robust_gain_range, "reg_robust": preset.reg_robust_gain_range}
+    lo, hi = own.get(name) or preset.gain_range
     return MismatchDistribution(gain_low=(lo, lo), gain_high=(hi, hi))
 
 
