@@ -306,10 +306,12 @@ def _machine() -> str:
     return f"{platform.machine()}, {os.cpu_count()} cores, {platform.system()} {platform.release()}"
 
 
-def _run_record(elapsed: float) -> dict:
+def _run_record(elapsed: float, updates: list | None = None) -> dict:
+    """results.json's ``run``: wall time, machine, versions; with ``updates`` (a study's record of
+    its updates, possibly empty) also each update with its own wall seconds."""
     import jax
 
-    return {
+    record = {
         "wall_seconds": elapsed,
         "machine": _machine(),
         "version": __version__,
@@ -317,6 +319,38 @@ def _run_record(elapsed: float) -> dict:
         "python": platform.python_version(),
         "finished": datetime.datetime.now().isoformat(timespec="seconds"),
     }
+    if updates is not None:
+        record["updates"] = _updates(updates, elapsed)
+    return record
+
+
+def _updates(updates: list, elapsed: float) -> list[dict]:
+    """Each update with its own wall seconds: up to the next one's start, the last up to
+    ``elapsed``."""
+    out = []
+    for i, u in enumerate(updates):
+        end = updates[i + 1]["elapsed_before"] if i + 1 < len(updates) else elapsed
+        out.append({**u, "wall_seconds": end - u["elapsed_before"]})
+    return out
+
+
+def update_note(run_record: dict, source: str | None = None) -> str:
+    """The clause " in all; its last update (…) took N min" for results.md's run line, or nothing
+    for a study never updated; ``source``: the study's source now, to say whether it changed."""
+    ups = run_record.get("updates") or []
+    if not ups:
+        return ""
+    last = ups[-1]
+    what = (
+        [f"preset's {', '.join(last['preset_changed'])} changed"] if last["preset_changed"] else []
+    )
+    if source is not None and last["source_before"] != source:
+        what.append(f"source before: {last['source_before']}")
+    why = f"; {'; '.join(what)}" if what else ""
+    return (
+        f" in all; its last update ({last['started'].replace('T', ' ')}{why}) took "
+        f"{last['wall_seconds'] / 60:.1f} min"
+    )
 
 
 def _results(run: StudyRun, *, controllers, selected, figures, test_t_end, elapsed) -> dict:

@@ -208,18 +208,8 @@ def collect(
         "sweep": _sweep(run, evals, ref),
         "nmpc_failures": failures,
         "figures": figures,
-        "run": {**_run_record(elapsed), "updates": _updates(updates or [], elapsed)},
+        "run": _run_record(elapsed, updates or []),
     }
-
-
-def _updates(updates: list, elapsed: float) -> list[dict]:
-    """Each update of the study (``mismatch_study(update=True)``) with its own wall seconds: up
-    to the next one's start, the last up to ``elapsed``."""
-    out = []
-    for i, u in enumerate(updates):
-        end = updates[i + 1]["elapsed_before"] if i + 1 < len(updates) else elapsed
-        out.append({**u, "wall_seconds": end - u["elapsed_before"]})
-    return out
 
 
 def _f(v, digits=3) -> str:
@@ -230,6 +220,8 @@ def _f(v, digits=3) -> str:
 
 def results_markdown(results: Mapping[str, Any]) -> str:
     """results.md: the goals, the ratio tables (no noise and mean over noise), the sweep."""
+    from ..reproduce import update_note
+
     cases = results["cases"]
     ctrl = results["controllers"]
     quick = " (quick preset: a smoke test, not the study's numbers)" if results["quick"] else ""
@@ -238,7 +230,8 @@ def results_markdown(results: Mapping[str, Any]) -> str:
         "",
         f"Preset `{results['preset']}`, seed {results['seed']}, source `{results['source']}`; "
         f"κ_mpc's nominal objective on the test sequence: {results['mpc_nominal']:.5f}. "
-        f"Wall time {results['run']['wall_seconds'] / 60:.1f} min{_update_note(results)} "
+        f"Wall time {results['run']['wall_seconds'] / 60:.1f} min"
+        f"{update_note(results['run'], results['source'])} "
         f"({results['run']['machine']}). docs/mismatch_study.md says what runs.",
         "",
         "## Goals",
@@ -420,24 +413,6 @@ def draw_figures(run, evals, results) -> list[str]:
         )
     figs.append(_pareto(results, os.path.join(fig_dir, "sweep_pareto.png")))
     return [os.path.relpath(f, run.out) for f in figs if f]
-
-
-def _update_note(results: Mapping[str, Any]) -> str:
-    """ ", the last update …" for results.md's run line, or nothing for a study never updated."""
-    ups = results["run"].get("updates") or []
-    if not ups:
-        return ""
-    last = ups[-1]
-    what = (
-        [f"preset's {', '.join(last['preset_changed'])} changed"] if last["preset_changed"] else []
-    )
-    if last["source_before"] != results["source"]:
-        what.append(f"source before: {last['source_before']}")
-    why = f"; {'; '.join(what)}" if what else ""
-    return (
-        f" in all; its last update ({last['started'].replace('T', ' ')}{why}) took "
-        f"{last['wall_seconds'] / 60:.1f} min"
-    )
 
 
 def write_results(run, elapsed: float, updates: list | None = None) -> dict:
