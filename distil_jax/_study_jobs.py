@@ -211,18 +211,25 @@ def polish_overrides(preset, name: str) -> dict[str, Any]:
 
 
 def _policy_ready(run: StudyRun, name: str) -> bool:
-    """Whether policy ``name`` is saved whole; a damaged one is set aside, and so is a checkpoint
-    that does not verify or was written by other settings (the training then starts afresh)."""
-    from .policy_io import policy_paths, policy_status
+    """Whether policy ``name`` is saved whole, trained with this run's settings and seed; a
+    damaged or other one is set aside, and so is a checkpoint that does not verify or was
+    written by other settings (the training then starts afresh)."""
+    from .policy_io import policy_paths, policy_status, read_metadata
+    from .training import TrainingConfig
 
     rel = os.path.join("policies", name)
     status = policy_status(run.path(rel))
     if status == "saved":
-        return True
-    if status == "damaged":  # tampered with or corrupted after it was saved
+        meta = read_metadata(run.path(rel))
+        saved = TrainingConfig.from_json(meta["training_config"]).to_json()
+        if saved == training_config(name, run.preset).to_json() and meta.get("seed") == run.seed:
+            return True
+        status = "other"  # an update changed the preset's training settings
+    if status in ("damaged", "other"):  # "damaged": tampered with or corrupted after it was saved
+        why = "does not verify" if status == "damaged" else "was trained with other settings"
         for part in policy_paths(rel):
             if os.path.exists(run.path(part)):
-                _set_aside(run, part, "does not verify")
+                _set_aside(run, part, why)
     ckpt = rel + ".ckpt"
     if os.path.exists(run.path(ckpt)):
         why = _checkpoint_problem(run.path(ckpt), training_config(name, run.preset), run.seed)

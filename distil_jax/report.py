@@ -126,10 +126,13 @@ def _header(results: Mapping[str, Any]) -> list[str]:
             "look. The numbers below are NOT comparable with the paper; run the full preset.",
             "",
         ]
+    from .reproduce import update_note
+
     meta = results.get("run", {})
     lines += [
         f"Run: preset `{results.get('preset')}`, seed {results.get('seed')}, wall time "
-        f"{meta.get('wall_seconds', float('nan')) / 60:.1f} min on {meta.get('machine', '?')}; "
+        f"{meta.get('wall_seconds', float('nan')) / 60:.1f} min{update_note(meta)} on "
+        f"{meta.get('machine', '?')}; "
         f"distil_jax {meta.get('version', '?')}, jax {meta.get('jax', '?')}.",
         "",
     ]

@@ -26,7 +26,9 @@ preset and seed; a run into a directory made with other settings, or whose ``rep
 is damaged, is refused. **One writer:** the run holds the lock ``<out>.lock`` beside the
 directory; a second run into it is refused. **Keeping results.** A directory holding a finished
 study (``results.json``) is refused unless ``force=True``; then its contents are moved to
-``out/previous/<timestamp>/`` and the study starts afresh.
+``out/previous/<timestamp>/`` and the study starts afresh. **Updating.** With ``update=True``
+a study, finished or not, takes this version's preset: the policies trained with other
+settings are retrained and re-evaluated, the rest is kept (docs/studies.md, Updating a study).
 
 **Presets** (:data:`PRESETS`; docs/training.md, The study's preset). ``full`` is the study:
 100-change sequences, a 1000-point region, 100 noise and 20 extreme-noise realisations. κ_all,
@@ -206,11 +208,27 @@ def _move_aside(out: str) -> None:
     log(f"earlier contents of {out} moved to {backup}")
 
 
-def _prepare_dir(out: str, preset: ReproducePreset, seed: int, force: bool) -> dict:
+#: The preset's settings the sequences, the region and the evaluations are made with: none of
+#: them records its settings, so an update keeps a study only where these are unchanged. The
+#: other settings are the trainings', which each saved policy records.
+_EVALUATED_WITH = ("n_changes", "region_points", "n_noise", "n_extreme", "ekf_n_noise")
+
+
+def _prepare_dir(
+    out: str, preset: ReproducePreset, seed: int, force: bool, update: bool = False
+) -> dict:
     """Create/validate ``out`` for :func:`reproduce` (:func:`prepare_study_dir`)."""
     check_output_dir(out, what="out")
     want = {"preset": preset.to_json(), "seed": seed}
-    return prepare_study_dir(out, want, force, state_file="reproduce.json", study="study")
+    return prepare_study_dir(
+        out,
+        want,
+        force,
+        state_file="reproduce.json",
+        study="study",
+        update=update,
+        evaluated_with=_EVALUATED_WITH,
+    )
 
 
 def prepare_study_dir(
@@ -221,17 +239,33 @@ def prepare_study_dir(
     state_file: str,
     study: str,
     made_by: str = "`distil-jax reproduce` or reproduce()",
+    update: bool = False,
+    evaluated_with: tuple[str, ...] = (),
+    may_change: tuple[str, ...] = (),
 ) -> dict:
     """Create/validate a study's directory ``out``; with ``force``, move earlier contents aside.
 
     ``want``: the settings a resume must match (recorded in ``out/<state_file>``, with the
     version, start time and elapsed seconds); ``study`` and ``made_by`` name the study in
-    messages. Returns the state, new or resumed.
+    messages. With ``update``, a study already in ``out``, finished or not, is moved to
+    ``want`` instead (:func:`_prepare_update`; ``evaluated_with``: the preset's keys its
+    outputs do not record, which must not change; ``may_change``: the keys of ``want`` besides
+    the preset that may). Returns the state, new, resumed or updated.
 
     **Raises** ``UserInputError`` for a directory not made by the study, one holding a finished
     study (``results.json``), an unfinished run with other settings or a damaged state file
-    (each unless ``force``).
+    (each unless ``force``), and an update that changes what must not change.
     """
+    if update and _read_state(out, False, state_file, made_by) is not None:
+        return _prepare_update(
+            out,
+            want,
+            state_file=state_file,
+            study=study,
+            made_by=made_by,
+            evaluated_with=evaluated_with,
+            may_change=may_change,
+        )
     finished = os.path.exists(os.path.join(out, "results.json"))
     state = _read_state(out, force, state_file, made_by)
     if force and os.path.isdir(out) and os.listdir(out):
@@ -262,6 +296,65 @@ def prepare_study_dir(
         atomic_write(os.path.join(out, state_file), json.dumps(state, indent=2))
     else:
         log(f"resuming the unfinished {study} in {out}")
+    return state
+
+
+def _prepare_update(
+    out: str,
+    want: dict,
+    *,
+    state_file: str,
+    study: str,
+    made_by: str,
+    evaluated_with: tuple[str, ...],
+    may_change: tuple[str, ...],
+) -> dict:
+    """``out``'s state, moved to the settings ``want``, with the study's report
+    (``results.json``, ``results.md``, ``figures/``) moved to ``out/previous/<timestamp>/``:
+    the run then keeps every output still of these settings and redoes the rest. The update is
+    recorded in the state's ``updates`` (when, the elapsed seconds before it, the preset's keys
+    it changed, the ``source`` before it).
+
+    **Raises** UserInputError where a kept output could be of other settings: a change of the
+    preset's ``evaluated_with`` keys or of a key of ``want`` not in ``may_change``.
+    """
+    state = _read_state(out, False, state_file, made_by)
+    recorded = state["preset"]
+    changed = [k for k in evaluated_with if recorded.get(k) != want["preset"].get(k)]
+    changed += [
+        k for k in want if k != "preset" and k not in may_change and state.get(k) != want[k]
+    ]
+    if changed:
+        raise UserInputError(
+            f"{out} holds a {study} of preset {recorded.get('name')!r}, seed "
+            f"{state.get('seed')}; an update keeps its outputs, which were made with the "
+            f"recorded {', '.join(changed)}, and those differ from this run's: run with the "
+            "recorded settings, or with --force to start afresh (the earlier contents are kept "
+            "under previous/)."
+        )
+    report = [
+        e for e in ("results.json", "results.md", "figures") if os.path.exists(os.path.join(out, e))
+    ]
+    if report:
+        backup = os.path.join(out, "previous", stamp())
+        os.makedirs(backup)
+        for entry in report:
+            shutil.move(os.path.join(out, entry), os.path.join(backup, entry))
+        log(f"the earlier report of {out} moved to {backup}; updating the {study}")
+    state.setdefault("updates", []).append(
+        {
+            "started": datetime.datetime.now().isoformat(timespec="seconds"),
+            "elapsed_before": state.get("elapsed_seconds", 0.0),
+            "preset_changed": sorted(
+                k
+                for k in set(recorded) | set(want["preset"])
+                if recorded.get(k) != want["preset"].get(k)
+            ),
+            "source_before": state.get("source"),
+        }
+    )
+    state.update(want)
+    atomic_write(os.path.join(out, state_file), json.dumps(state, indent=2))
     return state
 
 
@@ -353,7 +446,9 @@ def update_note(run_record: dict, source: str | None = None) -> str:
     )
 
 
-def _results(run: StudyRun, *, controllers, selected, figures, test_t_end, elapsed) -> dict:
+def _results(
+    run: StudyRun, *, controllers, selected, figures, test_t_end, elapsed, updates=None
+) -> dict:
     """The results dictionary (results.json's content)."""
     from .report import findings
     from .studies import PAPER_SELECTION, PAPER_TABLE5
@@ -374,7 +469,7 @@ def _results(run: StudyRun, *, controllers, selected, figures, test_t_end, elaps
             "test": "sequences/test.csv",
             "test_t_end": test_t_end,
         },
-        "run": _run_record(elapsed),
+        "run": _run_record(elapsed, updates),
     }
 
 
@@ -386,6 +481,15 @@ def _write_results(out: str, results: dict, state: dict) -> None:
     atomic_write(os.path.join(out, "results.json"), json.dumps(results, indent=2, default=float))
     state["elapsed_seconds"] = results["run"]["wall_seconds"]
     atomic_write(os.path.join(out, "reproduce.json"), json.dumps(state, indent=2))
+
+
+def check_force_update(force: bool, update: bool) -> None:
+    """A study's ``force`` and ``update`` exclude each other."""
+    if force and update:
+        raise UserInputError(
+            "force and update exclude each other: force starts afresh, update keeps what is "
+            "still valid; give one."
+        )
 
 
 def _check_workers(workers) -> int:
@@ -405,6 +509,7 @@ def reproduce(
     progress: bool = True,
     column: Column | None = None,
     workers: int | None = None,
+    update: bool = False,
 ) -> dict:
     """Run the study into ``out`` (module doc), resuming an unfinished run there.
 
@@ -421,12 +526,19 @@ def reproduce(
       of usable cores, at most 2; 1: all in this process). The results do not depend on it.
       The workers are spawned processes: a script calling ``reproduce`` with ``workers > 1``
       must do so under ``if __name__ == "__main__":``.
+    - `update`: bring the study in ``out``, finished or not, up to date with this version's
+      preset: every policy still of its training settings is kept with its evaluations, the
+      rest retrained and re-evaluated, the earlier report moved to ``out/previous/<timestamp>/``
+      (docs/studies.md, Updating a study). The seed and the preset's sequence, region and
+      evaluation sizes (:data:`_EVALUATED_WITH`) must be those recorded.
 
     **Returns** the results dictionary, also written to ``out/results.json``.
 
-    **Raises** ``UserInputError`` for a bad seed, ``workers`` or ``out``, a directory the run may
-    not use (module doc), or one another run is writing.
+    **Raises** ``UserInputError`` for a bad seed, ``workers`` or ``out``, ``force`` with
+    ``update``, a directory the run may not use (module doc), one another run is writing, or an
+    update whose kept outputs could be of other settings.
     """
+    check_force_update(force, update)
     check_seed(seed)
     workers = _check_workers(workers)
     preset = PRESETS["quick" if quick else "full"]
@@ -436,7 +548,7 @@ def reproduce(
     check_output_dir(out, what="out")
     os.makedirs(os.path.dirname(out), exist_ok=True)  # checked: creatable; the lock goes there
     with output_lock(out, what="out"):
-        state = _prepare_dir(out, preset, seed, force)
+        state = _prepare_dir(out, preset, seed, force, update)
         column = Column() if column is None else column
         run = StudyRun(out, column, preset, seed, progress)
         tic = time.perf_counter()
@@ -445,7 +557,9 @@ def reproduce(
         if workers > 1:  # one meter per worker would interleave; the log says what runs
             jobs = [dataclasses.replace(j, args=_quiet(j.args)) for j in jobs]
         run_jobs(jobs, workers, log=log)
-        results = _finish(run, train_seq, test_seq, state.get("elapsed_seconds", 0.0), tic)
+        results = _finish(
+            run, train_seq, test_seq, state.get("elapsed_seconds", 0.0), tic, state.get("updates")
+        )
         _write_results(out, results, state)
     minutes = results["run"]["wall_seconds"] / 60
     log(f"done in {minutes:.1f} min: {os.path.join(out, 'results.md')}")
@@ -458,8 +572,11 @@ def _quiet(args: tuple) -> tuple:
     )
 
 
-def _finish(run: StudyRun, train_seq, test_seq, elapsed_before: float, tic: float) -> dict:
-    """Every output loaded, the figures drawn; returns the results dictionary."""
+def _finish(
+    run: StudyRun, train_seq, test_seq, elapsed_before: float, tic: float, updates=None
+) -> dict:
+    """Every output loaded, the figures drawn; returns the results dictionary (``updates``: the
+    state's record of the study's updates, if any)."""
     from .region import load_region
     from .report import draw_study_figures
 
@@ -486,4 +603,5 @@ def _finish(run: StudyRun, train_seq, test_seq, elapsed_before: float, tic: floa
         figures=[os.path.relpath(f, run.out) for f in figs],
         test_t_end=float(test_seq.t_end),
         elapsed=elapsed_before + (time.perf_counter() - tic),
+        updates=updates,
     )

@@ -1,6 +1,7 @@
 """reproduce's study directory: every output it reuses is verified or redone, one writer at a
 time, and the one-core workers its jobs run in."""
 
+import dataclasses
 import glob
 import json
 import multiprocessing
@@ -19,6 +20,7 @@ from distil_jax._study_jobs import StudyRun, study_jobs, study_sequences, traini
 from distil_jax._workers import ONE_CORE_XLA_FLAGS, Job, run_jobs, usable_cores
 from distil_jax.cli import main
 from distil_jax.errors import UserInputError
+from distil_jax.policy_io import load_policy
 from distil_jax.reproduce import PRESETS, _prepare_dir, reproduce
 
 
@@ -192,3 +194,75 @@ def test_a_damaged_reproduce_json_is_refused_with_what_to_do(study_copy):
     (out / "reproduce.json").write_text(json.dumps([1, 2]))
     with pytest.raises(UserInputError, match="damaged"):
         _prepare_dir(str(out), PRESETS["quick"], 0, force=False)
+
+
+# ----------------------------------------------------------------------------- updates
+
+
+def test_an_update_refuses_what_would_keep_outputs_of_other_settings(tmp_path, capsys):
+    # The sequences, the region and the evaluations do not record their settings: an update
+    # that changes them, or the seed, is refused before any work; a training setting is taken.
+    out = tmp_path / "study"
+    quick = PRESETS["quick"]
+    _prepare_dir(str(out), quick, 0, force=False)
+    (out / "results.json").write_text("{}")
+    before = (out / "reproduce.json").read_text()
+    for preset, seed, what in (
+        (dataclasses.replace(quick, n_noise=3), 0, "n_noise"),
+        (dataclasses.replace(quick, region_points=200), 0, "region_points"),
+        (dataclasses.replace(quick, n_changes=2), 0, "n_changes"),
+        (quick, 1, "seed"),
+    ):
+        with pytest.raises(UserInputError, match=f"recorded {what}, and those differ"):
+            _prepare_dir(str(out), preset, seed, force=False, update=True)
+        assert (out / "reproduce.json").read_text() == before
+        assert (out / "results.json").is_file() and not (out / "previous").exists()
+    rc = main(["reproduce", "--quick", "--out", str(out), "--force", "--update"])
+    _one_line_error(rc, capsys.readouterr().err, "exclude each other")
+    with pytest.raises(UserInputError, match="exclude each other"):
+        reproduce(out, quick=True, force=True, update=True)
+
+    penalised = dataclasses.replace(quick, reg_l1=2e-3)
+    state = _prepare_dir(str(out), penalised, 0, force=False, update=True)
+    assert state["preset"] == penalised.to_json()
+    assert state["updates"][-1]["preset_changed"] == ["reg_l1"]
+    assert json.loads((out / "reproduce.json").read_text()) == state
+    (moved,) = (out / "previous").iterdir()
+    assert (moved / "results.json").read_text() == "{}" and not (out / "results.json").exists()
+
+
+@pytest.mark.slow
+@ON_QUICK_STUDY_WORKER
+def test_an_update_retrains_only_the_policies_whose_settings_changed(
+    quick_study, tmp_path, monkeypatch, capsys
+):
+    src, _ = quick_study
+    out = tmp_path / "copy"
+    shutil.copytree(src, out)
+    old = json.loads((out / "results.json").read_text())
+    monkeypatch.setitem(PRESETS, "quick", dataclasses.replace(PRESETS["quick"], reg_l1=2e-3))
+    kept = [p for p in sorted(os.listdir(out / "policies")) if not p.startswith("reg.")]
+    stamps = {p: os.stat(out / "policies" / p).st_mtime_ns for p in kept}
+    evals = {
+        p: os.stat(out / "evaluations" / p).st_mtime_ns for p in os.listdir(out / "evaluations")
+    }
+    new = reproduce(out, quick=True, update=True, progress=False, workers=1)
+    log = capsys.readouterr().out
+    assert "policies/reg.eqx was trained with other settings" in log
+    assert stamps == {p: os.stat(out / "policies" / p).st_mtime_ns for p in kept}
+    changed = {p for p, t in evals.items() if os.stat(out / "evaluations" / p).st_mtime_ns != t}
+    assert changed == {"reg.npz"}
+    _, meta = load_policy(out / "policies" / "reg", Column())
+    assert meta["training_config"]["l1"] == 2e-3
+    for name in ("mpc", "all", "sel"):
+        assert new["controllers"][name] == old["controllers"][name], name
+    assert new["preset_settings"]["reg_l1"] == 2e-3
+    (update,) = new["run"]["updates"]
+    assert update["preset_changed"] == ["reg_l1"] and update["wall_seconds"] > 0
+    assert new["run"]["wall_seconds"] == pytest.approx(
+        old["run"]["wall_seconds"] + update["wall_seconds"]
+    )
+    assert "its last update" in (out / "results.md").read_text()
+    (moved,) = (out / "previous").glob("2*")  # the earlier report, kept
+    assert json.loads((moved / "results.json").read_text()) == old
+    assert (moved / "figures").is_dir() and (out / "figures").is_dir()

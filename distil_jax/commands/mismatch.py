@@ -45,15 +45,9 @@ def register(sub) -> None:
 def run(args) -> int:
     import json
 
-    from ..errors import UserInputError
     from ..mismatch_study import mismatch_study
 
-    if args.force and args.update:
-        raise UserInputError(
-            "--force and --update exclude each other: --force starts afresh, --update keeps "
-            "what is still valid; give one."
-        )
-    check_study_args(args)
+    check_study_args(args)  # --force with --update included
     results = mismatch_study(
         args.out,
         quick=args.quick,

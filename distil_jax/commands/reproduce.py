@@ -1,4 +1,5 @@
-"""``distil-jax reproduce [--quick] [--workers N] --out DIR``: the paper's study (docs/cli.md)."""
+"""``distil-jax reproduce --out DIR [--quick] [--seed N] [--force | --update] [--workers N]``:
+the paper's study (docs/cli.md)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,9 @@ def register(sub) -> None:
         description=(
             "Reproduce Turan & Jäschke end to end into DIR (results.json, results.md, figures/, "
             "policies/, sequences/). An interrupted run resumes; a finished one is never "
-            "overwritten without --force (earlier results are moved to DIR/previous/)."
+            "overwritten without --force (earlier results are moved to DIR/previous/); "
+            "--update brings a study up to date after the preset's training settings changed, "
+            "retraining and re-evaluating only the policies they touch."
         ),
     )
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
@@ -22,6 +25,13 @@ def register(sub) -> None:
         help="small preset for CI and a first look (short sequences, few iterations)",
     )
     add_study_options(p, seed_help="seed of region sampling and training")
+    p.add_argument(
+        "--update",
+        action="store_true",
+        help="bring the study in DIR, finished or not, up to date with this version's preset: "
+        "keep every policy still of its training settings and its evaluations, retrain and "
+        "re-evaluate the rest (the earlier report is moved to DIR/previous/)",
+    )
     p.set_defaults(func=run)
 
 
@@ -44,6 +54,11 @@ def check_study_args(args) -> None:
     from .._io import check_output_dir
     from ..errors import UserInputError, check_seed
 
+    if args.force and getattr(args, "update", False):
+        raise UserInputError(
+            "--force and --update exclude each other: --force starts afresh, --update keeps "
+            "what is still valid; give one."
+        )
     check_seed(args.seed, "--seed")
     if not args.out.strip():
         raise UserInputError("--out must name the study's directory; got an empty path.")
@@ -62,6 +77,7 @@ def run(args) -> int:
         args.out,
         quick=args.quick,
         force=args.force,
+        update=args.update,
         seed=args.seed,
         progress=not args.no_progress,
         workers=args.workers,

@@ -143,19 +143,20 @@ def _prepare(
 ) -> dict:
     """Create/validate ``out``; returns its state (``mismatch.json``;
     :func:`distil_jax.reproduce.prepare_study_dir`, whose errors it raises). With ``update``, a
-    study already in ``out`` is brought up to date instead (:func:`_prepare_update`)."""
-    from ..reproduce import _read_state, prepare_study_dir
+    study already in ``out`` is brought up to date instead: to this preset and ``source``, its
+    seed and :data:`_EVALUATED_WITH` unchanged."""
+    from ..reproduce import prepare_study_dir
 
-    want = {"preset": preset.to_json(), "seed": seed, "source": source}
-    if update and _read_state(out, False, "mismatch.json", "the mismatch study") is not None:
-        return _prepare_update(out, want)
     return prepare_study_dir(
         out,
-        want,
+        {"preset": preset.to_json(), "seed": seed, "source": source},
         force,
         state_file="mismatch.json",
         study="mismatch study",
         made_by="the mismatch study",
+        update=update,
+        evaluated_with=_EVALUATED_WITH,
+        may_change=("source",),
     )
 
 
@@ -163,60 +164,6 @@ def _prepare(
 #: realisations): an evaluation does not record them, so an update keeps a study only where
 #: these are unchanged. Every other setting is the trainings', which each saved policy records.
 _EVALUATED_WITH = ("n_changes", "gains", "param_cases", "n_noise", "ekf_n_noise", "ekf_noise_cases")
-
-
-def _prepare_update(out: str, want: dict) -> dict:
-    """``out``'s state, moved to the settings ``want`` (preset, seed, source), with the
-    finished study's report (``results.json``, ``results.md``, ``figures/``) moved to
-    ``out/previous/<timestamp>/``: the run then keeps every output still of these settings and
-    of the source, and redoes the rest (docs/mismatch_study.md, Updating a study).
-
-    **Raises** UserInputError where an evaluation kept could be of other settings: another seed
-    or a change of :data:`_EVALUATED_WITH`.
-    """
-    import datetime
-    import shutil
-
-    from .._study_jobs import stamp
-    from ..reproduce import _read_state
-
-    state = _read_state(out, False, "mismatch.json", "the mismatch study")
-    recorded = state["preset"]
-    changed = [k for k in _EVALUATED_WITH if recorded.get(k) != want["preset"].get(k)]
-    if state.get("seed") != want["seed"]:
-        changed.append("seed")
-    if changed:
-        raise UserInputError(
-            f"{out} holds a mismatch study of preset {recorded.get('name')!r}, seed "
-            f"{state.get('seed')}; an update keeps its evaluations, which were made with the "
-            f"recorded {', '.join(changed)}, and those differ from this run's: run with the "
-            "recorded settings, or with --force to start afresh (the earlier contents are kept "
-            "under previous/)."
-        )
-    report = [
-        e for e in ("results.json", "results.md", "figures") if os.path.exists(os.path.join(out, e))
-    ]
-    if report:
-        backup = os.path.join(out, "previous", stamp())
-        os.makedirs(backup)
-        for entry in report:
-            shutil.move(os.path.join(out, entry), os.path.join(backup, entry))
-        log(f"the earlier report of {out} moved to {backup}; updating the study")
-    state.setdefault("updates", []).append(
-        {
-            "started": datetime.datetime.now().isoformat(timespec="seconds"),
-            "elapsed_before": state.get("elapsed_seconds", 0.0),
-            "preset_changed": sorted(
-                k
-                for k in set(recorded) | set(want["preset"])
-                if recorded.get(k) != want["preset"].get(k)
-            ),
-            "source_before": state.get("source"),
-        }
-    )
-    state.update(want)
-    atomic_write(os.path.join(out, "mismatch.json"), json.dumps(state, indent=2))
-    return state
 
 
 def _check_checkpoints(run: MismatchRun, state: dict) -> None:
@@ -312,13 +259,9 @@ def mismatch_study(
     writing, or an update the recorded evaluations cannot be kept for (another seed, sequence,
     case or number of noise realisations).
     """
-    from ..reproduce import _check_workers
+    from ..reproduce import _check_workers, check_force_update
 
-    if force and update:
-        raise UserInputError(
-            "force and update exclude each other: force starts afresh, update keeps what is "
-            "still valid; give one."
-        )
+    check_force_update(force, update)
     check_seed(seed)
     workers = _check_workers(workers)
     if not os.fspath(out).strip():
