@@ -15,6 +15,7 @@ import datetime
 import functools
 import json
 import os
+import shutil
 import time
 import zipfile
 from collections.abc import Callable
@@ -311,21 +312,42 @@ def load_policies(run: StudyRun) -> tuple[dict, dict]:
 
 
 @dataclasses.dataclass(frozen=True)
+class EvaluationRuns:
+    """An evaluation that needs no policy, made of independent closed-loop runs, done as jobs of
+    ``per_job`` runs so that the long ones fill both cores; each run is saved as
+    ``evaluations/<name>.runs/<i>.npz`` and the runs are put together once all are done.
+
+    ``count(run)``: how many runs; ``runs(run, test_sequence, indices)``: those runs, each a
+    dict of arrays and JSON values; ``combine(runs, seconds)``: the
+    :class:`~distil_jax.studies.PolicyEvaluation` of all of them, in order (``seconds``: their
+    wall time in all). Each must be a module-level function (they run in worker processes).
+    A run does not depend on the others, so the evaluation is the one a single job makes.
+    """
+
+    count: Callable[[StudyRun], int]
+    runs: Callable[..., list[dict]]
+    combine: Callable[..., Any]
+    per_job: int = 2
+
+
+@dataclasses.dataclass(frozen=True)
 class EvaluationJob:
     """One controller's studies on the test sequence, saved as ``evaluations/<name>.npz``.
 
     ``evaluate(run, test_sequence, policy)`` returns a
     :class:`~distil_jax.studies.PolicyEvaluation`; ``policy`` is the trained policy named
     ``policy`` (None if none is needed). ``evaluate`` must be a module-level function (it runs
-    in a worker process). ``early``: an evaluation that needs no policy starts before the
-    trainings (κ_mpc's, beside the region), or, if False, after them (the longer ones, so that
-    the trainings start first).
+    in a worker process). An evaluation of several long runs gives ``runs``
+    (:class:`EvaluationRuns`) instead. ``early``: an evaluation that needs no policy starts
+    before the trainings (κ_mpc's, beside the region), or, if False, after them (the longer
+    ones, so that the trainings start first).
     """
 
     name: str
-    evaluate: Callable[..., Any]
+    evaluate: Callable[..., Any] | None
     policy: str | None = None
     early: bool = True
+    runs: EvaluationRuns | None = None
 
 
 def _evaluate_mpc(run: StudyRun, sequence, policy):
@@ -334,17 +356,32 @@ def _evaluate_mpc(run: StudyRun, sequence, policy):
     return evaluate_mpc(run.column, sequence, progress=run.progress)
 
 
-def _evaluate_mpc_ekf(run: StudyRun, sequence, policy, *, offset_free: bool):
-    from .studies import evaluate_mpc_ekf
+def _ekf_count(run: StudyRun) -> int:
+    return run.preset.ekf_n_noise + 2  # no noise, the realisations, the gain error
 
-    return evaluate_mpc_ekf(
-        run.column,
-        sequence,
-        offset_free=offset_free,
-        seed=run.seed,
-        n_noise=run.preset.ekf_n_noise,
-        progress=run.progress,
+
+def _ekf_runs(run: StudyRun, sequence, indices, *, offset_free: bool) -> list[dict]:
+    from .studies import mpc_ekf_cases, mpc_ekf_runs
+
+    cases = mpc_ekf_cases(run.column, n_noise=run.preset.ekf_n_noise, seed=run.seed)
+    return mpc_ekf_runs(run.column, sequence, [cases[i] for i in indices], offset_free=offset_free)
+
+
+def _ekf_combine(runs: list[dict], seconds: float, *, offset_free: bool):
+    from .studies import mpc_ekf_evaluation
+
+    return mpc_ekf_evaluation(runs, offset_free, 1, seconds)
+
+
+def _ekf_job(name: str, offset_free: bool) -> EvaluationJob:
+    """κ_mpc^EKF(-OF)'s evaluation (:func:`~distil_jax.studies.evaluate_mpc_ekf`), its runs
+    two at a time."""
+    runs = EvaluationRuns(
+        _ekf_count,
+        functools.partial(_ekf_runs, offset_free=offset_free),
+        functools.partial(_ekf_combine, offset_free=offset_free),
     )
+    return EvaluationJob(name, None, early=False, runs=runs)
 
 
 def _evaluate_nn(run: StudyRun, sequence, policy):
@@ -364,10 +401,8 @@ def _evaluate_nn(run: StudyRun, sequence, policy):
 #: the controllers in this order.
 EVALUATIONS: tuple[EvaluationJob, ...] = (
     EvaluationJob("mpc", _evaluate_mpc),
-    EvaluationJob("mpc_ekf", functools.partial(_evaluate_mpc_ekf, offset_free=False), early=False),
-    EvaluationJob(
-        "mpc_ekf_of", functools.partial(_evaluate_mpc_ekf, offset_free=True), early=False
-    ),
+    _ekf_job("mpc_ekf", offset_free=False),
+    _ekf_job("mpc_ekf_of", offset_free=True),
     *(EvaluationJob(name, _evaluate_nn, policy=name) for name in POLICY_NAMES),
 )
 
@@ -419,13 +454,80 @@ def _evaluate(run: StudyRun, job: EvaluationJob) -> None:
     policy = None
     if job.policy is not None:
         policy, _ = load_policy(run.path("policies", job.policy), run.column)
-    ev = job.evaluate(run, _read_sequence(run, "test"), policy)
-    with atomic_file(evaluation_path(run, job.name)) as f:
+    _save_evaluation(run, job.name, job.evaluate(run, _read_sequence(run, "test"), policy))
+
+
+def _save_evaluation(run: StudyRun, name: str, ev) -> None:
+    with atomic_file(evaluation_path(run, name)) as f:
         np.savez(
             f,
             metrics_json=np.asarray(json.dumps(ev.metrics)),
             **{f"trace_{k}": v for k, v in ev.traces.items()},
         )
+
+
+def _runs_dir(name: str) -> str:
+    """The directory (relative to the study's) of evaluation ``name``'s saved runs."""
+    return os.path.join("evaluations", f"{name}.runs")
+
+
+def _run_path(run: StudyRun, name: str, i: int) -> str:
+    return run.path(_runs_dir(name), f"{i}.npz")
+
+
+def _save_run(path: str, result: dict) -> None:
+    """One run of an :class:`EvaluationRuns`: its arrays, and its other values as JSON."""
+    arrays = {k: np.asarray(v) for k, v in result.items() if hasattr(v, "shape")}
+    info = {k: v for k, v in result.items() if k not in arrays}
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with atomic_file(path) as f:
+        np.savez(
+            f,
+            info_json=np.asarray(json.dumps(info)),
+            **{f"array_{k}": v for k, v in arrays.items()},
+        )
+
+
+def load_run(path: str) -> dict:
+    """The run saved at ``path`` (:func:`_save_run`)."""
+    with np.load(path, allow_pickle=False) as f:
+        info = json.loads(str(f["info_json"]))
+        arrays = {k[len("array_") :]: np.asarray(f[k]) for k in f.files if k.startswith("array_")}
+    if not isinstance(info, dict):
+        raise ValueError("no run record")
+    return {**info, **arrays}
+
+
+def _evaluate_runs(run: StudyRun, job: EvaluationJob, indices: tuple[int, ...]) -> None:
+    """Job: runs ``indices`` of ``job``'s evaluation, each saved with its share of the job's
+    wall seconds."""
+    tic = time.perf_counter()
+    results = job.runs.runs(run, _read_sequence(run, "test"), list(indices))
+    each = (time.perf_counter() - tic) / len(indices)
+    for i, result in zip(indices, results, strict=True):
+        _save_run(_run_path(run, job.name, i), {**result, "job_seconds": each})
+
+
+def _combine_runs(run: StudyRun, job: EvaluationJob) -> None:
+    """Job: ``job``'s evaluation from its saved runs, saved; the runs are then removed."""
+    runs = [load_run(_run_path(run, job.name, i)) for i in range(job.runs.count(run))]
+    _save_evaluation(run, job.name, job.runs.combine(runs, sum(r["job_seconds"] for r in runs)))
+    shutil.rmtree(run.path(_runs_dir(job.name)))
+
+
+def _runs_jobs(run: StudyRun, job: EvaluationJob) -> list[Job]:
+    """The jobs of ``job``'s runs not saved, ``job.runs.per_job`` consecutive runs a job."""
+    missing = [
+        i
+        for i in range(job.runs.count(run))
+        if not output_ready(run, _run_path(run, job.name, i), load_run)
+    ]
+    step = job.runs.per_job
+    chunks = [tuple(missing[k : k + step]) for k in range(0, len(missing), step)]
+    return [
+        Job(f"evaluate {job.name} runs {'-'.join(map(str, c))}", _evaluate_runs, (run, job, c))
+        for c in chunks
+    ]
 
 
 # ----------------------------------------------------------------------------- the jobs
@@ -443,8 +545,18 @@ def study_jobs(run: StudyRun) -> list[Job]:
     ]
     now, later, after = [], [], []
     for job in EVALUATIONS:
-        if not _evaluation_ready(run, job, set(retrained)):
-            needs = (f"train {job.policy}",) if job.policy in retrained else ()
-            queue = after if needs else now if job.early else later
+        if _evaluation_ready(run, job, set(retrained)):
+            if job.runs is not None and os.path.isdir(run.path(_runs_dir(job.name))):
+                shutil.rmtree(run.path(_runs_dir(job.name)))  # left by an interrupted combine
+            continue
+        needs = (f"train {job.policy}",) if job.policy in retrained else ()
+        queue = after if needs else now if job.early else later
+        if job.runs is None:
             queue.append(Job(f"evaluate {job.name}", _evaluate, (run, job), needs))
+        else:
+            parts = _runs_jobs(run, job)
+            combine = Job(
+                f"evaluate {job.name}", _combine_runs, (run, job), tuple(p.name for p in parts)
+            )
+            queue += [*parts, combine]
     return [*region, *now, *trainings, *later, *after]

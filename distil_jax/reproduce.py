@@ -15,8 +15,9 @@
 **Side by side.** The region, the trainings and the evaluations are jobs run ``workers`` at a
 time in one-core processes (:mod:`distil_jax._workers`): κ_mpc's evaluation beside the region,
 then the four trainings two by two (κ_reg, the longest, first), each policy's evaluation once
-it is trained. Every job reads its inputs from ``out`` and writes its output there, so the
-results do not depend on ``workers``.
+it is trained, and the output-feedback NMPCs' closed-loop runs two to a job. Every job reads
+its inputs from ``out`` and writes its output there, so the results do not depend on
+``workers``.
 
 **Resuming.** An output that exists and verifies is reused; one that does not (truncated,
 corrupted, or out of date: a sequence other than its seed's, a checkpoint of other settings)

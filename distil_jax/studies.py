@@ -362,9 +362,9 @@ def evaluate_mpc_ekf(
     """
     if n_noise < 1 or workers < 1:
         raise ValueError(f"need n_noise >= 1 and workers >= 1; got {n_noise}, {workers}.")
-    noise_model = NoiseModel(plant) if noise_model is None else noise_model
-    etas = np.asarray(noise_realisations(noise_model, seed, n_noise))
-    jobs = [(None, None), *((eta, None) for eta in etas), (None, np.asarray(gain_error, float))]
+    jobs = mpc_ekf_cases(
+        plant, n_noise=n_noise, seed=seed, gain_error=gain_error, noise_model=noise_model
+    )
     wall = time.perf_counter()
     runs = _run_all(
         plant,
@@ -378,12 +378,55 @@ def evaluate_mpc_ekf(
         cost_start=cost_start,
         nmpc_options=nmpc_options,
     )
-    return _ekf_evaluation(runs, offset_free, workers, time.perf_counter() - wall)
+    return mpc_ekf_evaluation(runs, offset_free, workers, time.perf_counter() - wall)
 
 
-def _ekf_evaluation(runs: list[dict], offset_free: bool, workers: int, wall: float):
+def mpc_ekf_cases(
+    plant: AbstractPlant,
+    *,
+    n_noise: int = 10,
+    seed: int = 0,
+    gain_error=GAIN_ERROR,
+    noise_model: NoiseModel | None = None,
+) -> list[tuple]:
+    """:func:`evaluate_mpc_ekf`'s closed-loop runs as ``(noise, gain_error)`` pairs, in its
+    order: no noise, the ``n_noise`` realisations, the gain error (None: none)."""
+    noise_model = NoiseModel(plant) if noise_model is None else noise_model
+    etas = np.asarray(noise_realisations(noise_model, seed, n_noise))
+    return [(None, None), *((eta, None) for eta in etas), (None, np.asarray(gain_error, float))]
+
+
+def mpc_ekf_runs(
+    plant: AbstractPlant,
+    sequence: DisturbanceSequence,
+    cases: list[tuple],
+    *,
+    offset_free: bool,
+    measurements=None,
+    dt: float = 0.5,
+    cost_start: float | None = COST_START,
+    **nmpc_options,
+) -> list[dict]:
+    """Some of :func:`evaluate_mpc_ekf`'s runs (``cases``: some of :func:`mpc_ekf_cases`), here:
+    each run's arrays, objectives and the controller's records and summary. A run does not
+    depend on the others, so the runs can be split over processes and put together again with
+    :func:`mpc_ekf_evaluation`."""
+    return _mpc_ekf_runs(
+        plant,
+        sequence,
+        cases,
+        offset_free=offset_free,
+        measurements=measurements,
+        dt=dt,
+        cost_start=cost_start,
+        nmpc_options=nmpc_options,
+    )
+
+
+def mpc_ekf_evaluation(runs: list[dict], offset_free: bool, workers: int, wall: float):
     """:func:`evaluate_mpc_ekf`'s metrics and traces from its runs (no noise, the noise
-    realisations, the gain error)."""
+    realisations, the gain error: all of :func:`mpc_ekf_cases`, in order); ``workers`` and
+    ``wall`` (s) are recorded."""
     nominal, noisy, gain = runs[0], runs[1:-1], runs[-1]
     J_noise = np.array([r["J"] for r in noisy])
     tracked = nominal["tracked"]

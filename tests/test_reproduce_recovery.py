@@ -152,6 +152,32 @@ def test_an_output_that_does_not_load_is_set_aside_and_redone(study_copy, rel, r
 
 @pytest.mark.slow
 @ON_QUICK_STUDY_WORKER
+def test_the_output_feedback_nmpcs_runs_are_jobs_of_two_and_each_saved_run_is_kept(study_copy):
+    from distil_jax._study_jobs import _save_run
+
+    out, run = study_copy
+    os.unlink(out / "evaluations" / "mpc_ekf_of.npz")
+    names = [j.name for j in study_jobs(run)]  # the quick preset: 2 noise realisations
+    assert names == [
+        "evaluate mpc_ekf_of runs 0-1",
+        "evaluate mpc_ekf_of runs 2-3",
+        "evaluate mpc_ekf_of",
+    ]
+    runs = out / "evaluations" / "mpc_ekf_of.runs"
+    _save_run(str(runs / "0.npz"), {"J": 1.0, "t": np.zeros(3)})
+    (runs / "2.npz").write_bytes(b"PK\x03\x04 cut")
+    jobs = study_jobs(run)
+    assert [j.name for j in jobs] == [
+        "evaluate mpc_ekf_of runs 1-2",
+        "evaluate mpc_ekf_of runs 3",
+        "evaluate mpc_ekf_of",
+    ]
+    assert jobs[-1].needs == ("evaluate mpc_ekf_of runs 1-2", "evaluate mpc_ekf_of runs 3")
+    assert (runs / "0.npz").is_file() and _set_aside(out, "evaluations/mpc_ekf_of.runs/2.npz")
+
+
+@pytest.mark.slow
+@ON_QUICK_STUDY_WORKER
 def test_a_checkpoint_that_does_not_verify_or_is_of_other_settings_is_set_aside(study_copy):
     from distil_jax.training import checkpoint
 

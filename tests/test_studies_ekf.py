@@ -71,6 +71,42 @@ def test_evaluate_mpc_ekf_parallel_equals_serial(tiny):
         np.testing.assert_array_equal(par.traces[k], v, err_msg=k)
 
 
+def test_runs_split_saved_and_put_together_equal_one_evaluation(tiny, tmp_path):
+    # The study runs κ_mpc^EKF's runs as separate jobs, saves each and puts them together.
+    from distil_jax._study_jobs import _save_run, load_run
+
+    cstr, seq, kwargs, ev = tiny
+    kwargs = dict(kwargs)
+    cases = studies.mpc_ekf_cases(
+        cstr, n_noise=kwargs.pop("n_noise"), gain_error=kwargs.pop("gain_error")
+    )
+    offset_free = kwargs.pop("offset_free")
+    runs = []
+    for i, part in enumerate((cases[:1], cases[1:])):  # two jobs, in a fresh controller each
+        for j, r in enumerate(
+            studies.mpc_ekf_runs(cstr, seq, part, offset_free=offset_free, **kwargs)
+        ):
+            path = str(tmp_path / f"{i}-{j}.npz")
+            _save_run(path, r)
+            runs.append(load_run(path))
+    together = studies.mpc_ekf_evaluation(runs, offset_free, 1, 0.0)
+    for k, v in ev.metrics.items():
+        if k not in (
+            "wall_seconds",
+            "estimator_seconds_median",
+            "nmpc_seconds_median",
+            "solver",
+            "solver_gain_error",
+        ):
+            assert together.metrics[k] == v, k
+    for which in ("solver", "solver_gain_error"):  # the same solves; their timings differ
+        for k in ("n_solves", "n_failures", "iterations_median", "iterations_max", "statuses"):
+            assert together.metrics[which][k] == ev.metrics[which][k], (which, k)
+    assert set(together.traces) == set(ev.traces)
+    for k, v in ev.traces.items():
+        np.testing.assert_array_equal(together.traces[k], v, err_msg=k)
+
+
 def test_report_rows_findings_and_figures(tiny, tmp_path):
     # An old results.json (no output-feedback rows) and one with them.
     ctrl = {
