@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import functools
 import json
 import os
 import shutil
@@ -24,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ._io import atomic_file
+from ._study_runs import EvaluationRuns, _combine_runs, _runs_dir, _runs_jobs, ekf_runs
 from ._workers import Job
 from .column import Column
 from .errors import UserInputError
@@ -312,25 +312,6 @@ def load_policies(run: StudyRun) -> tuple[dict, dict]:
 
 
 @dataclasses.dataclass(frozen=True)
-class EvaluationRuns:
-    """An evaluation that needs no policy, made of independent closed-loop runs, done as jobs of
-    ``per_job`` runs so that the long ones fill both cores; each run is saved as
-    ``evaluations/<name>.runs/<i>.npz`` and the runs are put together once all are done.
-
-    ``count(run)``: how many runs; ``runs(run, test_sequence, indices)``: those runs, each a
-    dict of arrays and JSON values; ``combine(runs, seconds)``: the
-    :class:`~distil_jax.studies.PolicyEvaluation` of all of them, in order (``seconds``: their
-    wall time in all). Each must be a module-level function (they run in worker processes).
-    A run does not depend on the others, so the evaluation is the one a single job makes.
-    """
-
-    count: Callable[[StudyRun], int]
-    runs: Callable[..., list[dict]]
-    combine: Callable[..., Any]
-    per_job: int = 2
-
-
-@dataclasses.dataclass(frozen=True)
 class EvaluationJob:
     """One controller's studies on the test sequence, saved as ``evaluations/<name>.npz``.
 
@@ -356,32 +337,10 @@ def _evaluate_mpc(run: StudyRun, sequence, policy):
     return evaluate_mpc(run.column, sequence, progress=run.progress)
 
 
-def _ekf_count(run: StudyRun) -> int:
-    return run.preset.ekf_n_noise + 2  # no noise, the realisations, the gain error
-
-
-def _ekf_runs(run: StudyRun, sequence, indices, *, offset_free: bool) -> list[dict]:
-    from .studies import mpc_ekf_cases, mpc_ekf_runs
-
-    cases = mpc_ekf_cases(run.column, n_noise=run.preset.ekf_n_noise, seed=run.seed)
-    return mpc_ekf_runs(run.column, sequence, [cases[i] for i in indices], offset_free=offset_free)
-
-
-def _ekf_combine(runs: list[dict], seconds: float, *, offset_free: bool):
-    from .studies import mpc_ekf_evaluation
-
-    return mpc_ekf_evaluation(runs, offset_free, 1, seconds)
-
-
 def _ekf_job(name: str, offset_free: bool) -> EvaluationJob:
     """κ_mpc^EKF(-OF)'s evaluation (:func:`~distil_jax.studies.evaluate_mpc_ekf`), its runs
     two at a time."""
-    runs = EvaluationRuns(
-        _ekf_count,
-        functools.partial(_ekf_runs, offset_free=offset_free),
-        functools.partial(_ekf_combine, offset_free=offset_free),
-    )
-    return EvaluationJob(name, None, early=False, runs=runs)
+    return EvaluationJob(name, None, early=False, runs=ekf_runs(offset_free))
 
 
 def _evaluate_nn(run: StudyRun, sequence, policy):
@@ -464,70 +423,6 @@ def _save_evaluation(run: StudyRun, name: str, ev) -> None:
             metrics_json=np.asarray(json.dumps(ev.metrics)),
             **{f"trace_{k}": v for k, v in ev.traces.items()},
         )
-
-
-def _runs_dir(name: str) -> str:
-    """The directory (relative to the study's) of evaluation ``name``'s saved runs."""
-    return os.path.join("evaluations", f"{name}.runs")
-
-
-def _run_path(run: StudyRun, name: str, i: int) -> str:
-    return run.path(_runs_dir(name), f"{i}.npz")
-
-
-def _save_run(path: str, result: dict) -> None:
-    """One run of an :class:`EvaluationRuns`: its arrays, and its other values as JSON."""
-    arrays = {k: np.asarray(v) for k, v in result.items() if hasattr(v, "shape")}
-    info = {k: v for k, v in result.items() if k not in arrays}
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    with atomic_file(path) as f:
-        np.savez(
-            f,
-            info_json=np.asarray(json.dumps(info)),
-            **{f"array_{k}": v for k, v in arrays.items()},
-        )
-
-
-def load_run(path: str) -> dict:
-    """The run saved at ``path`` (:func:`_save_run`)."""
-    with np.load(path, allow_pickle=False) as f:
-        info = json.loads(str(f["info_json"]))
-        arrays = {k[len("array_") :]: np.asarray(f[k]) for k in f.files if k.startswith("array_")}
-    if not isinstance(info, dict):
-        raise ValueError("no run record")
-    return {**info, **arrays}
-
-
-def _evaluate_runs(run: StudyRun, job: EvaluationJob, indices: tuple[int, ...]) -> None:
-    """Job: runs ``indices`` of ``job``'s evaluation, each saved with its share of the job's
-    wall seconds."""
-    tic = time.perf_counter()
-    results = job.runs.runs(run, _read_sequence(run, "test"), list(indices))
-    each = (time.perf_counter() - tic) / len(indices)
-    for i, result in zip(indices, results, strict=True):
-        _save_run(_run_path(run, job.name, i), {**result, "job_seconds": each})
-
-
-def _combine_runs(run: StudyRun, job: EvaluationJob) -> None:
-    """Job: ``job``'s evaluation from its saved runs, saved; the runs are then removed."""
-    runs = [load_run(_run_path(run, job.name, i)) for i in range(job.runs.count(run))]
-    _save_evaluation(run, job.name, job.runs.combine(runs, sum(r["job_seconds"] for r in runs)))
-    shutil.rmtree(run.path(_runs_dir(job.name)))
-
-
-def _runs_jobs(run: StudyRun, job: EvaluationJob) -> list[Job]:
-    """The jobs of ``job``'s runs not saved, ``job.runs.per_job`` consecutive runs a job."""
-    missing = [
-        i
-        for i in range(job.runs.count(run))
-        if not output_ready(run, _run_path(run, job.name, i), load_run)
-    ]
-    step = job.runs.per_job
-    chunks = [tuple(missing[k : k + step]) for k in range(0, len(missing), step)]
-    return [
-        Job(f"evaluate {job.name} runs {'-'.join(map(str, c))}", _evaluate_runs, (run, job, c))
-        for c in chunks
-    ]
 
 
 # ----------------------------------------------------------------------------- the jobs

@@ -126,7 +126,7 @@ def _header(results: Mapping[str, Any]) -> list[str]:
             "look. The numbers below are NOT comparable with the paper; run the full preset.",
             "",
         ]
-    from .reproduce import update_note
+    from ._study_dir import update_note
 
     meta = results.get("run", {})
     lines += [

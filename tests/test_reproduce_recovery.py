@@ -153,7 +153,7 @@ def test_an_output_that_does_not_load_is_set_aside_and_redone(study_copy, rel, r
 @pytest.mark.slow
 @ON_QUICK_STUDY_WORKER
 def test_the_output_feedback_nmpcs_runs_are_jobs_of_two_and_each_saved_run_is_kept(study_copy):
-    from distil_jax._study_jobs import _save_run
+    from distil_jax._study_runs import _save_run
 
     out, run = study_copy
     os.unlink(out / "evaluations" / "mpc_ekf_of.npz")

@@ -73,7 +73,7 @@ def test_evaluate_mpc_ekf_parallel_equals_serial(tiny):
 
 def test_runs_split_saved_and_put_together_equal_one_evaluation(tiny, tmp_path):
     # The study runs κ_mpc^EKF's runs as separate jobs, saves each and puts them together.
-    from distil_jax._study_jobs import _save_run, load_run
+    from distil_jax._study_runs import _save_run, load_run
 
     cstr, seq, kwargs, ev = tiny
     kwargs = dict(kwargs)

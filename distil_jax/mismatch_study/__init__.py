@@ -142,10 +142,10 @@ def _prepare(
     out: str, preset: MismatchPreset, seed: int, source: str, force: bool, update: bool = False
 ) -> dict:
     """Create/validate ``out``; returns its state (``mismatch.json``;
-    :func:`distil_jax.reproduce.prepare_study_dir`, whose errors it raises). With ``update``, a
+    :func:`distil_jax._study_dir.prepare_study_dir`, whose errors it raises). With ``update``, a
     study already in ``out`` is brought up to date instead: to this preset and ``source``, its
     seed and :data:`_EVALUATED_WITH` unchanged."""
-    from ..reproduce import prepare_study_dir
+    from .._study_dir import prepare_study_dir
 
     return prepare_study_dir(
         out,
@@ -259,7 +259,7 @@ def mismatch_study(
     writing, or an update the recorded evaluations cannot be kept for (another seed, sequence,
     case or number of noise realisations).
     """
-    from ..reproduce import _check_workers, check_force_update
+    from .._study_dir import _check_workers, check_force_update
 
     check_force_update(force, update)
     check_seed(seed)

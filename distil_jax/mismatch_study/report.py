@@ -188,7 +188,7 @@ def collect(
     failures = sum(
         int(m.get("nmpc_failures", 0)) for k, (m, _) in evals.items() if k.startswith("nmpc/")
     )
-    from ..reproduce import _run_record
+    from .._study_dir import _run_record
 
     return {
         "preset": run.preset.name,
@@ -220,7 +220,7 @@ def _f(v, digits=3) -> str:
 
 def results_markdown(results: Mapping[str, Any]) -> str:
     """results.md: the goals, the ratio tables (no noise and mean over noise), the sweep."""
-    from ..reproduce import update_note
+    from .._study_dir import update_note
 
     cases = results["cases"]
     ctrl = results["controllers"]
