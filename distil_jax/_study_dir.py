@@ -88,13 +88,14 @@ def prepare_study_dir(
     study (``results.json``), an unfinished run with other settings or a damaged state file
     (each unless ``force``), and an update that changes what must not change.
     """
-    if update and _read_state(out, False, state_file, made_by) is not None:
+    state = _read_state(out, False, state_file, made_by) if update else None
+    if state is not None:
         return _prepare_update(
             out,
+            state,
             want,
             state_file=state_file,
             study=study,
-            made_by=made_by,
             evaluated_with=evaluated_with,
             may_change=may_change,
         )
@@ -133,15 +134,15 @@ def prepare_study_dir(
 
 def _prepare_update(
     out: str,
+    state: dict,
     want: dict,
     *,
     state_file: str,
     study: str,
-    made_by: str,
     evaluated_with: tuple[str, ...],
     may_change: tuple[str, ...],
 ) -> dict:
-    """``out``'s state, moved to the settings ``want``, with the study's report
+    """``out``'s ``state``, moved to the settings ``want``, with the study's report
     (``results.json``, ``results.md``, ``figures/``) moved to ``out/previous/<timestamp>/``:
     the run then keeps every output still of these settings and redoes the rest. The update is
     recorded in the state's ``updates`` (when, the elapsed seconds before it, the preset's keys
@@ -150,7 +151,6 @@ def _prepare_update(
     **Raises** UserInputError where a kept output could be of other settings: a change of the
     preset's ``evaluated_with`` keys or of a key of ``want`` not in ``may_change``.
     """
-    state = _read_state(out, False, state_file, made_by)
     recorded = state["preset"]
     changed = [k for k in evaluated_with if recorded.get(k) != want["preset"].get(k)]
     changed += [
@@ -161,8 +161,8 @@ def _prepare_update(
             f"{out} holds a {study} of preset {recorded.get('name')!r}, seed "
             f"{state.get('seed')}; an update keeps its outputs, which were made with the "
             f"recorded {', '.join(changed)}, and those differ from this run's: run with the "
-            "recorded settings, or with --force to start afresh (the earlier contents are kept "
-            "under previous/)."
+            "recorded settings, or with force=True to start afresh (the earlier contents are "
+            "kept under previous/)."
         )
     report = [
         e for e in ("results.json", "results.md", "figures") if os.path.exists(os.path.join(out, e))
@@ -245,8 +245,8 @@ def check_force_update(force: bool, update: bool) -> None:
     """A study's ``force`` and ``update`` exclude each other."""
     if force and update:
         raise UserInputError(
-            "force and update exclude each other: force starts afresh, update keeps what is "
-            "still valid; give one."
+            "force=True and update=True exclude each other: the first starts afresh, the "
+            "second keeps what is still valid; give one."
         )
 
 

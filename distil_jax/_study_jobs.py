@@ -216,14 +216,13 @@ def _policy_ready(run: StudyRun, name: str) -> bool:
     damaged or other one is set aside, and so is a checkpoint that does not verify or was
     written by other settings (the training then starts afresh)."""
     from .policy_io import policy_paths, policy_status, read_metadata
-    from .training import TrainingConfig
 
     rel = os.path.join("policies", name)
     status = policy_status(run.path(rel))
     if status == "saved":
         meta = read_metadata(run.path(rel))
-        saved = TrainingConfig.from_json(meta["training_config"]).to_json()
-        if saved == training_config(name, run.preset).to_json() and meta.get("seed") == run.seed:
+        config = training_config(name, run.preset)
+        if not trained_otherwise(meta["training_config"], meta.get("seed"), config, run.seed):
             return True
         status = "other"  # an update changed the preset's training settings
     if status in ("damaged", "other"):  # "damaged": tampered with or corrupted after it was saved
@@ -239,19 +238,25 @@ def _policy_ready(run: StudyRun, name: str) -> bool:
     return False
 
 
+def trained_otherwise(saved_config: dict, saved_seed, config, seed: int) -> bool:
+    """Whether a saved policy or checkpoint, of training config ``saved_config`` (its JSON) and
+    seed ``saved_seed``, was made with other settings than ``config`` and ``seed``."""
+    from .training import TrainingConfig
+
+    saved = TrainingConfig.from_json(saved_config).to_json()
+    return saved != config.to_json() or saved_seed != seed
+
+
 def _checkpoint_problem(path: str, config, seed: int) -> str | None:
     """Why the checkpoint at ``path`` cannot resume a run of ``config`` and ``seed``, or None."""
-    from .training import TrainingConfig
     from .training.checkpoint import read
 
     try:
         header, _ = read(path)  # its checksum verified
-        saved = TrainingConfig.from_json(header["config"]).to_json()
+        other = trained_otherwise(header["config"], header.get("seed"), config, seed)
     except (*_LOAD_ERRORS, UserInputError) as err:
         return f"does not verify ({type(err).__name__})"
-    if saved != config.to_json() or header.get("seed") != seed:
-        return "was written by other training settings"
-    return None
+    return "was written by other training settings" if other else None
 
 
 def train_and_save(

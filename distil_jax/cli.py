@@ -27,6 +27,7 @@ _FLAGS = (
     ("--force (force=True)", "--force"),
     ("force=True", "--force"),
     ("resume=True", "--resume"),
+    ("update=True", "--update"),
 )
 
 

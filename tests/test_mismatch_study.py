@@ -173,7 +173,7 @@ def test_an_update_keeps_the_study_where_its_evaluations_still_hold(tmp_path, ca
         assert (out / "mismatch.json").read_text() == before
         assert (out / "results.json").is_file() and not (out / "previous").exists()
     rc = main(["mismatch", "--quick", "--out", str(out), "--source", SOURCE, "--force", "--update"])
-    _one_line_error(rc, capsys.readouterr().err, "exclude each other")
+    _one_line_error(rc, capsys.readouterr().err, "--force and --update exclude each other")
 
     boxed = dataclasses.replace(quick, reg_robust_gain_range=(0.95, 1.05))
     state = _prepare(str(out), boxed, 0, SOURCE, force=False, update=True)

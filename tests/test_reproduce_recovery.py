@@ -244,8 +244,8 @@ def test_an_update_refuses_what_would_keep_outputs_of_other_settings(tmp_path, c
         assert (out / "reproduce.json").read_text() == before
         assert (out / "results.json").is_file() and not (out / "previous").exists()
     rc = main(["reproduce", "--quick", "--out", str(out), "--force", "--update"])
-    _one_line_error(rc, capsys.readouterr().err, "exclude each other")
-    with pytest.raises(UserInputError, match="exclude each other"):
+    _one_line_error(rc, capsys.readouterr().err, "--force and --update exclude each other")
+    with pytest.raises(UserInputError, match="force=True and update=True exclude each other"):
         reproduce(out, quick=True, force=True, update=True)
 
     penalised = dataclasses.replace(quick, reg_l1=2e-3)

@@ -47,7 +47,7 @@ def run(args) -> int:
 
     from ..mismatch_study import mismatch_study
 
-    check_study_args(args)  # --force with --update included
+    check_study_args(args)
     results = mismatch_study(
         args.out,
         quick=args.quick,

@@ -54,11 +54,6 @@ def check_study_args(args) -> None:
     from .._io import check_output_dir
     from ..errors import UserInputError, check_seed
 
-    if args.force and getattr(args, "update", False):
-        raise UserInputError(
-            "--force and --update exclude each other: --force starts afresh, --update keeps "
-            "what is still valid; give one."
-        )
     check_seed(args.seed, "--seed")
     if not args.out.strip():
         raise UserInputError("--out must name the study's directory; got an empty path.")

@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 import os
 
-from .._study_jobs import _checkpoint_problem, _set_aside, polish_overrides
+from .._study_jobs import _checkpoint_problem, _set_aside, polish_overrides, trained_otherwise
 from ..offset_free import default_names
 from .plan import SOURCE_POLICIES, MismatchPreset, MismatchRun
 
@@ -156,17 +156,15 @@ def _policy_ready(run: MismatchRun, name: str) -> bool:
     """Whether policy ``name`` is saved whole, of this run's settings; a damaged or other one is
     set aside, and so is a checkpoint that cannot resume (the training then starts afresh)."""
     from ..policy_io import policy_status, read_metadata
-    from ..training import TrainingConfig
 
     rel = os.path.join("policies", name)
     status = policy_status(run.path(rel))
     if status == "saved":
         meta = read_metadata(run.path(rel))
-        saved = TrainingConfig.from_json(meta["training_config"]).to_json()
-        made_from = meta.get("extra", {}).get("source")
-        if saved != training_config(name, run).to_json() or meta.get("seed") != run.seed:
+        config = training_config(name, run)
+        if trained_otherwise(meta["training_config"], meta.get("seed"), config, run.seed):
             status = "other"
-        elif made_from != source_inputs(run, name):
+        elif meta.get("extra", {}).get("source") != source_inputs(run, name):
             status = "other source"
         else:
             return True
