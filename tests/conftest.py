@@ -82,3 +82,13 @@ def quick_study(tmp_path_factory):
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     return out, summary
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist's ``--dist loadgroup`` (the README's test command), a test that names
+    no ``xdist_group`` of its own runs on the worker of the rest of its module. JAX compiles per
+    process, and a module's tests mostly run the same programs (the same plant, policy shapes,
+    horizons): on one worker the second test reuses what the first compiled."""
+    for item in items:
+        if not any(item.iter_markers("xdist_group")):
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
